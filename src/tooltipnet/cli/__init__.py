@@ -1,0 +1,76 @@
+"""The ``tooltipnet`` command line. Each command is a thin function in a module of this package that parses its
+options, calls the library and prints; all behaviour lives in the library so the Python API and the CLI agree.
+
+Heavy libraries (torch, moderngl) are imported inside the commands, so ``tooltipnet --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import errno
+import importlib
+import sys
+
+import click
+import typer
+from typer.core import TyperGroup
+
+from tooltipnet.errors import TooltipnetError
+
+
+class UserFacingError(click.ClickException):
+    """Shown as one line ``error: ...`` on stderr, exit code 2, no traceback."""
+
+    exit_code = 2
+
+    def show(self, file=None) -> None:  # noqa: D401 - click's signature
+        click.echo(f"error: {self.message}", err=True)
+
+
+class _Group(TyperGroup):
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except TooltipnetError as exc:
+            raise UserFacingError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+        except OSError as exc:
+            if exc.errno in (errno.ENOENT, errno.EACCES, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.ENOSPC):
+                where = f": {exc.filename}" if exc.filename else ""
+                raise UserFacingError(f"{exc.strerror}{where}") from None
+            raise
+
+
+app = typer.Typer(
+    cls=_Group,
+    name="tooltipnet",
+    help="Find the two jaw tips of a surgical instrument from its part-level segmentation mask.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+@app.callback()
+def _root() -> None:
+    """Find the two jaw tips of a surgical instrument from its part-level segmentation mask."""
+
+
+@app.command()
+def version() -> None:
+    """Print the installed tooltipnet version."""
+    from tooltipnet import __version__
+
+    typer.echo(__version__)
+
+
+#: Modules of this package that each define ``register(app)``, in the order data flows.
+COMMAND_MODULES = ("sim", "evaluation", "model", "downstream", "demo")
+
+for _name in COMMAND_MODULES:
+    importlib.import_module(f"{__name__}.{_name}").register(app)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""The pixel coordinate convention, defined once.
+
+Points are ``(x, y)`` in pixels, x to the right and y down, with the origin at the **centre** of the top-left
+pixel. Pixel ``labels[i, j]`` therefore covers ``x in [j - 0.5, j + 0.5]``, ``y in [i - 0.5, i + 0.5]`` and the
+image spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``. This is OpenCV's convention for ``projectPoints`` and
+``remap``, so a pinhole camera ``u = fx X/Z + cx`` lands on it directly.
+
+All arrays of points have their coordinates in the last axis: ``(..., 2)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def resize_points(points: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
+    """Map points from an image of ``src_size = (W, H)`` to the same image resized to ``dst_size = (W', H')``.
+
+    A resize stretches pixel *edges*: ``x' + 0.5 = (x + 0.5) * W' / W``. Using ``x' = x * W' / W`` instead shifts
+    every point by up to half a destination pixel, a bias that the tests catch.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    scale = np.array([dst_size[0] / src_size[0], dst_size[1] / src_size[1]])
+    return (points + 0.5) * scale - 0.5
+
+
+def flip_points_horizontal(points: np.ndarray, width: int) -> np.ndarray:
+    """Mirror points as ``image[:, ::-1]`` mirrors the pixels."""
+    points = np.array(points, dtype=np.float64, copy=True)
+    points[..., 0] = (width - 1) - points[..., 0]
+    return points
+
+
+def inside_image(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """True where a point lies on the image, ``size = (W, H)``; pixel edges count as inside."""
+    points = np.asarray(points, dtype=np.float64)
+    w, h = size
+    x, y = points[..., 0], points[..., 1]
+    return (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+
+
+def pixel_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Coordinates of every pixel centre of an image of ``size = (W, H)``: two (H, W) arrays ``x, y``."""
+    w, h = size
+    return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))

@@ -1,0 +1,1 @@
+"""Reading and writing masks and keypoints in the formats of the field."""

@@ -1,0 +1,106 @@
+"""The shared contracts: pixel convention, metrics, COCO round trip, atomic writes, CLI errors."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tooltipnet.coords import flip_points_horizontal, inside_image, resize_points
+from tooltipnet.eval.metrics import frame_rmse, pck, summarize
+from tooltipnet.io.atomic import atomic_path
+from tooltipnet.io.coco import AnnotatedImage, TipInstance, read_coco, write_coco
+from tooltipnet.errors import InputError
+
+
+def test_resize_maps_pixel_edges_and_centres():
+    # The left edge of the image (-0.5) and the right edge (W - 0.5) must map onto the new edges.
+    pts = np.array([[-0.5, -0.5], [639.5, 511.5], [0.0, 0.0]])
+    out = resize_points(pts, (640, 512), (160, 128))
+    np.testing.assert_allclose(out[0], [-0.5, -0.5])
+    np.testing.assert_allclose(out[1], [159.5, 127.5])
+    # The centre of the first 4x4 block of source pixels is source (1.5, 1.5) -> destination pixel 0.
+    np.testing.assert_allclose(resize_points([[1.5, 1.5]], (640, 512), (160, 128)), [[0.0, 0.0]])
+    back = resize_points(out, (160, 128), (640, 512))
+    np.testing.assert_allclose(back, pts, atol=1e-12)
+
+
+def test_flip_matches_array_flip():
+    img = np.zeros((4, 7))
+    img[1, 2] = 1
+    flipped = img[:, ::-1]
+    (y, x), = np.argwhere(flipped == 1)
+    np.testing.assert_allclose(flip_points_horizontal([[2.0, 1.0]], 7), [[x, y]])
+
+
+def test_inside_image_counts_edges():
+    assert inside_image(np.array([[-0.5, 0], [9.5, 4.5], [9.51, 0]]), (10, 5)).tolist() == [True, True, False]
+
+
+def test_rmse_best_pairing_and_identity():
+    true = np.array([[[0.0, 0.0], [10.0, 0.0]]])
+    swapped = true[:, ::-1]
+    assert frame_rmse(swapped, true)[0] == 0.0
+    assert frame_rmse(swapped, true, pairing="identity")[0] == pytest.approx(10.0)
+    # d1 = 3, d2 = 4 -> sqrt((9 + 16) / 2)
+    pred = np.array([[[3.0, 0.0], [10.0, 4.0]]])
+    assert frame_rmse(pred, true)[0] == pytest.approx(np.sqrt(12.5))
+
+
+def test_no_answer_counts_as_miss():
+    true = np.zeros((4, 2, 2))
+    pred = np.zeros((4, 2, 2))
+    pred[1] += 20.0  # a miss
+    pred[2] = np.nan  # no answer
+    pred[3] += 3.0
+    rmse = frame_rmse(pred, true)
+    assert np.isnan(rmse[2])
+    s = summarize(rmse)
+    assert s.n_no_answer == 1 and s.n_answered == 3
+    assert s.accuracy == pytest.approx(0.5)  # frames 0 and 3 of 4
+    assert s.coverage == pytest.approx(0.75)
+    assert s.rmse_mean == pytest.approx((0 + np.sqrt(800) + np.sqrt(18)) / 3)
+    curve = pck(rmse, np.array([0.0, 5.0, 30.0]))  # 28.3 px is under 30
+    np.testing.assert_allclose(curve, [0.0, 0.5, 0.75])
+
+
+def test_coco_round_trip(tmp_path):
+    images = [
+        AnnotatedImage("masks/000000.png", 640, 512, [TipInstance([[1.25, 2.5], [700.0, -3.0]], [2, 1],
+                                                                   bbox=[0, 0, 10, 10], area=50)],
+                       image_id=0, meta={"joints": [0.1, 0.2, 0.3, 0.0]}),
+        AnnotatedImage("masks/000001.png", 640, 512, [], image_id=1),
+    ]
+    path = tmp_path / "ann.json"
+    write_coco(path, images)
+    doc = json.loads(path.read_text())
+    assert doc["categories"][0]["keypoints"] == ["jaw1_tip", "jaw2_tip"]
+    back = read_coco(path)
+    np.testing.assert_allclose(back[0].tips, images[0].tips)
+    assert back[0].instances[0].visibility.tolist() == [2, 1]
+    assert back[0].meta == {"joints": [0.1, 0.2, 0.3, 0.0]}
+    assert back[1].instances == [] and np.isnan(back[1].tips).all()
+
+
+def test_coco_bad_keypoints_name_the_image(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"images": [{"id": 3, "file_name": "a.png", "width": 4, "height": 4}],
+                                "annotations": [{"id": 1, "image_id": 3, "keypoints": ["a", 1, 2, 3, 4, 5]}]}))
+    with pytest.raises(InputError, match="image 3"):
+        read_coco(path)
+
+
+def test_atomic_path_leaves_nothing_on_error(tmp_path):
+    target = tmp_path / "x.txt"
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_version():
+    from tooltipnet.cli import app
+
+    result = CliRunner().invoke(app, ["version"])
+    assert result.exit_code == 0 and result.stdout.strip()

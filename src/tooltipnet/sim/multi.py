@@ -1,0 +1,138 @@
+"""Masks that hold one or several instruments, for the flaw model, the instance splitter, their tests and benchmark.
+
+Two sources:
+
+* :func:`drawn_instrument` draws a flat cartoon of the Large Needle Driver with OpenCV polygons (a shaft rectangle,
+  a wrist block, a hinge disc and two jaw wedges) in proportions taken from ``lnd-geometry.md``. It needs no
+  renderer, so the tests of the flaw model and of the splitter run in milliseconds, and its tips are known exactly.
+* :func:`compose_instruments` lays several single-instrument label maps into one frame with a depth order, the way
+  a renderer's depth test would: the nearer instrument hides the farther one where they overlap.
+
+Shapes: label maps ``(H, W)`` uint8 in :class:`tooltipnet.labels.Part`; tips ``(2, 2)`` as ``(x, y)`` in the
+project's pixel convention (origin at the centre of the top-left pixel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from tooltipnet.labels import Part
+
+# Part proportions relative to the shaft diameter (8.36 mm), from the LND reference sheet.
+_WRIST_LENGTH = 13.0 / 8.36
+_WRIST_WIDTH = 6.0 / 8.36
+_HINGE_RADIUS = 2.5 / 8.36
+_JAW_LENGTH = 10.0 / 8.36
+_JAW_BASE_WIDTH = 2.2 / 8.36
+_JAW_TIP_WIDTH = 1.5 / 8.36
+
+# cv2.fillPoly works on integer vertices; a fixed-point shift keeps sub-pixel vertex positions.
+_SHIFT = 4
+_SCALE = 1 << _SHIFT
+
+
+@dataclass
+class DrawnInstrument:
+    """A drawn instrument: its label map ``(H, W)``, its two jaw tips ``(2, 2)`` and the shaft's entry point on
+    the image border ``(2,)``."""
+
+    labels: np.ndarray
+    tips: np.ndarray
+    entry: np.ndarray
+
+
+def _fill(canvas: np.ndarray, polygon: np.ndarray, value: int) -> None:
+    # Pixel centres sit on integer coordinates in the project convention and in cv2's drawing, so no offset.
+    pts = np.round(np.asarray(polygon, dtype=np.float64) * _SCALE).astype(np.int32)
+    cv2.fillPoly(canvas, [pts.reshape(-1, 1, 2)], int(value), lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+def _quad(start: np.ndarray, end: np.ndarray, width_start: float, width_end: float) -> np.ndarray:
+    axis = end - start
+    axis = axis / max(np.linalg.norm(axis), 1e-9)
+    normal = np.array([-axis[1], axis[0]])
+    return np.array(
+        [
+            start + normal * width_start / 2,
+            end + normal * width_end / 2,
+            end - normal * width_end / 2,
+            start - normal * width_start / 2,
+        ]
+    )
+
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([np.cos(angle), np.sin(angle)])
+
+
+def drawn_instrument(
+    size: tuple[int, int] = (320, 256),
+    pivot: tuple[float, float] | None = None,
+    shaft_angle: float = 0.0,
+    shaft_width: float = 40.0,
+    yaw: float = 0.0,
+    opening: float = 0.6,
+    draw_wrist: bool = True,
+    draw_gripper: bool = True,
+) -> DrawnInstrument:
+    """Draw one instrument on an image of ``size = (W, H)``.
+
+    ``pivot`` is the wrist pitch axis, where the shaft ends (default: the image centre); the shaft comes in from
+    the direction ``shaft_angle + pi`` (radians, image axes: 0 points right, pi/2 down) and runs far past the
+    border; the wrist and jaws point along ``shaft_angle``. ``yaw`` turns both jaws about the yaw pin and
+    ``opening`` is the angle between them. The returned tips are the centres of the jaws' distal ends.
+    """
+    width, height = size
+    labels = np.zeros((height, width), np.uint8)
+    pitch = np.array(pivot if pivot is not None else (width / 2, height / 2), dtype=np.float64)
+    axis = _unit(shaft_angle)
+    w = float(shaft_width)
+    far = pitch - axis * 4.0 * (width + height)  # the shaft starts well outside the image
+    _fill(labels, _quad(far, pitch, w, w), Part.SHAFT)
+    yaw_pin = pitch + axis * _WRIST_LENGTH * w * 0.8
+    if draw_wrist:
+        _fill(labels, _quad(pitch - axis * 0.1 * w, yaw_pin, _WRIST_WIDTH * w, _WRIST_WIDTH * w * 0.85), Part.WRIST)
+    tips = np.full((2, 2), np.nan)
+    if draw_gripper:
+        hinge = np.round(yaw_pin * _SCALE).astype(np.int32)
+        cv2.circle(labels, tuple(int(v) for v in hinge), int(round(_HINGE_RADIUS * w * _SCALE)), int(Part.GRIPPER),
+                   thickness=-1, lineType=cv2.LINE_8, shift=_SHIFT)
+        for k, sign in enumerate((+1.0, -1.0)):
+            direction = _unit(shaft_angle + yaw + sign * opening / 2)
+            tip = yaw_pin + direction * _JAW_LENGTH * w
+            _fill(labels, _quad(yaw_pin, tip, _JAW_BASE_WIDTH * w, _JAW_TIP_WIDTH * w), Part.GRIPPER)
+            tips[k] = tip
+    entry = _border_entry(pitch, -axis, size)
+    return DrawnInstrument(labels, tips, entry)
+
+
+def _border_entry(start: np.ndarray, direction: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Where the ray from ``start`` along ``direction`` leaves the image ``[-0.5, W-0.5] x [-0.5, H-0.5]``."""
+    width, height = size
+    best = np.inf
+    for d, lo, hi, s in ((direction[0], -0.5, width - 0.5, start[0]), (direction[1], -0.5, height - 0.5, start[1])):
+        if abs(d) < 1e-12:
+            continue
+        for bound in (lo, hi):
+            t = (bound - s) / d
+            if t > 0:
+                best = min(best, t)
+    if not np.isfinite(best):
+        return start.copy()
+    return start + direction * best
+
+
+def compose_instruments(label_maps: list[np.ndarray], depth_order: list[int] | None = None) -> np.ndarray:
+    """Lay single-instrument label maps ``(H, W)`` into one frame. ``depth_order`` lists the maps from the
+    farthest to the nearest (default: as given), so a later one hides an earlier one where both have pixels."""
+    if not label_maps:
+        raise ValueError("compose_instruments needs at least one label map")
+    order = list(range(len(label_maps))) if depth_order is None else list(depth_order)
+    frame = np.zeros_like(np.asarray(label_maps[0], dtype=np.uint8))
+    for index in order:
+        layer = np.asarray(label_maps[index], dtype=np.uint8)
+        frame = np.where(layer > 0, layer, frame)
+    return frame

@@ -1,0 +1,376 @@
+"""Tip keypoints in the formats of the field, read into (and written from) one in-memory form, :class:`Keypoints`.
+
+Formats, picked by suffix (``format="auto"``) or by name:
+
+``coco``      the project's own COCO-keypoints JSON (:mod:`tooltipnet.io.coco`; ``.json``). Predictions keep their
+              confidence and status in each image's ``"tooltipnet"`` block.
+``surgpose``  SurgPose keypoint YAML (``.yaml``/``.yml``): ``{frame: {id: [x, y] or null}}``; ids 4 and 5 are the
+              two jaw tips of PSM1, 11 and 12 those of PSM3. ``null`` is a tip that is not labelled (NaN).
+``csv``       plain CSV (``.csv``) with the header ``frame,tip,x,y,confidence`` (``tip`` is 1 or 2; an optional
+              ``status`` column follows). Empty ``x, y`` is "no answer" (NaN).
+
+Coordinates are read as they stand, in the project's pixel convention (:mod:`tooltipnet.coords`). SurgPose
+publishes no convention for its keypoints; they are taken to mean pixel centres as well.
+
+Bad content (a frame lacking a tip, a non-numeric value) raises an :class:`~tooltipnet.errors.InputError` naming the
+file and frame; with ``lenient=True`` such frames are left out and listed in :attr:`Keypoints.issues` instead.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from tooltipnet.errors import InputError
+from tooltipnet.io.atomic import write_text_atomic
+from tooltipnet.io.coco import V_UNLABELLED, V_VISIBLE, AnnotatedImage, TipInstance, read_coco, write_coco
+
+FORMATS = ("auto", "coco", "surgpose", "csv")
+
+#: SurgPose keypoint ids of the two jaw tips, per instrument arm.
+SURGPOSE_TIP_IDS: dict[str, tuple[int, int]] = {"PSM1": (4, 5), "PSM3": (11, 12)}
+
+CSV_COLUMNS = ("frame", "tip", "x", "y", "confidence")
+_TIP_NAMES = {"1": 0, "2": 1, "jaw1_tip": 0, "jaw2_tip": 1, "jaw1": 0, "jaw2": 1}
+
+
+def frame_key(name: object) -> str:
+    """The key under which a frame is matched across files: the file stem without folders, and a number without
+    its leading zeros, so ``masks/000012.png``, ``000012.png``, ``000012`` and ``12`` all meet."""
+    text = PurePosixPath(str(name).replace("\\", "/")).name
+    stem = text.rsplit(".", 1)[0] if re.search(r"\.[A-Za-z][A-Za-z0-9]{0,4}$", text) else text
+    return str(int(stem)) if stem.isdigit() else stem
+
+
+@dataclass
+class FrameIssue:
+    """A frame that could not be used, and why (kept for the report)."""
+
+    file: str
+    frame: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.file}: frame {self.frame}: {self.message}"
+
+
+@dataclass
+class Keypoints:
+    """Two tips per frame. ``frames`` (N,) names as in the file, ``tips`` (N, 2, 2) pixels (NaN: no tip / no
+    answer), ``confidence`` (N, 2) (NaN: unknown), ``status`` (N,) status words ('' when unknown)."""
+
+    frames: list[str]
+    tips: np.ndarray
+    confidence: np.ndarray | None = None
+    status: list[str] | None = None
+    source: str = "<memory>"
+    issues: list[FrameIssue] = field(default_factory=list)
+    sizes: list[tuple[int, int] | None] | None = None  # (W, H) per frame where the file states it (COCO)
+
+    def __post_init__(self) -> None:
+        n = len(self.frames)
+        self.frames = [str(f) for f in self.frames]
+        self.tips = np.asarray(self.tips, dtype=np.float64).reshape(n, 2, 2)
+        self.confidence = (np.full((n, 2), np.nan) if self.confidence is None
+                           else np.asarray(self.confidence, dtype=np.float64).reshape(n, 2))
+        self.status = [""] * n if self.status is None else [str(s) for s in self.status]
+        self.sizes = [None] * n if self.sizes is None else list(self.sizes)
+        self._index: dict[str, int] | None = None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def index(self) -> dict[str, int]:
+        """``frame_key -> row``; raises InputError when two frames share a key."""
+        if self._index is None:
+            index: dict[str, int] = {}
+            for i, name in enumerate(self.frames):
+                key = frame_key(name)
+                if key in index:
+                    raise InputError(f"{self.source}: frames {self.frames[index[key]]!r} and {name!r} are the same "
+                                     f"frame {key!r}")
+                index[key] = i
+            self._index = index
+        return self._index
+
+    def find(self, frame: object) -> int | None:
+        return self.index().get(frame_key(frame))
+
+
+# ---------------------------------------------------------------------------------------------------- helpers
+
+
+def _number(raw, path: Path, frame: str, what: str) -> float:
+    if raw is None or (isinstance(raw, str) and raw.strip() == ""):
+        return math.nan
+    if isinstance(raw, bool):
+        raise InputError(f"{path}: frame {frame}: {what} is {raw!r}, not a number")
+    try:
+        value = float(raw)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: frame {frame}: {what} is {raw!r}, not a number") from None
+    if math.isinf(value):
+        raise InputError(f"{path}: frame {frame}: {what} is infinite")
+    return value
+
+
+def _collect(path: Path, rows: Iterable[tuple[str, object]], lenient: bool, parse) -> tuple[list, list[FrameIssue]]:
+    """Run ``parse(frame, raw)`` on every frame, turning its InputErrors into issues when lenient."""
+    out, issues = [], []
+    for frame, raw in rows:
+        try:
+            out.append((frame, *parse(frame, raw)))
+        except InputError as exc:
+            if not lenient:
+                raise
+            issues.append(FrameIssue(str(path), str(frame), str(exc).split(f"frame {frame}: ", 1)[-1]))
+    return out, issues
+
+
+def _format_for(path: Path, fmt: str) -> str:
+    if fmt not in FORMATS:
+        raise InputError(f"{path}: unknown keypoint format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if fmt != "auto":
+        return fmt
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        return "coco"
+    if suffix in (".yaml", ".yml"):
+        return "surgpose"
+    if suffix == ".csv":
+        return "csv"
+    raise InputError(f"{path}: cannot tell the keypoint format from the suffix {suffix or '(none)'}; "
+                     f"use .json (COCO), .yaml (SurgPose) or .csv, or give the format")
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a keypoint file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not readable ({exc})") from None
+
+
+# ---------------------------------------------------------------------------------------------------- SurgPose
+
+
+def read_surgpose(path: str | Path, instrument: str = "PSM1", lenient: bool = False) -> Keypoints:
+    """SurgPose YAML -> the two tips of one arm (``PSM1``: ids 4, 5; ``PSM3``: ids 11, 12) per frame."""
+    path = Path(path)
+    if instrument not in SURGPOSE_TIP_IDS:
+        raise InputError(f"unknown SurgPose instrument {instrument!r}; choose {' or '.join(SURGPOSE_TIP_IDS)}")
+    ids = SURGPOSE_TIP_IDS[instrument]
+    try:
+        doc = yaml.safe_load(_read_text(path))
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not a readable YAML file ({str(exc).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{path}: not a SurgPose keypoint file (expected {{frame: {{id: [x, y]}}}})")
+
+    def parse(frame: str, entry):
+        if not isinstance(entry, dict):
+            raise InputError(f"{path}: frame {frame}: expected {{id: [x, y] or null}}, got {entry!r:.60}")
+        by_id = {str(k).strip(): v for k, v in entry.items()}
+        tips = np.full((2, 2), np.nan)
+        for k, kp_id in enumerate(ids):
+            if str(kp_id) not in by_id:
+                raise InputError(f"{path}: frame {frame}: keypoint {kp_id} ({instrument} tip {k + 1}) is missing")
+            value = by_id[str(kp_id)]
+            if value is None:
+                continue
+            if not isinstance(value, (list, tuple)) or len(value) < 2:
+                raise InputError(f"{path}: frame {frame}: keypoint {kp_id} is {value!r:.60}, not [x, y]")
+            tips[k] = [_number(value[0], path, frame, f"keypoint {kp_id} x"),
+                       _number(value[1], path, frame, f"keypoint {kp_id} y")]
+        return (tips,)
+
+    rows, issues = _collect(path, ((str(f), e) for f, e in doc.items()), lenient, parse)
+    return Keypoints([r[0] for r in rows], np.array([r[1] for r in rows]).reshape(-1, 2, 2), source=str(path),
+                     issues=issues)
+
+
+def write_surgpose(path: str | Path, keypoints: Keypoints, instrument: str = "PSM1") -> None:
+    """Write one arm's tips as SurgPose YAML (numeric frame names become integer keys, NaN tips ``null``)."""
+    ids = SURGPOSE_TIP_IDS[instrument]
+    doc: dict = {}
+    for name, tips in zip(keypoints.frames, keypoints.tips):
+        key = int(name) if str(name).isdigit() else str(name)
+        doc[key] = {kp_id: (None if not np.isfinite(t).all() else [float(t[0]), float(t[1])])
+                    for kp_id, t in zip(ids, tips)}
+    write_text_atomic(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+
+
+# ---------------------------------------------------------------------------------------------------- CSV
+
+
+def read_keypoints_csv(path: str | Path, lenient: bool = False) -> Keypoints:
+    """CSV ``frame,tip,x,y,confidence[,status]``, one row per tip, two rows per frame."""
+    path = Path(path)
+    text = _read_text(path)
+    reader = csv.reader(io.StringIO(text))
+    try:
+        rows = [(reader.line_num, r) for r in reader if any(c.strip() for c in r)]
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a readable CSV file ({exc})") from None
+    if not rows:
+        raise InputError(f"{path}: empty CSV, expected the header {','.join(CSV_COLUMNS)}")
+    header = [c.strip().lower() for c in rows[0][1]]
+    if "frame" in header:
+        missing = [c for c in ("frame", "tip", "x", "y") if c not in header]
+        if missing:
+            raise InputError(f"{path}: header lacks the column(s) {', '.join(missing)}")
+        body = rows[1:]
+    else:  # no header: the columns in their documented order
+        header, body = list(CSV_COLUMNS) + ["status"], rows
+    col = {name: header.index(name) for name in header}
+
+    def cell(row, name):
+        i = col.get(name)
+        return row[i].strip() if i is not None and i < len(row) else ""
+
+    grouped: dict[str, list] = {}
+    for line_no, row in body:
+        grouped.setdefault(cell(row, "frame"), []).append((line_no, row))
+
+    def parse(frame: str, entries):
+        if frame == "":
+            raise InputError(f"{path}: frame {frame}: row(s) {[ln for ln, _ in entries]} have no frame name")
+        tips, conf, status = np.full((2, 2), np.nan), np.full(2, np.nan), ""
+        seen = set()
+        for line_no, row in entries:
+            tip = _TIP_NAMES.get(cell(row, "tip").lower())
+            if tip is None:
+                raise InputError(f"{path}: frame {frame}: line {line_no}: tip is {cell(row, 'tip')!r}, not 1 or 2")
+            if tip in seen:
+                raise InputError(f"{path}: frame {frame}: tip {tip + 1} is given twice (line {line_no})")
+            seen.add(tip)
+            x = _number(cell(row, "x"), path, frame, f"line {line_no}: x")
+            y = _number(cell(row, "y"), path, frame, f"line {line_no}: y")
+            if math.isnan(x) != math.isnan(y):
+                raise InputError(f"{path}: frame {frame}: line {line_no}: only one of x, y is given")
+            tips[tip] = (x, y)
+            conf[tip] = _number(cell(row, "confidence"), path, frame, f"line {line_no}: confidence")
+            status = cell(row, "status") or status
+        if len(seen) != 2:
+            raise InputError(f"{path}: frame {frame}: tip {2 - min(seen) if seen else 1} is missing (need rows for "
+                             f"tips 1 and 2)")
+        return tips, conf, status
+
+    parsed, issues = _collect(path, grouped.items(), lenient, parse)
+    return Keypoints([r[0] for r in parsed], np.array([r[1] for r in parsed]).reshape(-1, 2, 2),
+                     np.array([r[2] for r in parsed]).reshape(-1, 2), [r[3] for r in parsed], str(path), issues)
+
+
+def _fmt(v: float) -> str:
+    return "" if not math.isfinite(v) else f"{v:.6f}".rstrip("0").rstrip(".")
+
+
+def write_keypoints_csv(path: str | Path, keypoints: Keypoints) -> None:
+    with_status = any(keypoints.status)
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(list(CSV_COLUMNS) + (["status"] if with_status else []))
+    for name, tips, conf, status in zip(keypoints.frames, keypoints.tips, keypoints.confidence, keypoints.status):
+        for k in range(2):
+            row = [name, k + 1, _fmt(tips[k, 0]), _fmt(tips[k, 1]), _fmt(conf[k])]
+            writer.writerow(row + ([status] if with_status else []))
+    write_text_atomic(path, buf.getvalue())
+
+
+# ---------------------------------------------------------------------------------------------------- COCO
+
+
+def read_keypoints_coco(path: str | Path) -> Keypoints:
+    """The project's COCO JSON: the first instrument of each image (NaN tips where an image has none)."""
+    images = read_coco(path)
+    conf, status = [], []
+    for img in images:
+        meta = img.meta if isinstance(img.meta, dict) else {}
+        c = meta.get("confidence")
+        try:
+            conf.append(np.asarray([np.nan if v is None else v for v in c], dtype=np.float64).reshape(2)
+                        if c is not None else np.full(2, np.nan))
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: image {img.image_id}: confidence {c!r:.60} is not two numbers") from None
+        status.append(str(meta.get("status", "")))
+    return Keypoints([img.file_name for img in images], np.array([img.tips for img in images]).reshape(-1, 2, 2),
+                     np.array(conf).reshape(-1, 2), status, str(path),
+                     sizes=[(img.width, img.height) for img in images])
+
+
+def write_keypoints_coco(path: str | Path, keypoints: Keypoints, image_size: tuple[int, int] | None = None) -> None:
+    """``image_size`` (W, H) fills the COCO ``width``/``height`` where the keypoints do not know them (0 else)."""
+    images = []
+    for i, (name, tips, conf, status, size) in enumerate(
+        zip(keypoints.frames, keypoints.tips, keypoints.confidence, keypoints.status, keypoints.sizes)
+    ):
+        w, h = size or image_size or (0, 0)
+        key = frame_key(name)
+        file_name = name if re.search(r"\.[A-Za-z][A-Za-z0-9]{0,4}$", name) else f"{name}.png"
+        vis = np.where(np.isfinite(tips).all(axis=1), V_VISIBLE, V_UNLABELLED)
+        meta = {}
+        if np.isfinite(conf).any():
+            meta["confidence"] = [None if not math.isfinite(c) else float(c) for c in conf]
+        if status:
+            meta["status"] = status
+        instances = [] if not np.isfinite(tips).any() else [TipInstance(tips, vis)]
+        images.append(AnnotatedImage(file_name, int(w), int(h), instances, int(key) if key.isdigit() else i, meta))
+    ids = [img.image_id for img in images]
+    if len(set(ids)) != len(ids):  # names that are not all numbers: number the images in order
+        for i, img in enumerate(images):
+            img.image_id = i
+    write_coco(path, images)
+
+
+# ---------------------------------------------------------------------------------------------------- dispatch
+
+
+def read_keypoints(path: str | Path, format: str = "auto", lenient: bool = False,
+                   instrument: str = "PSM1") -> Keypoints:
+    """Read a keypoint file in any supported format (see the module docstring)."""
+    path = Path(path)
+    fmt = _format_for(path, format)
+    if fmt == "coco":
+        return read_keypoints_coco(path)
+    if fmt == "surgpose":
+        return read_surgpose(path, instrument, lenient)
+    return read_keypoints_csv(path, lenient)
+
+
+def write_keypoints(path: str | Path, keypoints: Keypoints, format: str = "auto", instrument: str = "PSM1",
+                    image_size: tuple[int, int] | None = None) -> None:
+    """Write keypoints atomically in the format given or implied by the suffix."""
+    path = Path(path)
+    fmt = _format_for(path, format)
+    if fmt == "coco":
+        write_keypoints_coco(path, keypoints, image_size)
+    elif fmt == "surgpose":
+        write_surgpose(path, keypoints, instrument)
+    else:
+        write_keypoints_csv(path, keypoints)
+
+
+def keypoints_from_predictions(frames: Sequence[str], predictions: Sequence, source: str = "<predictions>",
+                               sizes: Sequence[tuple[int, int] | None] | None = None) -> Keypoints:
+    """Pack :class:`tooltipnet.prediction.TipPrediction` answers, one per frame, for writing."""
+    return Keypoints(list(frames), np.array([p.tips for p in predictions]).reshape(-1, 2, 2),
+                     np.array([p.confidence for p in predictions]).reshape(-1, 2),
+                     [p.status for p in predictions], source, sizes=None if sizes is None else list(sizes))
+
+
+def keypoints_from_mapping(tips: Mapping[str, np.ndarray], source: str = "<memory>") -> Keypoints:
+    """``{frame: (2, 2) tips}`` -> :class:`Keypoints`."""
+    names = list(tips)
+    return Keypoints(names, np.array([np.asarray(tips[n], dtype=np.float64) for n in names]).reshape(-1, 2, 2),
+                     source=source)

@@ -1,0 +1,444 @@
+"""Part masks in the encodings of the field, read into (and written from) the project's part labels.
+
+Every reader returns a ``(H, W) uint8`` array of :class:`tooltipnet.labels.Part` values. Encodings:
+
+``indexed``   the project's own labels, 0 background, 1 shaft, 2 wrist, 3 gripper (grey or palette-mode PNG, .npy)
+``endovis``   EndoVis 2017 part labels: 0 background, 10 shaft, 20 wrist, 30 claspers (= our gripper)
+``colour``    RGB colour masks of the ToolTipNet authors and Instrument-Splatting: red gripper, green wrist,
+              blue shaft, black background
+``palette``   any user palette (:func:`parse_palette`): a small YAML file or a command-line string
+
+``encoding="auto"`` picks the one encoding whose values match the mask exactly and stops with an
+:class:`~tooltipnet.errors.InputError` naming the unexpected values (or colours) and how to declare them when none
+does. A colour mask saved as JPEG has blended colours on every edge: for lossy files (and wherever a ``tolerance``
+is given) each pixel snaps to the nearest palette colour within the tolerance, and the number of snapped pixels is
+reported. :func:`read_mask_detailed` returns it in a :class:`MaskRead`; :func:`read_mask` returns the labels alone
+and logs the count as a warning on the ``tooltipnet.io.masks`` logger.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import yaml
+
+from tooltipnet.errors import InputError
+from tooltipnet.io.atomic import atomic_path
+from tooltipnet.labels import PART_COLOURS, Part
+
+logger = logging.getLogger(__name__)
+
+ENCODINGS = ("auto", "indexed", "endovis", "colour", "palette")
+
+#: Suffixes of files whose pixels a lossy codec has blended; they get nearest-colour snapping by default.
+LOSSY_SUFFIXES = (".jpg", ".jpeg", ".jpe", ".jfif", ".webp")
+
+#: Default snapping radius for lossy colour files, Euclidean RGB distance. Just past the midpoint between two of the
+#: primaries (|red - green| / 2 = 180), so that the blended pixels on a red/green edge still snap, while colours far
+#: from every palette entry (white, grey, a label colour nobody declared) are still reported as unexpected.
+LOSSY_COLOUR_TOLERANCE = 190.0
+#: The same for lossy grey files: half the spacing of EndoVis values, so 14 snaps to 10 but not to 20.
+LOSSY_GREY_TOLERANCE = 4.9
+
+_HOW_TO_DECLARE = (
+    "declare the encoding with --mask-encoding indexed|endovis|colour, or give a palette "
+    "(--palette 'shaft=0,0,255;wrist=0,255,0;gripper=255,0,0' or a YAML file {shaft: [r, g, b] or value, ...})"
+)
+
+
+@dataclass(frozen=True)
+class Palette:
+    """Which pixel values mean which part: ``entries[part]`` is a tuple of values, each an ``int`` (grey or index)
+    or an ``(r, g, b)`` tuple. All values of one palette have the same number of channels (1 or 3)."""
+
+    entries: Mapping[Part, tuple]
+    name: str = "palette"
+
+    @property
+    def channels(self) -> int:
+        for values in self.entries.values():
+            for v in values:
+                return 3 if isinstance(v, tuple) else 1
+        return 1
+
+    def table(self) -> tuple[np.ndarray, np.ndarray]:
+        """Values ``(M, C)`` float64 and the part of each ``(M,)`` uint8."""
+        values, parts = [], []
+        for part, vs in self.entries.items():
+            for v in vs:
+                values.append(v if isinstance(v, tuple) else (v,))
+                parts.append(int(part))
+        return np.asarray(values, dtype=np.float64), np.asarray(parts, dtype=np.uint8)
+
+
+INDEXED = Palette({p: (int(p),) for p in Part}, "indexed")
+ENDOVIS = Palette({Part.BACKGROUND: (0,), Part.SHAFT: (10,), Part.WRIST: (20,), Part.GRIPPER: (30,)}, "endovis")
+COLOUR = Palette({p: (tuple(rgb),) for p, rgb in PART_COLOURS.items()}, "colour")
+_BUILTIN = {"indexed": INDEXED, "endovis": ENDOVIS, "colour": COLOUR}
+
+_PART_NAMES = {
+    "background": Part.BACKGROUND, "bg": Part.BACKGROUND,
+    "shaft": Part.SHAFT,
+    "wrist": Part.WRIST,
+    "gripper": Part.GRIPPER, "claspers": Part.GRIPPER, "clasper": Part.GRIPPER, "jaws": Part.GRIPPER,
+}
+
+
+@dataclass
+class MaskRead:
+    """A decoded mask: ``labels`` (H, W) uint8 Part values, the encoding used, and how many pixels had to be
+    snapped to the nearest palette value (non-zero only for lossy files or when a tolerance was given)."""
+
+    labels: np.ndarray
+    encoding: str
+    snapped_pixels: int = 0
+    source: str = "<array>"
+
+
+# ---------------------------------------------------------------------------------------------------- palettes
+
+
+def _parse_value(raw, where: str):
+    if isinstance(raw, bool):
+        raise InputError(f"{where}: {raw!r} is not a pixel value")
+    if isinstance(raw, (int, float)) and float(raw).is_integer():
+        return int(raw)
+    if isinstance(raw, (list, tuple)) and len(raw) == 3 and all(
+        isinstance(c, (int, float)) and not isinstance(c, bool) and float(c).is_integer() for c in raw
+    ):
+        return tuple(int(c) for c in raw)
+    raise InputError(f"{where}: {raw!r} is neither a value nor an [r, g, b] colour")
+
+
+def palette_from_mapping(mapping: Mapping, where: str = "palette") -> Palette:
+    """``{part name: value | [r, g, b] | list of those}`` -> :class:`Palette`. Background defaults to 0 / black.
+
+    A flat list of exactly three numbers is one colour; several values of a part are written as a list of values
+    or of colours (``shaft: [[0, 0, 255], [0, 0, 200]]``).
+    """
+    if not isinstance(mapping, Mapping) or not mapping:
+        raise InputError(f"{where}: a palette is a mapping {{shaft: ..., wrist: ..., gripper: ...}}")
+    entries: dict[Part, tuple] = {}
+    for key, raw in mapping.items():
+        part = _PART_NAMES.get(str(key).strip().lower())
+        if part is None:
+            raise InputError(f"{where}: unknown part {key!r}; use shaft, wrist, gripper (and background)")
+        try:
+            values = (_parse_value(raw, where),)
+        except InputError:
+            if not isinstance(raw, (list, tuple)) or not raw:
+                raise
+            values = tuple(_parse_value(v, f"{where}: {key}") for v in raw)
+        entries[part] = entries.get(part, ()) + values
+    missing = [p.name.lower() for p in (Part.SHAFT, Part.WRIST, Part.GRIPPER) if p not in entries]
+    if missing:
+        raise InputError(f"{where}: no value for {', '.join(missing)}")
+    kinds = {isinstance(v, tuple) for vs in entries.values() for v in vs}
+    if len(kinds) > 1:
+        raise InputError(f"{where}: mixes grey values and [r, g, b] colours")
+    if Part.BACKGROUND not in entries:
+        entries[Part.BACKGROUND] = ((0, 0, 0),) if kinds == {True} else (0,)
+    seen: dict = {}
+    for part, vs in entries.items():
+        for v in vs:
+            if v in seen and seen[v] != part:
+                raise InputError(f"{where}: value {v} is given for both {seen[v].name.lower()} and {part.name.lower()}")
+            seen[v] = part
+    return Palette(entries, "palette")
+
+
+def parse_palette(spec: str | Path | Mapping | Palette) -> Palette:
+    """A palette from a YAML file path, a command-line string or a mapping.
+
+    Command-line form: ``"shaft=0,0,255;wrist=0,255,0;gripper=255,0,0"`` (colours) or ``"shaft=10;wrist=20;
+    gripper=30"`` (grey values); several values of one part are separated by ``|`` (``shaft=0,0,255|0,0,200``).
+    A built-in name (``indexed``, ``endovis``, ``colour``) is accepted too.
+    """
+    if isinstance(spec, Palette):
+        return spec
+    if isinstance(spec, Mapping):
+        return palette_from_mapping(spec)
+    text = str(spec).strip()
+    if text.lower() in _BUILTIN:
+        return _BUILTIN[text.lower()]
+    path = Path(text)
+    if path.suffix.lower() in (".yaml", ".yml", ".json") or path.is_file():
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such palette file") from None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+            raise InputError(f"{path}: not a readable YAML palette ({str(exc).splitlines()[0]})") from None
+        return palette_from_mapping(doc, str(path))
+    mapping: dict[str, list] = {}
+    for item in filter(None, (s.strip() for s in re.split(r"[;\s]+", text))):
+        if "=" not in item:
+            raise InputError(f"--palette: {item!r} is not PART=VALUE (e.g. gripper=255,0,0)")
+        name, values = item.split("=", 1)
+        parsed = []
+        for value in values.split("|"):
+            try:
+                numbers = [int(float(c)) for c in value.split(",")]
+            except ValueError:
+                raise InputError(f"--palette: {item!r}: {value!r} is not a number or r,g,b") from None
+            if len(numbers) not in (1, 3):
+                raise InputError(f"--palette: {item!r}: give one value or r,g,b")
+            parsed.append(numbers[0] if len(numbers) == 1 else numbers)
+        mapping[name] = parsed if len(parsed) > 1 else parsed[0]
+    return palette_from_mapping(mapping, "--palette")
+
+
+# ---------------------------------------------------------------------------------------------------- decoding
+
+
+def _describe(values: np.ndarray, counts: np.ndarray, limit: int = 6) -> str:
+    order = np.argsort(-counts)[:limit]
+    parts = []
+    for i in order:
+        v = values[i]
+        shown = str(int(v)) if np.ndim(v) == 0 else "(" + ", ".join(str(int(c)) for c in v) + ")"
+        parts.append(f"{shown} x{int(counts[i])}")
+    more = f" and {len(values) - limit} more" if len(values) > limit else ""
+    return ", ".join(parts) + more
+
+
+def _unique(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distinct values ``(M, C)``, their counts and the index of each pixel into them; pixels are ``(N, C)``."""
+    if pixels.shape[1] == 1:
+        values, inverse, counts = np.unique(pixels[:, 0], return_inverse=True, return_counts=True)
+        return values[:, None], counts, inverse.ravel()
+    packed = (pixels[:, 0].astype(np.int64) << 32) | (pixels[:, 1].astype(np.int64) << 16) | pixels[:, 2]
+    keys, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    values = np.stack([(keys >> 32) & 0xFFFF, (keys >> 16) & 0xFFFF, keys & 0xFFFF], axis=1)
+    return values, counts, inverse.ravel()
+
+
+def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source: str) -> MaskRead:
+    """Map every pixel of ``image`` (H, W) or (H, W, C) to a part; values off the palette snap within
+    ``tolerance`` or raise an InputError naming them."""
+    h, w = image.shape[:2]
+    pixels = image.reshape(h * w, -1)
+    if pixels.shape[1] != palette.channels:
+        kind = "colour" if pixels.shape[1] == 3 else "single-channel"
+        raise InputError(f"{source}: a {kind} mask does not fit a palette of "
+                         f"{'colours' if palette.channels == 3 else 'grey values'}; {_HOW_TO_DECLARE}")
+    values, counts, inverse = _unique(pixels)
+    table, parts = palette.table()
+    dist = np.sqrt(((values[:, None, :].astype(np.float64) - table[None]) ** 2).sum(-1))  # (M, P)
+    nearest = np.argmin(dist, axis=1)
+    best = dist[np.arange(len(values)), nearest]
+    unexpected = best > tolerance
+    if unexpected.any():
+        what = "colours" if pixels.shape[1] == 3 else "values"
+        shown = values[unexpected] if pixels.shape[1] == 3 else values[unexpected, 0]
+        tol = f" (none within {tolerance:g} of the {palette.name} palette)" if tolerance > 0 else ""
+        raise InputError(f"{source}: unexpected {what} for the {palette.name} encoding{tol}: "
+                         f"{_describe(shown, counts[unexpected])}; {_HOW_TO_DECLARE}")
+    snapped = int(counts[best > 0].sum())
+    labels = parts[nearest][inverse].reshape(h, w)
+    return MaskRead(labels.astype(np.uint8), palette.name, snapped, source)
+
+
+def _is_grey_colour(image: np.ndarray) -> bool:
+    return image.ndim == 3 and bool((image[..., 0] == image[..., 1]).all() and (image[..., 1] == image[..., 2]).all())
+
+
+def decode_mask(
+    image: np.ndarray,
+    encoding: str = "auto",
+    palette: str | Path | Mapping | Palette | None = None,
+    tolerance: float | None = None,
+    lossy: bool = False,
+    source: str = "<array>",
+) -> MaskRead:
+    """Decode a raw mask array ``(H, W)`` or ``(H, W, 3|4)`` (RGB order) into part labels.
+
+    ``tolerance`` is the snapping radius (grey levels, or Euclidean RGB distance); ``None`` means exact matches
+    only, or the lossy defaults when ``lossy`` is true.
+    """
+    image = np.asarray(image)
+    if encoding not in ENCODINGS:
+        raise InputError(f"{source}: unknown mask encoding {encoding!r}; choose one of {', '.join(ENCODINGS)}")
+    if image.dtype == bool:
+        raise InputError(f"{source}: a boolean mask has no part labels; {_HOW_TO_DECLARE}")
+    if image.dtype.kind == "f":
+        finite = np.isfinite(image).all()
+        if not finite or not np.all(image == np.round(image)):
+            raise InputError(f"{source}: a float mask must hold whole label values")
+        image = image.astype(np.int64)
+    elif image.dtype.kind not in "ui":
+        raise InputError(f"{source}: mask array of dtype {image.dtype} is not a label map")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if image.ndim == 3 and image.shape[2] == 3 and _is_grey_colour(image) and encoding != "colour" and (
+        palette is None or parse_palette(palette).channels == 1
+    ):
+        image = image[..., 0]  # a grey mask stored as RGB (some tools always write three channels)
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3) or min(image.shape[:2]) == 0:
+        raise InputError(f"{source}: mask of shape {image.shape} is neither (H, W) labels nor (H, W, 3) colours")
+    if (image < 0).any():
+        raise InputError(f"{source}: negative values in mask")
+
+    if palette is not None:
+        chosen = parse_palette(palette)
+        if encoding not in ("auto", "palette") and chosen.name != encoding:
+            raise InputError(f"{source}: give either --mask-encoding {encoding} or a palette, not both")
+    elif encoding == "palette":
+        raise InputError(f"{source}: encoding 'palette' needs a palette (--palette)")
+    elif encoding != "auto":
+        chosen = _BUILTIN[encoding]
+    else:
+        chosen = None
+
+    def tol_for(p: Palette) -> float:
+        if tolerance is not None:
+            return float(tolerance)
+        if not lossy:
+            return 0.0
+        return LOSSY_COLOUR_TOLERANCE if p.channels == 3 else LOSSY_GREY_TOLERANCE
+
+    if chosen is not None:
+        return _apply_palette(image, chosen, tol_for(chosen), source)
+
+    # Auto: colour masks are unambiguous by their channel count; grey values must fit one encoding exactly.
+    # A lossy grey mask is not guessed: JPEG noise on 0..3 labels looks like noise on EndoVis levels.
+    if image.ndim == 3:
+        return _apply_palette(image, COLOUR, tol_for(COLOUR), source)
+    present = set(np.unique(image).tolist())
+    fits = [p for p in (INDEXED, ENDOVIS) if present <= {v for vs in p.entries.values() for v in vs}]
+    if fits:
+        return _apply_palette(image, fits[0], 0.0, source)
+    values, counts = np.unique(image, return_counts=True)
+    raise InputError(
+        f"{source}: cannot tell the mask encoding from its values {_describe(values, counts)} "
+        f"(expected 0-3 for indexed labels or 0/10/20/30 for EndoVis parts); {_HOW_TO_DECLARE}"
+    )
+
+
+def _load_pixels(path: Path) -> np.ndarray:
+    """Raw pixels of an image or .npy file: (H, W) values, palette indices, or (H, W, 3|4) RGB."""
+    if path.suffix.lower() == ".npy":
+        try:
+            return np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such file") from None
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path}: not a readable .npy array ({exc})") from None
+    # PIL rather than OpenCV: OpenCV expands a palette-mode PNG into colours, losing the label indices it holds.
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            img.load()
+            if img.mode in ("P", "L", "I", "I;16", "I;16B", "I;16L", "RGB", "RGBA", "LA"):
+                mode_img = img
+            elif img.mode == "1":
+                mode_img = img.convert("L")
+            else:
+                mode_img = img.convert("RGB")
+            if mode_img.mode == "LA":
+                mode_img = mode_img.getchannel(0)
+            return np.array(mode_img)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a mask file") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise InputError(f"{path}: not a readable image ({exc})") from None
+
+
+def read_mask_detailed(
+    path_or_array: str | Path | np.ndarray,
+    encoding: str = "auto",
+    palette: str | Path | Mapping | Palette | None = None,
+    tolerance: float | None = None,
+) -> MaskRead:
+    """Read a mask file (PNG, JPEG, any image PIL opens, or .npy) or array into a :class:`MaskRead`."""
+    if isinstance(path_or_array, np.ndarray):
+        return decode_mask(path_or_array, encoding, palette, tolerance, lossy=False)
+    path = Path(path_or_array)
+    pixels = _load_pixels(path)
+    lossy = path.suffix.lower() in LOSSY_SUFFIXES
+    if pixels.ndim == 2 and path.suffix.lower() == ".png" and palette is None and encoding in ("auto", "colour"):
+        # A palette-mode PNG: its indices are the labels when they fit; else read the colours it shows.
+        from PIL import Image
+
+        with Image.open(path) as img:
+            if img.mode == "P":
+                try:
+                    if encoding == "auto":
+                        return decode_mask(pixels, "auto", None, tolerance, lossy, str(path))
+                except InputError:
+                    pass
+                pixels = np.array(img.convert("RGB"))
+    return decode_mask(pixels, encoding, palette, tolerance, lossy, str(path))
+
+
+def read_mask(
+    path_or_array: str | Path | np.ndarray,
+    encoding: str = "auto",
+    palette: str | Path | Mapping | Palette | None = None,
+    tolerance: float | None = None,
+) -> np.ndarray:
+    """Read a mask into part labels ``(H, W) uint8``; see the module docstring for the encodings.
+
+    Snapped pixels (lossy files) are reported as a warning on this module's logger; use
+    :func:`read_mask_detailed` to get the count.
+    """
+    result = read_mask_detailed(path_or_array, encoding, palette, tolerance)
+    if result.snapped_pixels:
+        logger.warning("%s: snapped %d pixels to the nearest %s colour", result.source, result.snapped_pixels,
+                       result.encoding)
+    return result.labels
+
+
+# ---------------------------------------------------------------------------------------------------- writing
+
+
+def encode_mask(labels: np.ndarray, encoding: str | Palette = "indexed") -> np.ndarray:
+    """Part labels (H, W) -> pixels in ``encoding``: (H, W) uint8 for grey encodings, (H, W, 3) for colours.
+    A palette with several values for a part writes its first one."""
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise InputError(f"labels must be (H, W), got {labels.shape}")
+    if labels.size and (labels.min() < 0 or labels.max() > max(Part)):
+        raise InputError(f"labels hold values outside 0..{int(max(Part))}")
+    palette = encoding if isinstance(encoding, Palette) else _BUILTIN.get(str(encoding))
+    if palette is None:
+        palette = parse_palette(encoding)
+    lut = np.zeros((int(max(Part)) + 1, palette.channels), np.int64)
+    for part, values in palette.entries.items():
+        lut[int(part)] = values[0] if isinstance(values[0], tuple) else (values[0],)
+    if lut.max() > 255:
+        raise InputError(f"palette {palette.name} has values above 255; write it as .npy")
+    out = lut[labels.astype(np.int64)].astype(np.uint8)
+    return out[..., 0] if palette.channels == 1 else out
+
+
+def write_mask(path: str | Path, labels: np.ndarray, encoding: str | Palette = "indexed") -> None:
+    """Write part labels atomically: ``.npy`` keeps the labels; images (PNG, or JPEG for tests of lossy input)
+    are encoded with ``encoding`` (``indexed``, ``endovis``, ``colour`` or a palette)."""
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        arr = np.asarray(labels).astype(np.uint8) if encoding == "indexed" else encode_mask(labels, encoding)
+        with atomic_path(path) as tmp:
+            np.save(tmp, arr)
+        return
+    from PIL import Image
+
+    pixels = encode_mask(labels, encoding)
+    with atomic_path(path) as tmp:
+        Image.fromarray(pixels).save(tmp, format=None if path.suffix else "PNG")
+
+
+__all__: Sequence[str] = (
+    "MaskRead", "Palette", "INDEXED", "ENDOVIS", "COLOUR", "ENCODINGS", "parse_palette", "palette_from_mapping",
+    "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask",
+)

@@ -1,0 +1,91 @@
+"""Keypoint readers and writers: COCO, SurgPose YAML, CSV round trips, frame matching, bad input."""
+
+import numpy as np
+import pytest
+
+from tooltipnet.errors import InputError
+from tooltipnet.io.keypoints import (
+    Keypoints,
+    frame_key,
+    read_keypoints,
+    read_surgpose,
+    write_keypoints,
+)
+
+
+@pytest.fixture
+def kps():
+    tips = np.array([[[10.25, 20.5], [30.0, 40.0]],
+                     [[-3.5, 600.125], [700.0, 12.0]],
+                     [[np.nan, np.nan], [np.nan, np.nan]]])
+    conf = np.array([[0.9, 0.8], [0.5, np.nan], [0.0, 0.0]])
+    return Keypoints(["000000", "000001", "000002"], tips, conf, ["ok", "ok", "no_wrist"])
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".json", ".yaml"])
+def test_round_trip_every_format(tmp_path, kps, suffix):
+    path = tmp_path / f"k{suffix}"
+    write_keypoints(path, kps, image_size=(640, 512))
+    back = read_keypoints(path)
+    assert [frame_key(f) for f in back.frames] == ["0", "1", "2"]
+    np.testing.assert_allclose(back.tips, kps.tips, atol=1e-4)  # NaN where NaN
+    if suffix != ".yaml":  # SurgPose holds positions only
+        np.testing.assert_allclose(back.confidence[:2], kps.confidence[:2])
+        assert back.status == kps.status
+    if suffix == ".json":
+        assert back.sizes[0] == (640, 512)
+
+
+def test_surgpose_ids_per_arm(tmp_path):
+    path = tmp_path / "kp.yaml"
+    path.write_text("0:\n  1: [5, 5]\n  4: [100.5, 200]\n  5: [110, 210]\n  11: [300, 310]\n  12: null\n"
+                    "1:\n  4: [101, 201]\n  5: null\n  11: [301, 311]\n  12: [320, 330]\n")
+    psm1 = read_surgpose(path)
+    np.testing.assert_allclose(psm1.tips[0], [[100.5, 200], [110, 210]])
+    assert np.isnan(psm1.tips[1, 1]).all() and np.isfinite(psm1.tips[1, 0]).all()
+    psm3 = read_keypoints(path, instrument="PSM3")
+    np.testing.assert_allclose(psm3.tips[1], [[301, 311], [320, 330]])
+    assert np.isnan(psm3.tips[0, 1]).all()
+
+
+def test_frame_keys_meet_across_names():
+    assert frame_key("masks/000012.png") == frame_key("000012") == frame_key(12) == "12"
+    assert frame_key("clip3/frame_a.png") == "frame_a"
+    k = Keypoints(["masks/000007.png"], np.zeros((1, 2, 2)))
+    assert k.find("7") == 0 and k.find("000007.png") == 0 and k.find("8") is None
+
+
+def test_csv_non_numeric_names_file_and_frame(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("frame,tip,x,y,confidence\n0,1,1,2,0.5\n0,2,3,4,0.5\n"
+                    "1,1,abc,2,0.5\n1,2,3,4,\n2,1,5,6,\n")
+    with pytest.raises(InputError, match=r"bad.csv: frame 1: line 4: x is 'abc'"):
+        read_keypoints(path)
+    lenient = read_keypoints(path, lenient=True)
+    assert lenient.frames == ["0"]
+    assert [(i.frame, "x is" in i.message or "missing" in i.message) for i in lenient.issues] == [
+        ("1", True), ("2", True)]
+    assert "tip 2 is missing" in lenient.issues[1].message
+
+
+def test_surgpose_missing_tip_and_non_numeric(tmp_path):
+    path = tmp_path / "kp.yaml"
+    path.write_text("0:\n  4: [1, 2]\n  5: [3, 4]\n3:\n  4: [1, 2]\n7:\n  4: [x, 2]\n  5: [3, 4]\n")
+    with pytest.raises(InputError, match=r"kp.yaml: frame 3: keypoint 5 .* is missing"):
+        read_keypoints(path)
+    lenient = read_keypoints(path, lenient=True)
+    assert lenient.frames == ["0"] and [i.frame for i in lenient.issues] == ["3", "7"]
+    assert "not a number" in lenient.issues[1].message
+
+
+def test_coco_and_format_errors(tmp_path):
+    with pytest.raises(InputError, match="cannot tell the keypoint format"):
+        read_keypoints(tmp_path / "k.txt")
+    with pytest.raises(InputError, match="no such file"):
+        read_keypoints(tmp_path / "k.csv")
+    (tmp_path / "k.yaml").write_text("[1, 2")
+    with pytest.raises(InputError, match="k.yaml: not a readable YAML"):
+        read_keypoints(tmp_path / "k.yaml")
+    dup = Keypoints(["000003", "3.png"], np.zeros((2, 2, 2)), source="d.csv")
+    with pytest.raises(InputError, match="same frame"):
+        dup.index()

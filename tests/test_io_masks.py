@@ -1,0 +1,139 @@
+"""Mask readers: every encoding on a small real file written here, auto-detection, lossy snapping, bad input."""
+
+import logging
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tooltipnet.errors import InputError
+from tooltipnet.io.masks import (
+    encode_mask,
+    parse_palette,
+    read_mask,
+    read_mask_detailed,
+    write_mask,
+)
+from tooltipnet.labels import Part
+
+
+@pytest.fixture
+def labels():
+    """A 24 x 32 mask with every part, and an edge between gripper and wrist (where JPEG blends colours)."""
+    lab = np.zeros((24, 32), np.uint8)
+    lab[4:20, 2:14] = Part.SHAFT
+    lab[6:18, 14:20] = Part.WRIST
+    lab[8:16, 20:30] = Part.GRIPPER
+    return lab
+
+
+@pytest.mark.parametrize("encoding", ["indexed", "endovis", "colour"])
+def test_round_trip_each_builtin_encoding_auto_detected(tmp_path, labels, encoding):
+    path = tmp_path / f"m_{encoding}.png"
+    write_mask(path, labels, encoding)
+    raw = np.array(Image.open(path))
+    if encoding == "endovis":
+        assert set(np.unique(raw)) == {0, 10, 20, 30}
+    if encoding == "colour":
+        assert raw.shape == (24, 32, 3)
+        assert tuple(raw[10, 25]) == (255, 0, 0)  # gripper is red in RGB order, not BGR
+    result = read_mask_detailed(path)
+    assert result.encoding == encoding and result.snapped_pixels == 0
+    np.testing.assert_array_equal(result.labels, labels)
+    assert result.labels.dtype == np.uint8
+
+
+def test_numpy_file_and_in_memory_array(tmp_path, labels):
+    write_mask(tmp_path / "m.npy", labels)
+    np.testing.assert_array_equal(read_mask(tmp_path / "m.npy"), labels)
+    np.testing.assert_array_equal(read_mask(labels.astype(np.int64) * 10), labels)  # EndoVis values in memory
+    np.testing.assert_array_equal(read_mask(encode_mask(labels, "colour")), labels)
+    np.testing.assert_array_equal(read_mask(labels.astype(np.float32)), labels)
+
+
+def test_palette_mode_png_keeps_its_indices(tmp_path, labels):
+    img = Image.fromarray(labels, mode="L").convert("P")
+    img.putpalette([0, 0, 0, 200, 200, 200, 90, 90, 90, 30, 30, 30] + [0] * 756)
+    img.save(tmp_path / "p.png")
+    assert Image.open(tmp_path / "p.png").mode == "P"
+    np.testing.assert_array_equal(read_mask(tmp_path / "p.png"), labels)
+
+
+def test_user_palette_from_yaml_and_command_line(tmp_path, labels):
+    colours = {"shaft": [10, 20, 30], "wrist": [200, 200, 0], "gripper": [0, 200, 200]}
+    pal = parse_palette(colours)
+    write_mask(tmp_path / "u.png", labels, pal)
+    with pytest.raises(InputError, match="unexpected colours"):
+        read_mask(tmp_path / "u.png")  # red/green/blue expected; the message names the colours it found
+    (tmp_path / "pal.yaml").write_text("shaft: [10, 20, 30]\nwrist: [200, 200, 0]\ngripper: [0, 200, 200]\n")
+    np.testing.assert_array_equal(read_mask(tmp_path / "u.png", palette=tmp_path / "pal.yaml"), labels)
+    cli = "shaft=10,20,30;wrist=200,200,0;gripper=0,200,200"
+    np.testing.assert_array_equal(read_mask(tmp_path / "u.png", palette=cli), labels)
+    # Grey user values, several per part (EndoVis' 40 "other" folded into the shaft, say).
+    grey = labels.astype(np.uint8) * 50
+    grey[0, 0] = 7
+    out = read_mask(grey, palette="shaft=50|7;wrist=100;gripper=150")
+    assert out[0, 0] == Part.SHAFT and out[10, 25] == Part.GRIPPER
+
+
+def test_unknown_grey_values_name_them_and_how_to_declare(labels):
+    with pytest.raises(InputError) as info:
+        read_mask(labels.astype(np.uint8) * 85)  # 0/85/170/255: neither indexed nor EndoVis
+    msg = str(info.value)
+    assert "85" in msg and "170" in msg and "--mask-encoding" in msg and "--palette" in msg
+
+
+def test_mixed_indexed_and_endovis_values_are_refused(labels):
+    bad = labels.copy()
+    bad[0, 0] = 20
+    with pytest.raises(InputError, match="20 x1"):
+        read_mask(bad)
+
+
+def test_declared_encoding_is_checked(labels):
+    with pytest.raises(InputError, match="unexpected values"):
+        read_mask(labels * 10, encoding="indexed")
+
+
+def test_jpeg_colour_mask_snaps_and_reports(tmp_path, labels, caplog):
+    big = np.kron(labels, np.ones((4, 4), np.uint8))  # JPEG blocks need some room
+    path = tmp_path / "m.jpg"
+    write_mask(path, big, "colour")
+    raw = np.array(Image.open(path))
+    assert len(np.unique(raw.reshape(-1, 3), axis=0)) > 4  # JPEG really blended the colours
+    result = read_mask_detailed(path)
+    assert result.snapped_pixels > 0
+    # Away from part edges every pixel comes back exactly; on the edges at most a thin band may flip.
+    wrong = result.labels != big
+    assert wrong.mean() < 0.02
+    with caplog.at_level(logging.WARNING, logger="tooltipnet.io.masks"):
+        read_mask(path)
+    assert "snapped" in caplog.text and str(result.snapped_pixels) in caplog.text
+
+
+def test_colour_png_with_blended_pixels_is_refused_without_tolerance(labels):
+    rgb = encode_mask(labels, "colour")
+    rgb[10, 20] = (200, 30, 10)
+    with pytest.raises(InputError, match=r"\(200, 30, 10\) x1"):
+        read_mask(rgb)
+    assert read_mask_detailed(rgb, tolerance=80).snapped_pixels == 1
+    white = rgb.copy()
+    white[0, 0] = (255, 255, 255)
+    with pytest.raises(InputError, match="none within"):
+        read_mask(white, tolerance=190)
+
+
+def test_unreadable_files_give_one_clear_error(tmp_path):
+    (tmp_path / "broken.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match="broken.png: not a readable image"):
+        read_mask(tmp_path / "broken.png")
+    with pytest.raises(InputError, match="missing.png: no such file"):
+        read_mask(tmp_path / "missing.png")
+    with pytest.raises(InputError, match="unknown part"):
+        parse_palette("tail=1;shaft=2;wrist=3;gripper=4")
+    with pytest.raises(InputError, match="no value for gripper"):
+        parse_palette({"shaft": 1, "wrist": 2})
+    with pytest.raises(InputError, match="both"):
+        parse_palette({"shaft": 1, "wrist": 1, "gripper": 2})
+    with pytest.raises(InputError, match="boolean"):
+        read_mask(np.zeros((3, 3), bool))

@@ -1,0 +1,32 @@
+"""Reading and writing weight files: safetensors for everything users download (no pickle), ``.pth``/``.ckpt``
+only as an input, read with ``weights_only=True``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from tooltipnet.errors import InputError
+
+
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """A flat ``{name: tensor}`` from ``.safetensors``, ``.pth``/``.pt`` or a Lightning ``.ckpt`` (its
+    ``state_dict``). Raises :class:`InputError` naming the file if it is missing, truncated or not weights."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such weights file")
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            return load_file(str(path))
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # safetensors and torch raise many types for a damaged file
+        raise InputError(f"{path}: not a readable weights file (truncated or corrupt?): "
+                         f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:300]) from None
+    if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise InputError(f"{path}: holds no state dict of tensors")
+    return obj

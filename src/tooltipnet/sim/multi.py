@@ -136,3 +136,54 @@ def compose_instruments(label_maps: list[np.ndarray], depth_order: list[int] | N
         layer = np.asarray(label_maps[index], dtype=np.uint8)
         frame = np.where(layer > 0, layer, frame)
     return frame
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Rendered scenes with several instruments (the simulator's renderer; needs an EGL context)
+
+
+def pose_towards(pivot_px: tuple[float, float], depth_m: float, image_angle: float, tilt: float, roll: float,
+                 camera) -> np.ndarray:
+    """``cam_T_instrument`` (4, 4) that puts the wrist pitch axis on pixel ``pivot_px`` at depth ``depth_m`` with
+    the shaft pointing (towards the tip) along ``image_angle`` in the image (radians, 0 = right, pi/2 = down),
+    tipped by ``tilt`` radians away from the camera (0 = parallel to the image plane), rolled by ``roll``."""
+    from tooltipnet.sim import kinematics as kin
+
+    origin = camera.ray(np.array([pivot_px], np.float64))[0] * depth_m
+    z_axis = np.array([np.cos(image_angle) * np.cos(tilt), np.sin(image_angle) * np.cos(tilt), np.sin(tilt)])
+    helper = np.array([0.0, 0.0, 1.0]) if abs(z_axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x_axis = np.cross(helper, z_axis)
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    rotation = np.stack([x_axis, y_axis, z_axis], axis=1) @ kin.rotation_about(np.array([0.0, 0.0, 1.0]), roll)
+    return kin.transform(rotation, origin)
+
+
+@dataclass
+class InstrumentSpec:
+    """Where one instrument goes in a rendered frame (see :func:`pose_towards`) and its joints ``(4,)``
+    (roll, pitch, yaw, opening in radians)."""
+
+    pivot_px: tuple[float, float]
+    depth_m: float
+    image_angle: float
+    joints: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.6)
+    tilt: float = 0.2
+    roll: float = 0.0
+
+
+def render_instruments(specs: list[InstrumentSpec], camera=None, renderer=None):
+    """Render several instruments in one frame with the simulator's renderer (the depth test decides which one
+    hides the other). Returns its :class:`tooltipnet.sim.render.RenderResult`: ``labels`` (H, W), ``instances``
+    (H, W) with ids 1..K in the order of ``specs``, ``tips`` (K, 2, 2), ``tips_inside``, ``tips_occluded``."""
+    from tooltipnet.sim.camera import PinholeCamera
+    from tooltipnet.sim.instrument import builtin_lnd
+    from tooltipnet.sim.render import PlacedInstrument, Scene, default_renderer
+
+    camera = camera or PinholeCamera(600.0, 600.0, 319.5, 255.5, 640, 512)
+    lnd = builtin_lnd()
+    placed = [PlacedInstrument(lnd, np.asarray(s.joints, np.float64),
+                               pose_towards(s.pivot_px, s.depth_m, s.image_angle, s.tilt, s.roll, camera),
+                               instance_id=k + 1)
+              for k, s in enumerate(specs)]
+    return (renderer or default_renderer()).render(Scene(camera, placed))

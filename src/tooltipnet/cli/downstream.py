@@ -54,6 +54,107 @@ def register_cmd(
         console.print(f"wrote {out}")
 
 
+def _write_csv(path: Path, columns, rows) -> None:
+    import csv
+    import io
+
+    from tooltipnet.io.atomic import write_text_atomic
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(path, buf.getvalue())
+
+
+def _mask_files(path: Path, what: str) -> list[Path]:
+    from tooltipnet.downstream.tracking import list_mask_frames
+    from tooltipnet.errors import InputError
+
+    if path.is_dir():
+        return list_mask_frames(path)
+    if path.is_file():
+        return [path]
+    raise InputError(f"{what} {path}: no such mask file or folder")
+
+
+def triangulate_cmd(
+    calibration: Path = typer.Argument(..., help="StereoCalibrationDVRK.ini (SurgPose) or OpenCV .yaml/.yml/.xml/.json."),
+    tips: Optional[Path] = typer.Option(None, help="CSV of 2D tips: frame, left_tip1_x .. right_tip2_y."),
+    left: Optional[Path] = typer.Option(None, help="Left mask, or folder of left masks (paired by sorted order)."),
+    right: Optional[Path] = typer.Option(None, help="Right mask, or folder of right masks."),
+    method: str = typer.Option("model", help="Tip detector for masks: model (ToolTipNet) or svd (baseline)."),
+    checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model."),
+    mask_encoding: str = typer.Option("auto", help="Mask encoding: auto, indexed, endovis, colour."),
+    rectified: bool = typer.Option(False, "--rectified/--raw",
+                                   help="Tips/masks are on rectified images (default: raw, with distortion)."),
+    image_size: Optional[str] = typer.Option(None, help="WxH of the images the --tips were measured on, when they "
+                                                        "differ from the calibration's size."),
+    out: Path = typer.Option(Path("tips_3d.csv"), "--out", "-o", help="Output CSV (frame, tip, x/y/z mm, errors)."),
+) -> None:
+    """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
+    reprojection error of each tip."""
+    import numpy as np
+    from rich.console import Console
+    from tqdm import tqdm
+
+    from tooltipnet.downstream.calibration import read_stereo_calibration
+    from tooltipnet.downstream.stereo import (
+        TRIANGULATION_COLUMNS, read_stereo_tips_csv, rectification, triangulate_tips, triangulation_rows,
+    )
+    from tooltipnet.errors import InputError
+
+    calib = read_stereo_calibration(calibration)
+    if (tips is None) == (left is None and right is None):
+        raise InputError("give either --tips CSV or both --left and --right masks")
+    if tips is not None:
+        frames, left_tips, right_tips = read_stereo_tips_csv(tips)
+        if image_size is not None:
+            try:
+                w, h = (int(v) for v in image_size.lower().split("x"))
+            except ValueError:
+                raise InputError(f"--image-size {image_size!r}: write it as WxH, e.g. 640x512") from None
+            calib = calib.resized((w, h))
+    else:
+        if left is None or right is None:
+            raise InputError("--left and --right must both be given")
+        from tooltipnet.downstream.tracking import load_detector
+        from tooltipnet.io.masks import read_mask
+
+        left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
+        if len(left_files) != len(right_files):
+            raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
+                             "sorted order, so the counts must match")
+        detector = load_detector(method, checkpoint)
+        frames, lt, rt = [], [], []
+        for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
+            lm, rm = read_mask(lf, mask_encoding), read_mask(rf, mask_encoding)
+            if lm.shape != rm.shape:
+                raise InputError(f"{lf} is {lm.shape[1]}x{lm.shape[0]} but {rf} is {rm.shape[1]}x{rm.shape[0]}")
+            size = (lm.shape[1], lm.shape[0])
+            if calib.image_size is not None and calib.image_size != size:
+                calib = calib.resized(size)
+            frames.append(lf.stem)
+            lt.append(detector(lm).tips)
+            rt.append(detector(rm).tips)
+        left_tips, right_tips = np.array(lt).reshape(-1, 2, 2), np.array(rt).reshape(-1, 2, 2)
+    rect = rectification(calib) if rectified else None
+    results = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(left_tips, right_tips)]
+    rows = triangulation_rows(frames, results)
+    _write_csv(out, TRIANGULATION_COLUMNS, rows)
+    console = Console()
+    pts = np.array([r.points for r in results]).reshape(-1, 3)
+    err = np.array([r.reprojection_error for r in results]).ravel()
+    found = np.isfinite(pts).all(axis=1)
+    console.print(f"{len(frames)} frame(s), {int(found.sum())} of {len(found)} tips triangulated; baseline "
+                  f"{calib.baseline:.3f} mm")
+    if found.any():
+        console.print(f"reprojection error: median {np.median(err[found]):.3f} px, max {np.max(err[found]):.3f} px; "
+                      f"depth z {np.min(pts[found, 2]):.1f} .. {np.max(pts[found, 2]):.1f} mm")
+    console.print(f"wrote {out}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("register")(register_cmd)
+    app.command("triangulate")(triangulate_cmd)

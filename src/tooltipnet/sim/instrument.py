@@ -102,6 +102,17 @@ class Instrument:
         return max(reach) if reach else 0.0
 
     @functools.cached_property
+    def shaft_radius(self) -> float:
+        """The largest distance of a shaft vertex from the shaft axis through the root origin (m)."""
+        axis = self.shaft_axis / np.linalg.norm(self.shaft_axis)
+        radii = []
+        for v in self.visuals:
+            if v.part == Part.SHAFT:
+                p = np.asarray(v.mesh.vertices, np.float64)
+                radii.append(float(np.linalg.norm(p - np.outer(p @ axis, axis), axis=1).max()))
+        return max(radii) if radii else 0.0
+
+    @functools.cached_property
     def fingerprint(self) -> str:
         """A hash of the geometry, chain and tips: two instruments that render alike share it."""
         h = hashlib.sha256(self.name.encode())

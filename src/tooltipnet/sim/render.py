@@ -22,8 +22,9 @@ from tooltipnet.sim.instrument import Instrument
 #: Near and far clipping planes (m). The near plane is close so a shaft passing beside the lens still reaches
 #: the image border; 24-bit depth then still resolves ~2 micrometres at 150 mm.
 NEAR, FAR = 1e-3, 3.0
-#: A tip counts as hidden when something other than its own jaw lies this much (m) nearer on its pixel's ray.
-OCCLUSION_TOLERANCE = 0.5e-3
+#: A tip counts as hidden when something other than its own jaw lies this much (m) nearer on its pixel's ray
+#: (more than the blade's thickness, so closed jaws, whose blades overlap, do not hide each other's tips).
+OCCLUSION_TOLERANCE = 1.0e-3
 
 NO_CONTEXT_HINT = ("no OpenGL context could be made (moderngl, EGL backend): {why}; install Mesa's EGL and "
                    "drivers, e.g. `apt-get install libegl1 libgl1-mesa-dri`, or run on a machine with a GPU driver")

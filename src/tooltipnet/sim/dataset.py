@@ -48,7 +48,8 @@ class DatasetSpec:
             raise InputError(f"--seed must be >= 0, got {self.seed}")
 
     def identity(self, instrument_fingerprint: str) -> dict:
-        return {
+        """What ``dataset.json`` records, as JSON reads it back (tuples become lists)."""
+        return json.loads(json.dumps({
             "generator": GENERATOR,
             "num": int(self.num),
             "seed": int(self.seed),
@@ -56,7 +57,7 @@ class DatasetSpec:
             "instrument": self.instrument or "builtin:lnd",
             "instrument_fingerprint": instrument_fingerprint,
             "scene_config": self.config.to_dict(),
-        }
+        }))
 
 
 def split_sizes(num: int) -> tuple[int, int]:

@@ -351,6 +351,9 @@ def load_instrument(yaml_path: str | Path) -> Instrument:
 
     # Joints and the coupling of the four instrument joints onto them.
     coupling = kin.parse_coupling(spec["joints"], where)
+    unknown = sorted(set(coupling) - set(robot.joint_map))
+    if unknown:
+        raise InputError(f"{where}: joints: {', '.join(unknown)} not in {urdf_path.name}")
     joints: list[Joint] = []
     for name, j in robot.joint_map.items():
         kind = str(j.type)
@@ -465,6 +468,17 @@ def _read_urdf(urdf_path: Path):
 
     if not urdf_path.is_file():
         raise InputError(f"{urdf_path}: URDF file not found")
+    # yourdfpy recovers from broken XML; a file that is not well-formed is refused here instead of half-read.
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(urdf_path).getroot()
+    except ET.ParseError as exc:
+        raise InputError(f"{urdf_path}: malformed URDF (XML: {exc})") from None
+    except OSError as exc:
+        raise InputError(f"{urdf_path}: cannot read ({exc.strerror})") from None
+    if root.tag != "robot":
+        raise InputError(f"{urdf_path}: malformed URDF (root element is <{root.tag}>, not <robot>)")
     try:
         return yourdfpy.URDF.load(str(urdf_path), load_meshes=False, build_scene_graph=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)

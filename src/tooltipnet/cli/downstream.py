@@ -154,7 +154,63 @@ def triangulate_cmd(
     console.print(f"wrote {out}")
 
 
+def track_cmd(
+    source: Path = typer.Argument(..., help="Folder of masks (in frame-number order) or a video of colour masks."),
+    out_dir: Path = typer.Option(Path("track"), "--out-dir", "-o", help="Where the CSV, plot and overlay go."),
+    method: str = typer.Option("model", help="Detector: model (ToolTipNet), svd (baseline) or module:function."),
+    checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model."),
+    smoothing: str = typer.Option("offline", help="offline (Kalman + RTS smoother), online (causal Kalman) or none."),
+    measurement_std: Optional[float] = typer.Option(None, help="Detection noise (px); default: estimated."),
+    accel_std: Optional[float] = typer.Option(None, help="Motion's acceleration noise (px/frame^2); default: "
+                                                          "maximum likelihood."),
+    no_gate: bool = typer.Option(False, "--no-gate", help="Feed every detection to the filter, however far off."),
+    fps: Optional[float] = typer.Option(None, help="Frame rate for speeds in px/s (default: the video's)."),
+    overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
+                                                   "'none' for no overlay."),
+    mask_encoding: str = typer.Option("auto", help="Mask encoding of a folder: auto, indexed, endovis, colour."),
+) -> None:
+    """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
+    frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
+    overlay."""
+    import numpy as np
+    from rich.console import Console
+
+    from tooltipnet.downstream.tracking import (
+        DEFAULT_GATE, TRAJECTORY_COLUMNS, SMOOTHING_MODES, iter_mask_frames, list_mask_frames, load_detector,
+        plot_trajectories, track_masks, trajectory_rows, video_fps, write_overlay,
+    )
+    from tooltipnet.errors import InputError
+
+    if smoothing not in SMOOTHING_MODES:
+        raise InputError(f"--smoothing {smoothing!r}: choose one of {', '.join(SMOOTHING_MODES)}")
+    detector = load_detector(method, checkpoint)
+    total = len(list_mask_frames(source)) if source.is_dir() else None
+    fps = fps or video_fps(source)
+    trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
+                                      accel_std, None if no_gate else DEFAULT_GATE, progress=True, total=total)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
+    plot_trajectories(out_dir / "trajectories.png", trajectories, first,
+                      title=f"{source.name}: {smoothing} smoothing, detector {method}")
+    console = Console()
+    for tr in trajectories:
+        seen = np.isfinite(tr.tips).all(axis=-1)
+        speed = tr.speed[seen]
+        console.print(
+            f"instrument {tr.instance_id}: {len(tr.frames)} frames, tips seen {int(seen[:, 0].sum())} / "
+            f"{int(seen[:, 1].sum())}, gaps {int((~seen).any(axis=1).sum())} frames, detector order swapped "
+            f"in {int(tr.reordered.sum())}; noise {tr.measurement_std:.2f} px, accel {tr.accel_std:.2f} px/frame^2; "
+            f"median speed {np.median(speed) if speed.size else float('nan'):.2f} px/frame"
+        )
+    console.print(f"wrote {out_dir / 'trajectory.csv'} and {out_dir / 'trajectories.png'}")
+    if overlay.lower() != "none":
+        path = write_overlay(out_dir / overlay, iter_mask_frames(source, mask_encoding), trajectories, fps or 15.0,
+                             progress=True, total=total)
+        console.print(f"wrote {path}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("register")(register_cmd)
     app.command("triangulate")(triangulate_cmd)
+    app.command("track")(track_cmd)

@@ -1,0 +1,689 @@
+"""Tips over time: run a detector on every frame, keep the jaws apart, smooth, and leave gaps where nothing is seen.
+
+Shapes: ``F`` frames, 2 tips, 2 pixel coordinates (project convention). ``frames`` are integer frame numbers,
+strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with its motion model.
+
+1. **Detection**: any ``Callable[[np.ndarray], TipPrediction]`` (ToolTipNet's ``TipDetector``, the SVD baseline, or
+   one of your own) on each part mask; a callable may also return a list of predictions, one per instrument
+   (``TipPrediction.instance_id``), which are tracked separately.
+2. **Jaw association**: one mask cannot tell the jaws apart, so a detector may hand the same two tips back in
+   either order. Each frame's pair is matched to the tracks' *predicted* positions (constant velocity), choosing
+   the order with the smaller Mahalanobis cost, so a jaw keeps its identity from frame to frame.
+3. **Smoothing**: a constant-velocity Kalman filter per tip (filterpy) with a white-noise acceleration model;
+   ``mode="offline"`` adds the Rauch-Tung-Striebel smoother (uses future frames), ``mode="online"`` keeps the causal
+   filter, ``mode="none"`` returns the associated detections. The measurement noise is estimated from the data
+   (robust second differences) and the acceleration noise by maximum likelihood over a grid, unless given.
+   Detections far outside the predicted innovation (a gate) are not fed to the filter; the frame still gets the
+   filtered/smoothed estimate, since the detector did see a tip there.
+4. **Gaps**: a frame where the detector gives no tip stays NaN in every output. The filter predicts through it,
+   but no point is invented for it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from tooltipnet.errors import InputError
+from tooltipnet.prediction import TipPrediction
+
+Detector = Callable[[np.ndarray], "TipPrediction | list[TipPrediction]"]
+
+SMOOTHING_MODES = ("offline", "online", "none")
+MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg", ".npy")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+
+#: Video codecs smear colours far more than a JPEG still: every pixel snaps to its nearest palette colour
+#: (the largest RGB distance is 255 * sqrt(3) = 441.7).
+VIDEO_COLOUR_TOLERANCE = 442.0
+#: Innovation gate: squared Mahalanobis distance beyond which a detection is not fed to the filter
+#: (chi-square with 2 dof has this tail probability about 1e-4).
+DEFAULT_GATE = 18.4
+#: After this many gated detections in a row the track restarts at the detection (the motion model was wrong).
+MAX_REJECTIONS = 3
+#: Grid of acceleration noise (px / frame^2) searched by maximum likelihood.
+ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
+
+
+# --------------------------------------------------------------------------------------------- detectors
+
+
+def load_detector(method: str = "model", checkpoint: str | Path | None = None) -> Detector:
+    """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``, needs a checkpoint), ``"svd"`` (the
+    principal-axis baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction). Imported only
+    when asked for, so tracking works without torch."""
+    if method == "svd":
+        from tooltipnet.baseline.svd import detect_tips_svd
+
+        return detect_tips_svd
+    if method == "model":
+        if checkpoint is None:
+            raise InputError("--method model needs --checkpoint (a ToolTipNet checkpoint); or use --method svd")
+        try:
+            from tooltipnet.models.detector import TipDetector
+        except ImportError as exc:
+            raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
+        if not Path(checkpoint).exists():
+            raise InputError(f"{checkpoint}: no such checkpoint")
+        loader = getattr(TipDetector, "from_checkpoint", None) or TipDetector
+        detector = loader(checkpoint)
+        return detector if callable(detector) else detector.predict
+    if ":" in method:
+        # "package.module:function", a detector of the user's own
+        import importlib
+
+        module_name, _, attr = method.partition(":")
+        try:
+            detector = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as exc:
+            raise InputError(f"--method {method}: cannot import the detector ({exc})") from None
+        if not callable(detector):
+            raise InputError(f"--method {method}: {attr} is not callable")
+        return detector
+    raise InputError(f"unknown detector method {method!r}; use model, svd or package.module:function")
+
+
+def _as_predictions(answer) -> list[TipPrediction]:
+    if isinstance(answer, TipPrediction):
+        return [answer]
+    if isinstance(answer, (list, tuple)) and all(isinstance(a, TipPrediction) for a in answer):
+        return list(answer)
+    raise TypeError(f"a detector must return a TipPrediction or a list of them, got {type(answer).__name__}")
+
+
+# --------------------------------------------------------------------------------------------- frame sources
+
+_NUMBER = re.compile(r"(\d+)(?!.*\d)")
+
+
+def list_mask_frames(folder: str | Path) -> list[Path]:
+    """Mask files of a folder in frame order: by the last number in each name (``frame_2`` before ``frame_10``),
+    or by name when no file name holds a number. Raises :class:`InputError` on two files with one number."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such folder of masks")
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MASK_SUFFIXES]
+    if not files:
+        raise InputError(f"{folder}: no mask files ({', '.join(MASK_SUFFIXES)})")
+    numbers = [_NUMBER.search(p.stem) for p in files]
+    if all(m is None for m in numbers):
+        return sorted(files)
+    if any(m is None for m in numbers):
+        odd = next(p for p, m in zip(files, numbers) if m is None)
+        raise InputError(f"{odd}: has no frame number while the other masks in {folder} do; "
+                         "cannot tell where it goes in the sequence")
+    by_number: dict[int, Path] = {}
+    for p, m in zip(files, numbers):
+        n = int(m.group(1))
+        if n in by_number:
+            raise InputError(f"{by_number[n].name} and {p.name} both claim frame {n}; frames must be unique")
+        by_number[n] = p
+    return [by_number[n] for n in sorted(by_number)]
+
+
+def frame_number(path: Path, default: int) -> int:
+    m = _NUMBER.search(path.stem)
+    return int(m.group(1)) if m else default
+
+
+def iter_mask_frames(source: str | Path, encoding: str = "auto") -> Iterable[tuple[int, np.ndarray]]:
+    """Yield ``(frame number, part labels (H, W))`` from a folder of masks or a video of colour-coded masks.
+
+    Video frames are decoded with OpenCV, turned RGB and snapped to the colour palette (video codecs blend the
+    colours at every edge).
+    """
+    from tooltipnet.io.masks import read_mask
+
+    source = Path(source)
+    if source.is_dir():
+        files = list_mask_frames(source)
+        for i, path in enumerate(files):
+            yield frame_number(path, i), read_mask(path, encoding)
+        return
+    if source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
+        import cv2
+
+        cap = cv2.VideoCapture(str(source))
+        if not cap.isOpened():
+            raise InputError(f"{source}: OpenCV cannot open this video")
+        try:
+            index = 0
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                enc = "colour" if encoding == "auto" else encoding
+                try:
+                    labels = read_mask(rgb, enc, tolerance=VIDEO_COLOUR_TOLERANCE if enc == "colour" else None)
+                except InputError as exc:
+                    raise InputError(f"{source}: frame {index}: {exc}") from None
+                yield index, labels
+                index += 1
+        finally:
+            cap.release()
+        if index == 0:
+            raise InputError(f"{source}: the video has no readable frames")
+        return
+    if source.is_file():
+        raise InputError(f"{source}: not a folder of masks nor a video ({', '.join(VIDEO_SUFFIXES)})")
+    raise InputError(f"{source}: no such folder or video")
+
+
+def video_fps(source: str | Path) -> float | None:
+    """Frame rate of a video file (None for a folder or when the container does not say)."""
+    source = Path(source)
+    if not (source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES):
+        return None
+    import cv2
+
+    cap = cv2.VideoCapture(str(source))
+    fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+    cap.release()
+    return float(fps) if fps and fps > 0 else None
+
+
+def check_frame_order(frames: Sequence[int], where: str = "frames") -> np.ndarray:
+    """Frame numbers as int array (F,); :class:`InputError` naming the first frame that is not after the last."""
+    arr = np.asarray(frames)
+    if arr.ndim != 1:
+        raise InputError(f"{where}: frame numbers must be a 1-D sequence")
+    if arr.size and not np.all(np.equal(np.mod(arr, 1), 0)):
+        raise InputError(f"{where}: frame numbers must be whole numbers")
+    arr = arr.astype(np.int64)
+    bad = np.flatnonzero(np.diff(arr) <= 0)
+    if bad.size:
+        i = int(bad[0])
+        what = "repeats" if arr[i + 1] == arr[i] else "comes after"
+        raise InputError(f"{where}: frames out of order: frame {arr[i + 1]} {what} frame {arr[i]} "
+                         f"(position {i + 1}); frames must be strictly increasing")
+    return arr
+
+
+# --------------------------------------------------------------------------------------------- the filter
+
+
+def _cv_model(dt: float, accel_std: float) -> tuple[np.ndarray, np.ndarray]:
+    """State (x, y, vx, vy): transition F (4, 4) over ``dt`` frames and white-acceleration process noise Q."""
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    q1 = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * accel_std**2
+    q = np.zeros((4, 4))
+    q[np.ix_([0, 2], [0, 2])] = q1
+    q[np.ix_([1, 3], [1, 3])] = q1
+    return f, q
+
+
+def estimate_measurement_std(frames: np.ndarray, tips: np.ndarray, floor: float = 0.25) -> float:
+    """Robust per-coordinate noise of detections (px) from second differences over consecutive frames:
+    ``z[k+1] - 2 z[k] + z[k-1]`` has variance ``6 sigma^2`` (plus the motion's own acceleration, which makes
+    the estimate an upper bound). ``tips`` (F, K, 2)."""
+    consecutive = (np.diff(frames)[:-1] == 1) & (np.diff(frames)[1:] == 1)
+    if tips.shape[0] < 3 or not consecutive.any():
+        return 2.0
+    d2 = tips[2:] - 2 * tips[1:-1] + tips[:-2]
+    d2 = d2[consecutive].ravel()
+    d2 = d2[np.isfinite(d2)]
+    if d2.size < 4:
+        return 2.0
+    return max(float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0)), floor)
+
+
+@dataclass
+class _TrackState:
+    kf: object = None
+    started: bool = False
+    rejections: int = 0
+    xs: list = field(default_factory=list)
+    ps: list = field(default_factory=list)
+    fs: list = field(default_factory=list)
+    qs: list = field(default_factory=list)
+    log_likelihood: float = 0.0
+
+
+def _new_kf(z: np.ndarray, meas_std: float, velocity_std: float):
+    from filterpy.kalman import KalmanFilter
+
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+    kf.x = np.array([z[0], z[1], 0.0, 0.0])
+    kf.P = np.diag([meas_std**2, meas_std**2, velocity_std**2, velocity_std**2])
+    kf.R = np.eye(2) * meas_std**2
+    return kf
+
+
+@dataclass
+class _ForwardPass:
+    order: np.ndarray  # (F, 2) detection index assigned to each track (-1: none)
+    filtered: np.ndarray  # (F, 2, 4)
+    smoothed: np.ndarray  # (F, 2, 4)
+    accepted: np.ndarray  # (F, 2) detection fed to the filter
+    log_likelihood: float
+
+
+def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, meas_std: float, accel_std: float,
+             gate: float | None, associate: bool, smooth: bool) -> _ForwardPass:
+    """Associate detections (F, 2, 2) to two tracks and run one Kalman filter per track."""
+    n = len(frames)
+    order = np.full((n, 2), -1)
+    filtered = np.full((n, 2, 4), np.nan)
+    accepted = np.zeros((n, 2), bool)
+    tracks = [_TrackState(), _TrackState()]
+    velocity_std = max(10.0 * meas_std, 20.0)
+    last_frame = [None, None]
+    total_ll = 0.0
+    for k in range(n):
+        dets = [j for j in range(2) if np.isfinite(detections[k, j]).all()]
+        # predict every started track to this frame
+        for t, tr in enumerate(tracks):
+            if tr.started:
+                f, q = _cv_model(float(frames[k] - last_frame[t]), accel_std)
+                tr.kf.predict(F=f, Q=q)
+                last_frame[t] = frames[k]
+                tr.fs.append(f)
+                tr.qs.append(q)
+        assignment = _assign(tracks, detections[k], dets, associate)
+        for t, j in enumerate(assignment):
+            tr = tracks[t]
+            if j < 0:
+                if tr.started:
+                    tr.xs.append(tr.kf.x.copy())
+                    tr.ps.append(tr.kf.P.copy())
+                continue
+            order[k, t] = j
+            z = detections[k, j]
+            r = np.eye(2) * (meas_std**2) / max(weights[k, j], 1e-3)
+            if not tr.started:
+                tr.kf = _new_kf(z, meas_std, velocity_std)
+                tr.started = True
+                last_frame[t] = frames[k]
+                tr.fs.append(np.eye(4))
+                tr.qs.append(np.zeros((4, 4)))
+                accepted[k, t] = True
+            else:
+                s = tr.kf.H @ tr.kf.P @ tr.kf.H.T + r
+                y = z - tr.kf.H @ tr.kf.x
+                d2 = float(y @ np.linalg.solve(s, y))
+                # Every detection counts in the likelihood, a gated one at the gate: otherwise a model that
+                # rejects more would look more likely.
+                total_ll += -0.5 * (min(d2, gate if gate is not None else np.inf) + np.log(np.linalg.det(2 * np.pi * s)))
+                if gate is not None and d2 > gate and tr.rejections < MAX_REJECTIONS - 1:
+                    tr.rejections += 1
+                else:
+                    if gate is not None and d2 > gate:
+                        # the motion model lost the tip: restart the track where the detector sees it
+                        tr.kf.x = np.array([z[0], z[1], 0.0, 0.0])
+                        tr.kf.P = np.diag([meas_std**2, meas_std**2, velocity_std**2, velocity_std**2])
+                    else:
+                        tr.kf.update(z, R=r)
+                    tr.rejections = 0
+                    accepted[k, t] = True
+            tr.xs.append(tr.kf.x.copy())
+            tr.ps.append(tr.kf.P.copy())
+        for t, tr in enumerate(tracks):
+            if tr.started:
+                filtered[k, t] = tr.xs[-1]
+    smoothed = filtered.copy()
+    if smooth:
+        for t, tr in enumerate(tracks):
+            if not tr.started or len(tr.xs) < 2:
+                continue
+            xs, ps = np.array(tr.xs), np.array(tr.ps)
+            xs_s, _, _, _ = tr.kf.rts_smoother(xs, ps, Fs=tr.fs, Qs=tr.qs)
+            started_at = int(np.flatnonzero(np.isfinite(filtered[:, t, 0]))[0])
+            smoothed[started_at:started_at + len(xs_s), t] = xs_s
+    return _ForwardPass(order, filtered, smoothed, accepted, total_ll)
+
+
+def _assign(tracks: list[_TrackState], dets_k: np.ndarray, dets: list[int], associate: bool) -> list[int]:
+    """Which detection (index into the frame's two, or -1) goes to each of the two tracks."""
+    if not associate:
+        return [j if j in dets else -1 for j in range(2)]
+    started = [tr.started for tr in tracks]
+
+    def cost(t: int, j: int) -> float:
+        tr = tracks[t]
+        y = dets_k[j] - tr.kf.H @ tr.kf.x
+        s = tr.kf.H @ tr.kf.P @ tr.kf.H.T + tr.kf.R
+        return float(y @ np.linalg.solve(s, y))
+
+    if len(dets) == 2:
+        if started[0] and started[1]:
+            direct = cost(0, 0) + cost(1, 1)
+            swapped = cost(0, 1) + cost(1, 0)
+            return [1, 0] if swapped < direct else [0, 1]
+        if started[0] or started[1]:
+            t = 0 if started[0] else 1
+            near = 0 if cost(t, 0) <= cost(t, 1) else 1
+            out = [-1, -1]
+            out[t], out[1 - t] = near, 1 - near
+            return out
+        return [0, 1]
+    if len(dets) == 1:
+        j = dets[0]
+        if started[0] and started[1]:
+            t = 0 if cost(0, j) <= cost(1, j) else 1
+        elif started[0] or started[1]:
+            # a single tip near the started track continues it; far from it, it starts the other track
+            t = 0 if started[0] else 1
+            if cost(t, j) > DEFAULT_GATE:
+                t = 1 - t
+        else:
+            t = j
+        out = [-1, -1]
+        out[t] = j
+        return out
+    return [-1, -1]
+
+
+# --------------------------------------------------------------------------------------------- the result
+
+
+@dataclass
+class Trajectory:
+    """One instrument's two tips over ``frames`` (F,).
+
+    ``raw`` (F, 2, 2): the detector's tips in its own order; ``associated`` (F, 2, 2): the same tips in track
+    order (jaw identity kept); ``tips`` (F, 2, 2): the output (smoothed, filtered or associated, by ``mode``),
+    NaN where the detector gave no tip; ``velocity`` (F, 2, 2) px/frame (NaN without smoothing or where ``tips``
+    is NaN); ``confidence`` (F, 2) in track order; ``status`` (F,) the detector's words; ``reordered`` (F,) True
+    where the association swapped the detector's order.
+    """
+
+    instance_id: int
+    frames: np.ndarray
+    raw: np.ndarray
+    associated: np.ndarray
+    tips: np.ndarray
+    velocity: np.ndarray
+    confidence: np.ndarray
+    status: list[str]
+    reordered: np.ndarray
+    mode: str
+    measurement_std: float
+    accel_std: float
+
+    @property
+    def speed(self) -> np.ndarray:
+        """(F, 2) px/frame: from the filter's velocity when smoothing, else from finite differences."""
+        if np.isfinite(self.velocity).any():
+            return np.linalg.norm(self.velocity, axis=-1)
+        speed = np.full(self.tips.shape[:2], np.nan)
+        step = np.diff(self.tips, axis=0) / np.diff(self.frames)[:, None, None]
+        speed[1:] = np.linalg.norm(step, axis=-1)
+        return speed
+
+
+def track_detections(
+    frames: Sequence[int], tips: np.ndarray, confidence: np.ndarray | None = None, mode: str = "offline",
+    measurement_std: float | None = None, accel_std: float | None = None, gate: float | None = DEFAULT_GATE,
+    associate: bool = True, status: Sequence[str] | None = None, instance_id: int = 0,
+) -> Trajectory:
+    """Associate and smooth one instrument's detections: ``tips`` (F, 2, 2) (NaN = no tip), ``confidence`` (F, 2)
+    (NaN = none given; it scales the measurement noise as 1 / confidence).
+
+    ``measurement_std`` (px) and ``accel_std`` (px/frame^2): None estimates them from the data (see the module
+    docstring).
+    """
+    if mode not in SMOOTHING_MODES:
+        raise InputError(f"smoothing mode must be one of {', '.join(SMOOTHING_MODES)}, not {mode!r}")
+    frames = check_frame_order(frames)
+    tips = np.asarray(tips, dtype=np.float64)
+    if tips.shape != (len(frames), 2, 2):
+        raise InputError(f"tips must have shape ({len(frames)}, 2, 2) for {len(frames)} frames, got {tips.shape}")
+    tips = tips.copy()
+    tips[~np.isfinite(tips).all(axis=-1)] = np.nan
+    conf = np.full((len(frames), 2), np.nan) if confidence is None else np.asarray(confidence, np.float64)
+    weights = np.where(np.isfinite(conf), np.clip(conf, 0.0, 1.0), 1.0)
+
+    # Pass 1 associates with rough noise settings so the noise estimate sees each jaw's own motion.
+    first = _forward(frames, tips, weights, measurement_std or 2.0, accel_std or 2.0, gate, associate, False)
+    assoc = _reorder(tips, first.order)
+    if measurement_std is None:
+        measurement_std = estimate_measurement_std(frames, assoc)
+    if accel_std is None:
+        lls = [_forward(frames, tips, weights, measurement_std, a, gate, associate, False).log_likelihood
+               for a in ACCEL_GRID]
+        accel_std = float(ACCEL_GRID[int(np.argmax(lls))])
+    run = _forward(frames, tips, weights, measurement_std, accel_std, gate, associate, mode == "offline")
+    assoc = _reorder(tips, run.order)
+    seen = np.isfinite(assoc).all(axis=-1)  # (F, 2)
+    if mode == "none":
+        out, vel = assoc.copy(), np.full_like(assoc, np.nan)
+    else:
+        state = run.smoothed if mode == "offline" else run.filtered
+        out, vel = state[..., :2].copy(), state[..., 2:].copy()
+    out[~seen] = np.nan
+    vel[~seen] = np.nan
+    conf_assoc = np.full_like(conf, np.nan)
+    for t in range(2):
+        has = run.order[:, t] >= 0
+        conf_assoc[has, t] = conf[np.flatnonzero(has), run.order[has, t]]
+    reordered = (run.order[:, 0] == 1) | (run.order[:, 1] == 0)
+    return Trajectory(instance_id, frames, tips, assoc, out, vel, conf_assoc,
+                      list(status) if status is not None else ["ok"] * len(frames), reordered, mode,
+                      float(measurement_std), float(accel_std))
+
+
+def _reorder(tips: np.ndarray, order: np.ndarray) -> np.ndarray:
+    out = np.full_like(tips, np.nan)
+    for t in range(2):
+        has = order[:, t] >= 0
+        out[has, t] = tips[np.flatnonzero(has), order[has, t]]
+    return out
+
+
+def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector,
+                 progress: bool = False, total: int | None = None
+                 ) -> tuple[np.ndarray, dict[int, dict[str, list]], np.ndarray | None]:
+    """Detect tips on each mask -> frame numbers (F,), per instrument ``{"tips", "confidence", "status"}`` lists
+    of length F, and the first mask (for plots)."""
+    from tqdm import tqdm
+
+    frames: list[int] = []
+    per_instance: dict[int, dict[str, list]] = {}
+    first_mask = None
+    for k, (frame, labels) in enumerate(tqdm(frames_and_masks, desc="detect", unit="frame", total=total,
+                                             disable=not progress)):
+        if frames and frame <= frames[-1]:
+            check_frame_order([frames[-1], frame], where=f"frame {frame}")
+        if first_mask is None:
+            first_mask = labels
+        frames.append(int(frame))
+        for pred in _as_predictions(detector(labels)):
+            entry = per_instance.setdefault(pred.instance_id, {
+                "tips": [np.full((2, 2), np.nan)] * k, "confidence": [np.full(2, np.nan)] * k,
+                "status": ["not_seen"] * k})
+            entry["tips"].append(pred.tips)
+            entry["confidence"].append(pred.confidence)
+            entry["status"].append(pred.status)
+        for entry in per_instance.values():
+            while len(entry["tips"]) < len(frames):
+                entry["tips"].append(np.full((2, 2), np.nan))
+                entry["confidence"].append(np.full(2, np.nan))
+                entry["status"].append("not_seen")
+    if not frames:
+        raise InputError("no frames to track")
+    return np.array(frames), per_instance, first_mask
+
+
+def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector, mode: str = "offline",
+                measurement_std: float | None = None, accel_std: float | None = None,
+                gate: float | None = DEFAULT_GATE, progress: bool = False, total: int | None = None,
+                ) -> tuple[list[Trajectory], np.ndarray | None]:
+    """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask."""
+    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total)
+    trajectories = []
+    for instance_id in sorted(per_instance):
+        e = per_instance[instance_id]
+        trajectories.append(track_detections(frames, np.array(e["tips"]), np.array(e["confidence"]), mode,
+                                             measurement_std, accel_std, gate, status=e["status"],
+                                             instance_id=instance_id))
+    return trajectories, first
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+
+
+def count_swaps(tracked: np.ndarray, true: np.ndarray, min_separation: float = 4.0) -> int:
+    """How often the tracked jaw identity flips against the truth, (F, 2, 2) each, identity order in ``true``.
+
+    In each frame with both tips tracked and the true tips at least ``min_separation`` px apart (closer than that
+    the two jaws' tips are indistinguishable and the pairing means nothing) the better pairing is read off; a
+    change of pairing between two such frames is one swap.
+    """
+    from tooltipnet.eval.metrics import best_pairing
+
+    tracked, true = np.asarray(tracked, float), np.asarray(true, float)
+    ok = np.isfinite(tracked).all(axis=(1, 2)) & np.isfinite(true).all(axis=(1, 2))
+    ok &= np.linalg.norm(true[:, 0] - true[:, 1], axis=-1) >= min_separation
+    if ok.sum() < 2:
+        return 0
+    pairing = best_pairing(tracked[ok], true[ok])
+    return int(np.count_nonzero(np.diff(pairing.astype(int))))
+
+
+# --------------------------------------------------------------------------------------------- outputs
+
+TRAJECTORY_COLUMNS = ("instrument", "frame", "tip", "x", "y", "speed_px_per_frame", "speed_px_per_s", "confidence",
+                      "raw_x", "raw_y", "status")
+
+
+def trajectory_rows(trajectories: list[Trajectory], fps: float | None = None) -> list[dict]:
+    """CSV rows, one per instrument, frame and tip (empty cells where there is no tip)."""
+
+    def cell(v: float, digits: int = 3) -> str:
+        return "" if not np.isfinite(v) else f"{v:.{digits}f}"
+
+    rows = []
+    for tr in trajectories:
+        speed = tr.speed
+        for k, frame in enumerate(tr.frames):
+            for t in range(2):
+                rows.append({
+                    "instrument": tr.instance_id, "frame": int(frame), "tip": t + 1,
+                    "x": cell(tr.tips[k, t, 0]), "y": cell(tr.tips[k, t, 1]),
+                    "speed_px_per_frame": cell(speed[k, t]),
+                    "speed_px_per_s": cell(speed[k, t] * fps) if fps else "",
+                    "confidence": cell(tr.confidence[k, t], 4),
+                    "raw_x": cell(tr.associated[k, t, 0]), "raw_y": cell(tr.associated[k, t, 1]),
+                    "status": tr.status[k],
+                })
+    return rows
+
+
+def plot_trajectories(path: str | Path, trajectories: list[Trajectory], background: np.ndarray | None,
+                      title: str = "", truth: np.ndarray | None = None) -> None:
+    """PNG: the tips' paths over the first frame's mask (colour-coded parts), jaw 1 cyan, jaw 2 magenta; the
+    detector's raw tips as faint dots. ``truth`` (F, 2, 2) optional, drawn as thin white/yellow lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tooltipnet.io.atomic import atomic_path
+    from tooltipnet.labels import TIP_COLOURS_PRED, TIP_COLOURS_TRUE, colourize
+
+    if background is not None:
+        h, w = background.shape[:2]
+    else:
+        pts = np.concatenate([t.tips.reshape(-1, 2) for t in trajectories])
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        w, h = (int(pts[:, 0].max()) + 20, int(pts[:, 1].max()) + 20) if len(pts) else (640, 512)
+    fig, ax = plt.subplots(figsize=(8, 8 * h / w), dpi=110)
+    if background is not None:
+        ax.imshow(colourize(background) // 2 + 30)
+    else:
+        ax.imshow(np.zeros((h, w, 3), np.uint8))
+    for tr in trajectories:
+        for t in range(2):
+            colour = np.array(TIP_COLOURS_PRED[t]) / 255
+            ax.scatter(tr.associated[:, t, 0], tr.associated[:, t, 1], s=3, color=colour, alpha=0.35, linewidths=0)
+            ax.plot(tr.tips[:, t, 0], tr.tips[:, t, 1], color=colour, lw=1.6,
+                    label=f"instrument {tr.instance_id} jaw {t + 1}" if len(trajectories) > 1 else f"jaw {t + 1}")
+            first = np.flatnonzero(np.isfinite(tr.tips[:, t, 0]))
+            if first.size:
+                ax.plot(*tr.tips[first[0], t], "o", color=colour, ms=6, mec="k")
+    if truth is not None:
+        for t in range(2):
+            ax.plot(truth[:, t, 0], truth[:, t, 1], color=np.array(TIP_COLOURS_TRUE[t]) / 255, lw=0.8, ls="--",
+                    label=f"truth jaw {t + 1}")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_title(title or "tip trajectories over the first frame (dots: detections, lines: output, o: start)",
+                 fontsize=9)
+    ax.legend(loc="lower right", fontsize=7, framealpha=0.7)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def draw_overlay(labels: np.ndarray, trajectories: list[Trajectory], k: int, trail: int = 15) -> np.ndarray:
+    """RGB (H, W, 3) of frame index ``k``: the mask, each tip's last ``trail`` output positions, the raw detection
+    (small ring) and the output tip (filled dot)."""
+    import cv2
+
+    from tooltipnet.labels import TIP_COLOURS_PRED, colourize
+
+    img = np.ascontiguousarray(colourize(labels) // 2 + 30)
+    shift = 4  # cv2 draws at sub-pixel positions with fixed-point coordinates
+
+    def pt(p):
+        return tuple(int(round(v * (1 << shift))) for v in p)
+
+    for tr in trajectories:
+        for t in range(2):
+            colour = tuple(int(c) for c in TIP_COLOURS_PRED[t])
+            path = tr.tips[max(0, k - trail):k + 1, t]
+            for a, b in zip(path[:-1], path[1:]):
+                if np.isfinite(a).all() and np.isfinite(b).all():
+                    cv2.line(img, pt(a), pt(b), colour, 1, cv2.LINE_AA, shift)
+            if np.isfinite(tr.associated[k, t]).all():
+                cv2.circle(img, pt(tr.associated[k, t]), 5 << shift, colour, 1, cv2.LINE_AA, shift)
+            if np.isfinite(tr.tips[k, t]).all():
+                cv2.circle(img, pt(tr.tips[k, t]), 3 << shift, colour, -1, cv2.LINE_AA, shift)
+    return img
+
+
+def write_overlay(out: str | Path, frames_and_masks: Iterable[tuple[int, np.ndarray]],
+                  trajectories: list[Trajectory], fps: float = 15.0, progress: bool = False,
+                  total: int | None = None) -> Path:
+    """Overlay video (``.mp4`` / ``.avi``) or, for any other path, a folder of PNG frames."""
+    import cv2
+    from tqdm import tqdm
+
+    from tooltipnet.io.atomic import atomic_path
+
+    out = Path(out)
+    index = {int(f): i for i, f in enumerate(trajectories[0].frames)} if trajectories else {}
+    items = tqdm(frames_and_masks, desc="overlay", unit="frame", total=total, disable=not progress)
+    if out.suffix.lower() in (".mp4", ".avi"):
+        fourcc = cv2.VideoWriter_fourcc(*("mp4v" if out.suffix.lower() == ".mp4" else "MJPG"))
+        with atomic_path(out) as tmp:
+            writer = None
+            try:
+                for frame, labels in items:
+                    img = draw_overlay(labels, trajectories, index[int(frame)])
+                    if writer is None:
+                        writer = cv2.VideoWriter(str(tmp), fourcc, fps, (img.shape[1], img.shape[0]))
+                        if not writer.isOpened():
+                            raise InputError(f"{out}: OpenCV cannot write this video format here; "
+                                             "use .avi or a folder")
+                    writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            finally:
+                if writer is not None:
+                    writer.release()
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    for frame, labels in items:
+        img = draw_overlay(labels, trajectories, index[int(frame)])
+        with atomic_path(out / f"{int(frame):06d}.png") as tmp:
+            cv2.imwrite(str(tmp), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return out

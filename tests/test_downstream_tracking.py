@@ -1,0 +1,189 @@
+"""Tracking: jaw identity kept against a detector that swaps, smoothing lowers the error, gaps stay NaN, order checked."""
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tooltipnet.cli import app
+from tooltipnet.downstream.tracking import (
+    check_frame_order,
+    count_swaps,
+    iter_mask_frames,
+    list_mask_frames,
+    track_detections,
+    track_masks,
+)
+from tooltipnet.errors import InputError
+from tooltipnet.eval.metrics import frame_rmse
+from tooltipnet.labels import Part, colourize
+from tooltipnet.prediction import TipPrediction
+
+
+def _truth(n=120):
+    """Two jaw tips circling each other while the instrument sweeps across the image, (n, 2, 2) px."""
+    t = np.arange(n, dtype=float)
+    centre = np.stack([320 + 150 * np.sin(t / 40), 256 + 100 * np.sin(t / 27 + 1)], axis=1)
+    offset = np.stack([12 * np.cos(t / 30), 12 * np.sin(t / 30)], axis=1)
+    return t.astype(int), np.stack([centre + offset, centre - offset], axis=1)
+
+
+def _noisy_swapping(true, sigma=3.0, swap_rate=0.5, miss_rate=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    det = true + rng.normal(0, sigma, true.shape)
+    swap = rng.random(len(true)) < swap_rate
+    det[swap] = det[swap][:, ::-1]
+    det[rng.random(len(true)) < miss_rate] = np.nan
+    return det
+
+
+def test_no_swaps_when_the_detector_swaps_at_random():
+    frames, true = _truth()
+    det = _noisy_swapping(true)
+    assert count_swaps(det, true) > 20  # the raw detections flip identity all the time
+    for mode in ("none", "online", "offline"):
+        tr = track_detections(frames, det, mode=mode)
+        assert count_swaps(tr.tips, true) == 0, mode
+        assert tr.reordered.sum() > 20
+
+
+def test_smoothing_lowers_rmse():
+    frames, true = _truth()
+    det = _noisy_swapping(true, sigma=3.0, seed=1)
+    raw = np.nanmean(frame_rmse(det, true))
+    online = np.nanmean(frame_rmse(track_detections(frames, det, mode="online").tips, true))
+    offline = track_detections(frames, det, mode="offline")
+    smoothed = np.nanmean(frame_rmse(offline.tips, true))
+    assert online < 0.85 * raw
+    assert smoothed < 0.6 * raw and smoothed < online
+    assert offline.measurement_std == pytest.approx(3.0, rel=0.25)  # estimated from the data
+
+
+def test_gaps_stay_nan_and_are_bridged():
+    frames, true = _truth(100)
+    det = _noisy_swapping(true, sigma=1.0, swap_rate=0.0, seed=2)
+    det[30:36] = np.nan  # the instrument leaves the view
+    det[60, 1] = np.nan  # one jaw tip hidden
+    tr = track_detections(frames, det)
+    assert np.isnan(tr.tips[30:36]).all()
+    assert np.isnan(tr.tips[60, 1]).all() and np.isfinite(tr.tips[60, 0]).all()
+    assert np.isnan(tr.velocity[30:36]).all()
+    seen = np.isfinite(tr.tips).all(axis=(1, 2))
+    assert seen.sum() == 100 - 7
+    assert np.nanmax(frame_rmse(tr.tips[seen], true[seen], pairing="identity")) < 3.0
+
+
+def test_frames_out_of_order_is_an_error():
+    with pytest.raises(InputError, match="frames out of order: frame 3 comes after frame 5"):
+        check_frame_order([1, 2, 5, 3])
+    with pytest.raises(InputError, match="frame 2 repeats frame 2"):
+        track_detections([0, 1, 2, 2], np.zeros((4, 2, 2)))
+    # Frame numbers may jump: the filter predicts over the jump.
+    assert track_detections([0, 1, 5, 6], np.zeros((4, 2, 2)) + 10).tips.shape == (4, 2, 2)
+
+
+def test_one_tip_seen_keeps_its_jaw():
+    frames, true = _truth(80)
+    det = _noisy_swapping(true, sigma=0.5, swap_rate=0.0, seed=3)
+    det[40:45, 0] = det[40:45, 1]  # the detector reports only jaw 2's tip, in slot 0
+    det[40:45, 1] = np.nan
+    tr = track_detections(frames, det)
+    assert np.isnan(tr.tips[40:45, 0]).all()
+    np.testing.assert_allclose(tr.tips[40:45, 1], true[40:45, 1], atol=2.0)
+
+
+def _mask_with_jaws(tips, size=(160, 128)):
+    """A schematic mask: shaft and wrist on the left, two gripper blades ending at the given tips (2, 2)."""
+    w, h = size
+    labels = np.zeros((h, w), np.uint8)
+    base = tips.mean(axis=0) - np.array([18.0, 0.0])
+    cv2.line(labels, (0, int(base[1])), (int(base[0]) - 8, int(base[1])), int(Part.SHAFT), 9)
+    cv2.line(labels, (int(base[0]) - 8, int(base[1])), (int(base[0]), int(base[1])), int(Part.WRIST), 7)
+    for tip in tips:
+        cv2.line(labels, (int(base[0]), int(base[1])), (int(round(tip[0])), int(round(tip[1]))), int(Part.GRIPPER), 3)
+    return labels
+
+
+def _oracle(truth_by_mask_id, sigma, seed):
+    """A detector that knows the truth: adds noise and randomly swaps the two tips."""
+    rng = np.random.default_rng(seed)
+
+    def detect(labels):
+        tips = truth_by_mask_id[int(labels[0, 0])] + rng.normal(0, sigma, (2, 2))
+        return TipPrediction(tips[::-1] if rng.random() < 0.5 else tips, np.array([0.9, 0.8]))
+
+    return detect
+
+
+def test_track_masks_with_a_callable_detector():
+    frames, true = _truth(40)
+    true = true / 4  # 160x128 masks
+    masks = []
+    for k in range(40):
+        m = _mask_with_jaws(true[k])
+        m[0, 0] = k  # lets the oracle find the frame's truth
+        masks.append((int(frames[k]), m))
+    trajectories, first = track_masks(masks, _oracle(dict(enumerate(true)), 1.0, 4))
+    assert len(trajectories) == 1 and first is masks[0][1]
+    tr = trajectories[0]
+    assert count_swaps(tr.tips, true) == 0
+    assert np.nanmean(frame_rmse(tr.tips, true)) < 1.0
+    np.testing.assert_allclose(tr.confidence[np.isfinite(tr.confidence)].max(), 0.9)
+
+
+def test_folder_order_is_numeric_and_duplicates_are_named(tmp_path):
+    for name in ("f_10.png", "f_2.png", "f_1.png"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((8, 8), np.uint8))
+    assert [p.name for p in list_mask_frames(tmp_path)] == ["f_1.png", "f_2.png", "f_10.png"]
+    cv2.imwrite(str(tmp_path / "g_002.png"), np.zeros((8, 8), np.uint8))
+    with pytest.raises(InputError, match="both claim frame 2"):
+        list_mask_frames(tmp_path)
+
+
+def _write_sequence(folder, n=24, video=None):
+    frames, true = _truth(n * 3)
+    true = true[::3] / 4
+    folder.mkdir(parents=True, exist_ok=True)
+    writer = None
+    for k in range(n):
+        labels = _mask_with_jaws(true[k])
+        cv2.imwrite(str(folder / f"frame_{k:04d}.png"), labels)
+        if video is not None:
+            if writer is None:
+                writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, labels.shape[::-1])
+            writer.write(cv2.cvtColor(colourize(labels), cv2.COLOR_RGB2BGR))
+    if writer is not None:
+        writer.release()
+    return true
+
+
+def test_video_of_colour_masks_reads_as_labels(tmp_path):
+    _write_sequence(tmp_path / "m", n=5, video=tmp_path / "seq.avi")
+    from_folder = [labels for _, labels in iter_mask_frames(tmp_path / "m")]
+    from_video = [labels for _, labels in iter_mask_frames(tmp_path / "seq.avi")]
+    assert len(from_video) == 5
+    for a, b in zip(from_folder, from_video):
+        assert np.mean(a == b) > 0.97  # MJPG blurs edges; snapping recovers the labels elsewhere
+
+
+def test_cli_track_end_to_end(tmp_path):
+    _write_sequence(tmp_path / "masks", n=24)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out-dir", str(out),
+                                 "--overlay", "overlay.avi", "--fps", "10"])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader((out / "trajectory.csv").open()))
+    assert len(rows) == 48 and {r["tip"] for r in rows} == {"1", "2"}
+    assert all(r["speed_px_per_s"] != "" for r in rows if r["x"] != "")
+    assert (out / "trajectories.png").stat().st_size > 10_000
+    cap = cv2.VideoCapture(str(out / "overlay.avi"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 24
+    cap.release()
+
+
+def test_cli_track_bad_source_is_one_line_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "empty"), "--method", "svd"])
+    assert r.exit_code == 2 and "error:" in r.output and "no mask files" in r.output

@@ -1,0 +1,216 @@
+"""The evaluation report end to end: files written, figures right, bad frames skipped or counted, several
+datasets x several methods, the Python API and the command line."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from tooltipnet.cli import app
+from tooltipnet.errors import InputError
+from tooltipnet.eval.report import evaluate, evaluate_method
+from tooltipnet.eval.truth import ground_truth_from_arrays, load_dataset_dir
+from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
+from tooltipnet.io.keypoints import Keypoints, write_keypoints
+from tooltipnet.io.masks import write_mask
+from tooltipnet.labels import Part
+from tooltipnet.prediction import NO_WRIST, TipPrediction
+
+W, H = 96, 64
+
+
+def instrument(shift=0, wrist=True, gripper=True):
+    """Shaft from the left, wrist, two horizontal jaws 6 px apart; true tips at the jaws' right ends."""
+    lab = np.zeros((H, W), np.uint8)
+    lab[24:40, 0:30 + shift] = Part.SHAFT
+    if wrist:
+        lab[26:38, 30 + shift:42 + shift] = Part.WRIST
+    if gripper:
+        lab[24:29, 42 + shift:70 + shift] = Part.GRIPPER
+        lab[35:40, 42 + shift:66 + shift] = Part.GRIPPER
+    tips = np.array([[69.0 + shift, 26.0], [65.0 + shift, 37.0]])
+    return lab, tips
+
+
+def make_dataset(root, bad=True):
+    """A tooltipnet dataset folder: 5 good test frames, 1 train frame, and (``bad``) broken test frames."""
+    images, test = [], []
+    for i in range(6):
+        lab, tips = instrument(shift=i * 2, wrist=(i != 4))  # frame 4 has no wrist: the baseline cannot answer
+        write_mask(root / "masks" / f"{i:06d}.png", lab)
+        images.append(AnnotatedImage(f"masks/{i:06d}.png", W, H, [TipInstance(tips)], image_id=i))
+        if i != 5:
+            test.append(i)
+    if bad:
+        lab, tips = instrument(gripper=False)
+        write_mask(root / "masks" / "000006.png", lab)  # no gripper
+        write_mask(root / "masks" / "000007.png", np.zeros((H + 2, W), np.uint8) + lab[0, 0])  # wrong size
+        (root / "masks" / "000008.png").write_bytes(b"\x89PNG broken")  # unreadable
+        for i in (6, 7, 8):
+            images.append(AnnotatedImage(f"masks/{i:06d}.png", W, H, [TipInstance(tips)], image_id=i))
+            test.append(i)
+    write_coco(root / "annotations.json", images)
+    (root / "split.json").write_text(json.dumps({"train": [5], "test": test}))
+    return root
+
+
+def truth_oracle(dataset_dir):
+    """A method that knows the answers (by the mask's shaft length), to check the figures exactly."""
+    def oracle(labels):
+        shift = (int((labels[30] == Part.SHAFT).sum()) - 30)
+        if not (labels == Part.WRIST).any():
+            return TipPrediction.no_answer(NO_WRIST)
+        return TipPrediction(instrument(shift)[1][::-1])  # swapped order: best pairing must undo it
+    return oracle
+
+
+def test_evaluate_end_to_end_files_and_figures(tmp_path):
+    ds = make_dataset(tmp_path / "ds")
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["evaluate", "--dataset", f"sim={ds}", "--method", "svd", "--out", str(out),
+                                      "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "| svd |" in result.stdout
+    doc = json.loads((out / "report.json").read_text())
+    s = doc["results"]["sim"]["svd"]["summary"]
+    # 5 usable test frames (train frame 5 excluded; 6, 7, 8 skipped); frame 4 has no wrist -> miss.
+    assert s["n_frames"] == 5 and s["n_no_answer"] == 1 and s["coverage"] == pytest.approx(0.8)
+    assert s["accuracy"] == pytest.approx(0.8) and s["rmse_mean"] < 1.5
+    assert doc["results"]["sim"]["svd"]["no_answer"] == {NO_WRIST: 1}
+    skipped = {d["frame"]: d["message"] for d in doc["datasets"]["sim"]["skipped"]}
+    assert set(skipped) == {"masks/000006.png", "masks/000007.png", "masks/000008.png"}
+    assert "no gripper" in skipped["masks/000006.png"]
+    assert "96x66" in skipped["masks/000007.png"] and "96x64" in skipped["masks/000007.png"]
+    assert "not a readable image" in skipped["masks/000008.png"]
+    md = (out / "report.md").read_text()
+    assert "| Method | sim RMSE (px) ↓ | sim Accuracy ↑ | sim Coverage |" in md
+    assert "| svd | " in md and "masks/000007.png" in md and "Identity-aware" in md
+    assert "3 frame(s) skipped" in md
+    for png in ("pck.png", "worst_sim_svd.png"):
+        with Image.open(out / png) as img:
+            img.verify()
+        with Image.open(out / png) as img:
+            assert img.format == "PNG" and img.size[0] > 200 and img.size[1] > 150
+            assert len(np.unique(np.asarray(img.convert("RGB")).reshape(-1, 3), axis=0)) > 5  # drawn, not blank
+
+
+def test_strict_stops_at_the_first_bad_frame_naming_it(tmp_path):
+    ds = make_dataset(tmp_path / "ds")
+    result = CliRunner().invoke(app, ["evaluate", "-d", str(ds), "-m", "svd", "-o", str(tmp_path / "o"), "--strict",
+                                      "--no-progress"])
+    assert result.exit_code == 2
+    assert "error:" in result.output and "000006.png" in result.output and "no gripper" in result.output
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_oracle_scores_zero_and_identity_sees_the_swap(tmp_path):
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    report = evaluate_method(truth_oracle(ds), ds, name="oracle", progress=False, out_dir=tmp_path / "o")
+    cell = report.cell("ds", "oracle")
+    s = cell.summary
+    assert s.rmse_mean == pytest.approx(0.0) and s.accuracy == pytest.approx(0.8) and s.n_no_answer == 1
+    si = cell.summary_identity
+    assert si.rmse_mean > 5 and si.accuracy == 0.0  # the oracle swaps the jaws on purpose
+    assert cell.pck()[-1] == pytest.approx(0.8)  # no-answer frames never reach the curve
+    assert (tmp_path / "o" / "worst_ds_oracle.png").is_file()
+
+
+def test_predictions_file_missing_and_non_numeric_frames_count_as_no_answer(tmp_path):
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    truth = load_dataset_dir(ds)
+    frames = [f.name for f in truth.frames]
+    kps = Keypoints(frames[:3], np.array([f.tips for f in truth.frames[:3]]))
+    write_keypoints(tmp_path / "pred.csv", kps)
+    with open(tmp_path / "pred.csv", "a") as fh:
+        fh.write(f"{frames[3]},1,oops,2,\n{frames[3]},2,3,4,\n")  # frame 3 non-numeric; frame 4 absent
+    report, _ = evaluate({"file": tmp_path / "pred.csv"}, {"ds": ds}, progress=False)
+    cell = report.cell("ds", "file")
+    assert cell.summary.n_frames == 5 and cell.summary.n_answered == 3 and cell.summary.rmse_mean == 0.0
+    messages = [str(i) for i in cell.issues]
+    assert any("000003.png" in m and "not a number" in m for m in messages)
+    assert any("000004.png" in m and "no prediction" in m for m in messages)
+    with pytest.raises(InputError, match="frame masks/000003.png: line 8: x is 'oops'"):
+        evaluate({"file": tmp_path / "pred.csv"}, {"ds": ds}, progress=False, strict=True)
+
+
+def test_several_datasets_and_methods_in_one_table(tmp_path):
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    # A second dataset as a folder of EndoVis masks with a SurgPose truth file.
+    (tmp_path / "ev").mkdir()
+    truth_tips = {}
+    for i in range(3):
+        lab, tips = instrument(shift=3 * i)
+        write_mask(tmp_path / "ev" / f"frame{i}.png", lab, "endovis")
+        truth_tips[f"frame{i}"] = tips
+    truth_tips["frame9"] = truth_tips["frame0"]  # no mask for it: reported
+    write_keypoints(tmp_path / "ev.yaml", Keypoints(list(truth_tips), np.array(list(truth_tips.values()))))
+    preds = tmp_path / "preds.csv"
+    write_keypoints(preds, Keypoints([f"{i:06d}" for i in range(5)], np.array([instrument(2 * i)[1] for i in range(5)])))
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, [
+        "evaluate", "-d", f"sim={ds}", "--masks", f"endovis={tmp_path / 'ev'}", "--truth",
+        f"endovis={tmp_path / 'ev.yaml'}", "-m", "svd", "--predictions", f"mine@sim={preds}", "-o", str(out),
+        "--no-progress"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["methods"] == ["svd", "mine"]
+    assert doc["results"]["endovis"]["svd"]["summary"]["n_frames"] == 3
+    assert "mine" not in doc["results"]["endovis"]  # its predictions were for sim only: a dash in the table
+    assert doc["results"]["sim"]["mine"]["summary"]["rmse_mean"] == 0.0
+    assert [d["frame"] for d in doc["datasets"]["endovis"]["skipped"]] == ["frame9"]
+    md = (out / "report.md").read_text()
+    assert "| Method | sim RMSE (px) ↓ | sim Accuracy ↑ | sim Coverage | endovis RMSE (px) ↓ |" in md
+    row = next(line for line in md.splitlines() if line.startswith("| mine |"))
+    assert row.count("—") == 3
+    with Image.open(out / "pck.png") as img:
+        assert img.size[0] > 600  # two panels
+
+
+def test_a_crashing_method_is_a_miss_not_the_end(tmp_path):
+    labels = {f"f{i}": instrument(i)[0] for i in range(4)}
+    tips = {f"f{i}": instrument(i)[1] for i in range(4)}
+
+    def flaky(lab):
+        if (lab[30] == Part.SHAFT).sum() == 32:
+            raise RuntimeError("boom")
+        return TipPrediction(instrument(int((lab[30] == Part.SHAFT).sum()) - 30)[1])
+
+    report, _ = evaluate({"flaky": flaky}, {"mem": ground_truth_from_arrays("mem", labels, tips)}, progress=False)
+    cell = report.cell("mem", "flaky")
+    assert cell.summary.n_no_answer == 1 and cell.summary.accuracy == pytest.approx(0.75)
+    assert "boom" in str(cell.issues[0]) and cell.status[2] == "method_failed"
+    assert cell.ms_per_frame is not None and cell.ms_per_frame >= 0
+
+
+def test_bad_options_are_one_line_errors(tmp_path):
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    runner = CliRunner()
+    r = runner.invoke(app, ["evaluate", "-d", str(ds), "-m", "nope", "-o", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "unknown" in r.output and "svd" in r.output
+    r = runner.invoke(app, ["evaluate", "-d", str(tmp_path / "missing"), "-m", "svd", "-o", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "no such dataset folder" in r.output
+    r = runner.invoke(app, ["evaluate", "-d", str(ds), "-o", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "no method" in r.output
+    r = runner.invoke(app, ["evaluate", "-d", str(ds), "--checkpoint", str(tmp_path / "x.ckpt"), "-o",
+                            str(tmp_path / "o")])
+    assert r.exit_code == 2 and "x.ckpt" in r.output
+
+
+def test_baseline_command_writes_predictions(tmp_path):
+    ds = make_dataset(tmp_path / "ds")
+    out = tmp_path / "svd.csv"
+    r = CliRunner().invoke(app, ["baseline", str(ds / "masks"), "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "skipped" in r.output and "000008.png" in r.output  # the unreadable one
+    from tooltipnet.io.keypoints import read_keypoints
+
+    kps = read_keypoints(out)
+    assert len(kps) == 8
+    row = kps.find("000000")
+    np.testing.assert_allclose(np.sort(kps.tips[row], axis=0), np.sort(instrument(0)[1], axis=0), atol=1.5)
+    assert kps.status[kps.find("000006")] == "no_gripper"
+    r = CliRunner().invoke(app, ["baseline", str(ds / "masks" / "000001.png")])
+    assert r.exit_code == 0 and r.stdout.startswith("000001.png\t")

@@ -1,0 +1,200 @@
+"""Smooth simulated sequences: the instrument moves and articulates over time, with ground-truth tips per frame.
+
+Built on the simulator's public pieces (:func:`tooltipnet.sim.scene.sample_placement` for an admissible start pose,
+:class:`tooltipnet.sim.render.Renderer` for the masks). Each of the four joints and six pose coordinates follows a
+sum of a few sinusoids with random periods and phases (smooth, bounded, no jerk at the ends, like the periodic
+articulation trajectories SurgPose drove its robot with). The pose wanders about the start pose: a rotation about
+the tips' midpoint (so the tips stay in view) and a translation. Joints are clipped to the instrument's limits, the
+jaw opening to ``[opening_min, opening_max]``.
+
+Shapes: F frames; ``tips`` (F, 2, 2) px (jaw 1, jaw 2), ``tips_3d`` (F, 2, 3) metres in the camera frame,
+``labels``/``jaws`` (F, H, W) uint8.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tooltipnet.errors import InputError
+from tooltipnet.sim import kinematics as kin
+from tooltipnet.sim.camera import PinholeCamera
+from tooltipnet.sim.instrument import Instrument, builtin_lnd
+from tooltipnet.sim.render import PlacedInstrument, Renderer, Scene, default_renderer
+from tooltipnet.sim.scene import SceneConfig, sample_placement
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """Motion knobs. Angles in radians, lengths in metres, periods in seconds."""
+
+    n_frames: int = 90
+    fps: float = 30.0
+    #: Peak excursion of each joint about its start value: roll, pitch, yaw; the opening moves between bounds.
+    joint_amplitude: tuple[float, float, float] = (0.6, 0.5, 0.5)
+    opening_min: float = 0.05
+    opening_max: float = 1.0
+    #: Peak rotation of the whole instrument about the tips' midpoint, and peak translation.
+    rotation_amplitude: float = 0.25
+    translation_amplitude: float = 0.008
+    #: Sinusoid periods are drawn from this range; each coordinate sums ``harmonics`` of them.
+    period: tuple[float, float] = (1.5, 6.0)
+    harmonics: int = 3
+    #: Start pose: drawn by the scene sampler with these tip distances (m).
+    tip_distance: tuple[float, float] = (0.05, 0.10)
+
+    def __post_init__(self) -> None:
+        if self.n_frames < 1 or not self.fps > 0:
+            raise InputError(f"sequence: n_frames must be >= 1 and fps > 0, got {self.n_frames}, {self.fps}")
+        if not 0 < self.period[0] <= self.period[1]:
+            raise InputError(f"sequence: period range {self.period} must be positive and increasing")
+        if not 0 <= self.opening_min <= self.opening_max:
+            raise InputError(f"sequence: opening range [{self.opening_min}, {self.opening_max}] is empty")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def default_camera(width: int = 640, height: int = 512, focal: float = 800.0) -> PinholeCamera:
+    """A centred pinhole camera, focal length in pixels."""
+    return PinholeCamera(focal, focal, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+
+
+def smooth_signal(rng: np.random.Generator, times: np.ndarray, period: tuple[float, float], harmonics: int
+                  ) -> np.ndarray:
+    """A smooth random signal on ``times`` (F,) with peak magnitude at most 1: a sum of sinusoids with periods
+    drawn log-uniform in ``period`` and random phases and weights, normalised by the sum of the weights."""
+    periods = np.exp(rng.uniform(np.log(period[0]), np.log(period[1]), harmonics))
+    phases = rng.uniform(0, 2 * np.pi, harmonics)
+    weights = rng.uniform(0.3, 1.0, harmonics)
+    signal = sum(w * np.sin(2 * np.pi * times / p + ph) for w, p, ph in zip(weights, periods, phases))
+    return signal / weights.sum()
+
+
+@dataclass
+class SequencePlan:
+    """The motion, before rendering: joints (F, 4) and poses ``cam_T_instrument`` (F, 4, 4) metres."""
+
+    camera: PinholeCamera
+    instrument: Instrument
+    joints: np.ndarray
+    poses: np.ndarray
+    fps: float
+
+    def placed(self, k: int, instance_id: int = 1) -> PlacedInstrument:
+        return PlacedInstrument(self.instrument, self.joints[k], self.poses[k], instance_id)
+
+
+def _rotation_vector(v: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(v))
+    return np.eye(3) if angle == 0 else kin.rotation_about(v / angle, angle)
+
+
+def plan_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceConfig(),
+                  camera: PinholeCamera | None = None, instrument: Instrument | None = None) -> SequencePlan:
+    """Draw a start pose and smooth joint and pose trajectories around it."""
+    camera = camera or default_camera()
+    instrument = instrument or builtin_lnd()
+    scene_config = SceneConfig(tip_distance=config.tip_distance, border_rate=0.0, along_shaft_rate=0.0,
+                               inner_margin=0.25)
+    start = sample_placement(rng, camera, scene_config, instrument)
+    times = np.arange(config.n_frames) / config.fps
+    sig = lambda: smooth_signal(rng, times, config.period, config.harmonics)  # noqa: E731
+    limits = instrument.limits
+    joints = np.empty((config.n_frames, 4))
+    for j in range(3):
+        joints[:, j] = start.joints[j] + config.joint_amplitude[j] * sig()
+    mid, half = (config.opening_max + config.opening_min) / 2, (config.opening_max - config.opening_min) / 2
+    joints[:, 3] = mid + half * sig()
+    joints = np.clip(joints, limits.lower, limits.upper)
+    pivot = start.tips_in_camera().mean(axis=0)
+    rot = np.stack([config.rotation_amplitude * sig() for _ in range(3)], axis=1)
+    trans = np.stack([config.translation_amplitude * sig() for _ in range(3)], axis=1)
+    poses = np.empty((config.n_frames, 4, 4))
+    for k in range(config.n_frames):
+        r = _rotation_vector(rot[k])
+        about_pivot = kin.transform(r, pivot - r @ pivot + trans[k])
+        poses[k] = about_pivot @ start.cam_T_instrument
+    return SequencePlan(camera, instrument, joints, poses, config.fps)
+
+
+@dataclass
+class SimSequence:
+    """A rendered sequence with its ground truth (see the module docstring for shapes)."""
+
+    camera: PinholeCamera
+    fps: float
+    labels: np.ndarray
+    jaws: np.ndarray
+    tips: np.ndarray
+    tips_3d: np.ndarray
+    tips_inside: np.ndarray
+    tips_occluded: np.ndarray
+    joints: np.ndarray
+    poses: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def frames(self):
+        """``(frame number, labels)`` pairs, what :func:`tooltipnet.downstream.tracking.track_masks` takes."""
+        return ((k, self.labels[k]) for k in range(len(self)))
+
+
+def render_plan(plan: SequencePlan, renderer: Renderer | None = None, progress: bool = False) -> SimSequence:
+    from tqdm import tqdm
+
+    renderer = renderer or default_renderer()
+    n = len(plan.joints)
+    h, w = plan.camera.height, plan.camera.width
+    labels, jaws = np.zeros((n, h, w), np.uint8), np.zeros((n, h, w), np.uint8)
+    tips, tips_3d = np.zeros((n, 2, 2)), np.zeros((n, 2, 3))
+    inside, occluded = np.zeros((n, 2), bool), np.zeros((n, 2), bool)
+    for k in tqdm(range(n), desc="render", unit="frame", disable=not progress):
+        res = renderer.render(Scene(plan.camera, [plan.placed(k)]))
+        labels[k], jaws[k] = res.labels, res.jaws
+        tips[k], tips_3d[k] = res.tips[0], res.tips_3d[0]
+        inside[k], occluded[k] = res.tips_inside[0], res.tips_occluded[0]
+    return SimSequence(plan.camera, plan.fps, labels, jaws, tips, tips_3d, inside, occluded, plan.joints,
+                       plan.poses, {"camera": plan.camera.to_dict(), "instrument": plan.instrument.name})
+
+
+def render_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceConfig(),
+                    camera: PinholeCamera | None = None, instrument: Instrument | None = None,
+                    renderer: Renderer | None = None, progress: bool = False) -> SimSequence:
+    """Plan and render one smooth sequence."""
+    seq = render_plan(plan_sequence(rng, config, camera, instrument), renderer, progress)
+    seq.meta["config"] = config.to_dict()
+    return seq
+
+
+def write_sequence(out_dir: str | Path, seq: SimSequence) -> Path:
+    """Write ``masks/NNNNNN.png`` (part labels), ``ground_truth.csv`` (frame, tip, x, y, X/Y/Z metres, inside,
+    occluded) and ``sequence.json`` (camera, fps, joints, poses), each atomically."""
+    import csv
+    import io
+    import json
+
+    from tooltipnet.io.atomic import write_text_atomic
+    from tooltipnet.io.masks import write_mask
+
+    out = Path(out_dir)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    for k in range(len(seq)):
+        write_mask(out / "masks" / f"{k:06d}.png", seq.labels[k])
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["frame", "tip", "x", "y", "X_m", "Y_m", "Z_m", "inside", "occluded"])
+    for k in range(len(seq)):
+        for t in range(2):
+            writer.writerow([k, t + 1, f"{seq.tips[k, t, 0]:.4f}", f"{seq.tips[k, t, 1]:.4f}",
+                             *(f"{v:.7f}" for v in seq.tips_3d[k, t]), int(seq.tips_inside[k, t]),
+                             int(seq.tips_occluded[k, t])])
+    write_text_atomic(out / "ground_truth.csv", buf.getvalue())
+    meta = dict(seq.meta, fps=seq.fps, joints=np.round(seq.joints, 9).tolist(),
+                cam_T_instrument=np.round(seq.poses, 9).tolist())
+    write_text_atomic(out / "sequence.json", json.dumps(meta, indent=1) + "\n")
+    return out

@@ -1,0 +1,70 @@
+"""Simulated sequences and stereo pairs: smooth motion, ground truth that matches the masks, known 3D tips."""
+
+import numpy as np
+import pytest
+
+from tooltipnet.downstream.stereo import triangulate_tips
+from tooltipnet.downstream.tracking import count_swaps, track_masks
+from tooltipnet.eval.metrics import frame_rmse
+from tooltipnet.labels import Jaw, Part
+from tooltipnet.prediction import TipPrediction
+from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence, write_sequence
+from tooltipnet.sim.stereo import endoscope_rig, sample_stereo
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    return render_sequence(np.random.default_rng(0), SequenceConfig(n_frames=40), camera=default_camera(200, 160, 260))
+
+
+def test_sequence_is_smooth_and_tips_sit_on_their_jaws(sequence):
+    assert sequence.labels.shape == (40, 160, 200)
+    step = np.linalg.norm(np.diff(sequence.tips, axis=0), axis=-1)
+    assert step.max() < 6.0  # px per frame at 30 fps: smooth motion, no jumps
+    accel = np.linalg.norm(np.diff(sequence.tips, n=2, axis=0), axis=-1)
+    assert accel.max() < 1.0
+    assert sequence.tips_inside.mean() > 0.9
+    # Each visible, unoccluded tip lies on (or a pixel from) its own jaw in the rendered jaw map.
+    for k in range(0, 40, 5):
+        for t in range(2):
+            if not sequence.tips_inside[k, t] or sequence.tips_occluded[k, t]:
+                continue
+            x, y = np.round(sequence.tips[k, t]).astype(int)
+            window = sequence.jaws[k, max(0, y - 2):y + 3, max(0, x - 2):x + 3]
+            assert (window == Jaw.JAW1 + t).any()
+    assert (sequence.labels == Part.GRIPPER).any(axis=(1, 2)).all()
+
+
+def test_noisy_detector_on_a_sequence_tracks_without_swaps(sequence):
+    rng = np.random.default_rng(1)
+
+    def detector(labels, k=iter(range(len(sequence)))):
+        tips = sequence.tips[next(k)] + rng.normal(0, 1.5, (2, 2))
+        return TipPrediction(tips[::-1] if rng.random() < 0.5 else tips)
+
+    (tr,), _ = track_masks(sequence.frames(), detector)
+    assert count_swaps(tr.tips, sequence.tips) == 0
+    assert np.nanmean(frame_rmse(tr.tips, sequence.tips)) < np.nanmean(frame_rmse(tr.associated, sequence.tips))
+
+
+def test_write_sequence(tmp_path, sequence):
+    from tooltipnet.io.masks import read_mask
+
+    out = write_sequence(tmp_path / "seq", sequence)
+    assert len(list((out / "masks").glob("*.png"))) == 40
+    np.testing.assert_array_equal(read_mask(out / "masks" / "000007.png"), sequence.labels[7])
+    assert len((out / "ground_truth.csv").read_text().splitlines()) == 81
+
+
+@pytest.mark.parametrize("toe_in", [0.0, 3.0])
+def test_stereo_pair_triangulates_to_the_known_tips(toe_in):
+    rig = endoscope_rig(baseline=0.0045, toe_in_deg=toe_in, camera=default_camera(200, 160, 260))
+    assert rig.baseline == pytest.approx(0.0045)
+    sample = sample_stereo(np.random.default_rng(2), rig)
+    # The same point appears further left in the right view (positive disparity) on a parallel rig.
+    if toe_in == 0.0:
+        assert (sample.left_tips[:, 0] > sample.right_tips[:, 0]).all()
+        np.testing.assert_allclose(sample.left_tips[:, 1], sample.right_tips[:, 1], atol=1e-9)
+    res = triangulate_tips(rig.calibration(), sample.left_tips, sample.right_tips)
+    np.testing.assert_allclose(res.points, sample.tips_3d_mm, atol=1e-6)
+    assert 30 < sample.tips_3d_mm[:, 2].min() < 130

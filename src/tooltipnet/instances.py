@@ -1,0 +1,811 @@
+"""Split a part-level mask into instruments and find each instrument's tips.
+
+A frame may hold no instrument, one, or several (SurgPose has PSM1 and PSM3 in one view), and real masks add
+specks and breaks. The splitter works on *pieces*: the 8-connected components of each part label. An instrument
+is a shaft (one or more collinear shaft pieces: a shaft crossed by another instrument shows as two pieces on one
+line), the wrist piece that meets the shaft's free end, and the gripper pieces that meet that wrist. Pieces that
+join nothing with a shaft form instruments of their own when they are large enough (a shaft hidden or out of
+view), otherwise they are specks and are dropped.
+
+Each instrument gets a *case*, a status word of :mod:`tooltipnet.prediction`:
+
+* ``ok`` — shaft (or none visible), wrist and gripper;
+* ``no_gripper`` / ``shaft_only`` — nothing to find a tip on (``shaft_only``: no wrist either, e.g. an instrument
+  cut by the border so that only its shaft shows);
+* ``no_wrist`` — a gripper that meets no wrist; the detector is still run, since the gripper's shape alone can
+  place the tips, and the case stays on the result;
+* ``instruments_inseparable`` — pieces that two instruments share and that cannot be told apart (two wrists on
+  one shaft, one gripper on two wrists); no tips are invented for them.
+
+Instances are numbered 1..K within a frame in the order their shaft enters the image, clockwise round the border
+from the top-left corner, so the same scene gives the same ids. Shapes: label maps ``(H, W)`` uint8 in
+:class:`tooltipnet.labels.Part`; points ``(x, y)`` in the project's pixel convention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from tooltipnet.coords import inside_image
+from tooltipnet.labels import Part
+from tooltipnet.prediction import (
+    INSEPARABLE,
+    NO_GRIPPER,
+    NO_WRIST,
+    OK,
+    SHAFT_ONLY,
+    TIPS_OUTSIDE,
+    TipPrediction,
+)
+
+#: The detector raised instead of answering; the instance gets no tip and the message is kept.
+DETECTOR_FAILED = "detector_failed"
+
+#: Frame-level cases: what the splitter met in the frame as a whole.
+FRAME_EMPTY = "empty"
+FRAME_SINGLE = "single"
+FRAME_SEPARATE = "separate"  # several instruments, none touching another
+FRAME_OVERLAPPING = "overlapping"  # instruments touch or cross and were told apart
+FRAME_INSEPARABLE = "inseparable"  # at least one group of pieces could not be told apart
+
+Detector = Callable[[np.ndarray], TipPrediction]
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Thresholds of the splitter, relative to the instrument width ``w`` (:func:`instrument_width_px`)."""
+
+    min_piece_area: float = 0.04  # pieces smaller than this (in w**2) are fragments: they follow what they touch
+    min_instance_area: float = 0.4  # a group with no shaft smaller than this (in w**2) is a speck
+    lone_shaft_area: float = 2.0  # ... and so is a shaft piece alone, off the border, smaller than this
+    shaft_line_tolerance: float = 0.25  # a shaft piece lies on another's line within half-width + this * w
+    shaft_angle_tolerance_deg: float = 15.0
+    gap_filled_share: float = 0.8  # between two pieces of one shaft the mask must hold this share (an occluder)
+    free_end_reach: float = 0.75  # a wrist meets a shaft's free end within this * w of it, along the axis
+    orphan_reach: float = 0.75  # a gripper meeting no wrist joins the nearest instrument within this * w
+    shared_contact_share: float = 0.3  # a piece touching two instruments this evenly is shared by both
+    max_pieces: int = 64  # more large pieces than this is not a mask of instruments: one inseparable answer
+
+
+@dataclass
+class Instance:
+    """One instrument of a frame: ``instance_id`` (1..K), its pixels ``mask`` (H, W) bool, ``labels`` (H, W) the
+    frame's labels on those pixels and 0 elsewhere, ``entry`` (2,) where its shaft meets the border (NaN if it
+    does not), ``case`` (a status word, see the module) and ``note`` saying why."""
+
+    instance_id: int
+    mask: np.ndarray
+    labels: np.ndarray
+    entry: np.ndarray
+    case: str
+    note: str = ""
+
+    @property
+    def parts(self) -> set[Part]:
+        return {Part(int(v)) for v in np.unique(self.labels) if v > 0}
+
+    @property
+    def area(self) -> int:
+        return int(self.mask.sum())
+
+
+@dataclass
+class InstanceSplit:
+    """The instruments of a frame, ordered by id, the frame-level ``case`` and the specks dropped (pixels)."""
+
+    instances: list[Instance]
+    case: str
+    dropped_px: int = 0
+
+
+@dataclass
+class InstanceResult:
+    """The answer for one instrument: the splitter's ``instance`` and the detector's ``prediction`` (whose
+    ``instance_id`` matches). ``status`` is the case where the splitter refused to answer, else the prediction's."""
+
+    instance: Instance
+    prediction: TipPrediction
+    note: str = ""
+
+    @property
+    def instance_id(self) -> int:
+        return self.instance.instance_id
+
+    @property
+    def status(self) -> str:
+        return self.prediction.status
+
+    @property
+    def case(self) -> str:
+        return self.instance.case
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Pieces
+
+
+@dataclass
+class _Piece:
+    index: int
+    part: int
+    rows: np.ndarray
+    cols: np.ndarray
+    owner: int = -1  # index of the instrument group, -1 = none yet
+
+    @property
+    def area(self) -> int:
+        return int(self.rows.size)
+
+    @property
+    def points(self) -> np.ndarray:
+        return np.stack([self.cols, self.rows], axis=1).astype(np.float64)
+
+
+@dataclass
+class _Axis:
+    centre: np.ndarray
+    direction: np.ndarray  # unit (2,)
+    half_width: float
+    t_min: float
+    t_max: float
+    elongation: float
+
+
+def _axis(points: np.ndarray) -> _Axis:
+    centre = points.mean(axis=0)
+    rel = points - centre
+    cov = rel.T @ rel / max(len(points), 1)
+    values, vectors = np.linalg.eigh(cov)
+    direction = vectors[:, 1]
+    normal = np.array([-direction[1], direction[0]])
+    t = rel @ direction
+    n = np.abs(rel @ normal)
+    elongation = float(np.sqrt(values[1] / max(values[0], 1e-9)))
+    return _Axis(centre, direction, float(np.percentile(n, 95)) + 0.5, float(t.min()), float(t.max()), elongation)
+
+
+def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray]:
+    """Connected components (8-connected) of each part: the pieces, and a map (H, W) int32 of piece index + 1."""
+    piece_map = np.zeros(labels.shape, np.int32)
+    pieces: list[_Piece] = []
+    for part in (Part.SHAFT, Part.WRIST, Part.GRIPPER):
+        count, comp = cv2.connectedComponents((labels == part).astype(np.uint8), connectivity=8)
+        for k in range(1, count):
+            rows, cols = np.nonzero(comp == k)
+            piece = _Piece(len(pieces), int(part), rows, cols)
+            pieces.append(piece)
+            piece_map[rows, cols] = piece.index + 1
+    return pieces, piece_map
+
+
+def _contacts(piece_map: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """Pixels where two pieces meet (8-neighbours): ``{(a, b): (n, 2) array of (row, col) on a's side}``."""
+    h, w = piece_map.shape
+    sides_a, sides_b, where_a, where_b = [], [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        c0a, c1a = max(0, -dc), w - max(0, dc)
+        c0b, c1b = max(0, dc), w - max(0, -dc)
+        a = piece_map[0:h - dr, c0a:c1a]
+        b = piece_map[dr:h, c0b:c1b]
+        rows, cols = np.nonzero((a > 0) & (b > 0) & (a != b))
+        sides_a.append(a[rows, cols])
+        sides_b.append(b[rows, cols])
+        where_a.append(np.stack([rows, cols + c0a], axis=1))
+        where_b.append(np.stack([rows + dr, cols + c0b], axis=1))
+    ids_a = np.concatenate(sides_a + sides_b).astype(np.int64) - 1
+    ids_b = np.concatenate(sides_b + sides_a).astype(np.int64) - 1
+    where = np.concatenate(where_a + where_b)
+    contacts: dict[tuple[int, int], np.ndarray] = {}
+    if ids_a.size == 0:
+        return contacts
+    key = ids_a * (int(piece_map.max()) + 1) + ids_b
+    order = np.argsort(key, kind="stable")
+    key, ids_a, ids_b, where = key[order], ids_a[order], ids_b[order], where[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], key.size]
+    for s0, s1 in zip(starts, ends):
+        contacts[(int(ids_a[s0]), int(ids_b[s0]))] = np.unique(where[s0:s1], axis=0)
+    return contacts
+
+
+def _neighbours(contacts: dict[tuple[int, int], np.ndarray]) -> dict[int, dict[int, int]]:
+    """``{piece: {touching piece: contact pixels}}``."""
+    index: dict[int, dict[int, int]] = {}
+    for (a, b), px in contacts.items():
+        index.setdefault(a, {})[b] = len(px)
+    return index
+
+
+def _border_perimeter(points: np.ndarray, size: tuple[int, int]) -> float:
+    """Position of a point on the border, clockwise from the top-left corner, in pixels along the perimeter."""
+    w, h = size
+    x, y = float(points[0]), float(points[1])
+    distances = (y, (w - 1) - x, (h - 1) - y, x)  # top, right, bottom, left
+    side = int(np.argmin(distances))
+    if side == 0:
+        return x
+    if side == 1:
+        return (w - 1) + y
+    if side == 2:
+        return (w - 1) + (h - 1) + ((w - 1) - x)
+    return 2 * (w - 1) + (h - 1) + ((h - 1) - y)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Splitting
+
+
+def _on_one_line(big: _Piece, small: _Piece, fg: np.ndarray, w: float, config: SplitConfig) -> bool:
+    """True where ``small`` continues ``big``'s shaft across something lying over it. A shaft enters the image
+    once, so two pieces that both reach the border are two instruments (e.g. two facing each other)."""
+    if _piece_on_border(big, fg.shape) and _piece_on_border(small, fg.shape):
+        return False
+    a = _axis(big.points)
+    pts = small.points
+    rel = pts - a.centre
+    normal = np.array([-a.direction[1], a.direction[0]])
+    offset = np.abs(rel @ normal)
+    if np.percentile(offset, 90) > a.half_width + config.shaft_line_tolerance * w:
+        return False
+    b = _axis(pts)
+    if b.elongation > 2.0 and small.area > (0.8 * w) ** 2:
+        cos = abs(float(a.direction @ b.direction))
+        if cos < np.cos(np.radians(config.shaft_angle_tolerance_deg)):
+            return False
+    # They must not overlap along the axis, and what lies between them must be instrument (the occluder).
+    t = rel @ a.direction
+    if t.min() > a.t_max:
+        gap = (a.t_max, float(t.min()))
+    elif t.max() < a.t_min:
+        gap = (float(t.max()), a.t_min)
+    else:
+        return False
+    samples = np.linspace(gap[0], gap[1], max(3, int(gap[1] - gap[0]) + 1))
+    offsets = np.linspace(-0.5, 0.5, 5) * a.half_width
+    filled = []
+    for s in samples:
+        for o in offsets:
+            x, y = a.centre + a.direction * s + normal * o
+            r, c = int(round(y)), int(round(x))
+            if 0 <= r < fg.shape[0] and 0 <= c < fg.shape[1]:
+                filled.append(bool(fg[r, c]))
+    return bool(filled) and float(np.mean(filled)) >= config.gap_filled_share
+
+
+@dataclass
+class _ShaftEnd:
+    """A shaft group's axis and which of its ends are free (not at the border): ``free`` holds ``"min"``,
+    ``"max"`` or both, naming the end of the axis coordinate ``t``."""
+
+    axis: _Axis
+    free: tuple[str, ...]
+
+
+def _shaft_ends(group_pieces: list[_Piece], shape: tuple[int, int]) -> _ShaftEnd:
+    """The free end of a shaft is the one away from where it enters the image; ends that an occluder makes in
+    the middle of a shaft are not free ends, since the shaft's pieces are taken together."""
+    points = np.concatenate([p.points for p in group_pieces])
+    ax = _axis(points)
+    h, w = shape
+    on_border = (points[:, 0] == 0) | (points[:, 1] == 0) | (points[:, 0] == w - 1) | (points[:, 1] == h - 1)
+    if not on_border.any():
+        return _ShaftEnd(ax, ("min", "max"))
+    t_border = float(np.median((points[on_border] - ax.centre) @ ax.direction))
+    return _ShaftEnd(ax, ("max",) if t_border - ax.t_min < ax.t_max - t_border else ("min",))
+
+
+def _free_end_scores(wp: _Piece, pieces: list[_Piece], contacts, neighbours: dict[int, int],
+                     ends: dict[int, _ShaftEnd], w: float, config: SplitConfig) -> dict[int, float]:
+    """How strongly a wrist piece meets each shaft group at the shaft's free end: contact pixels within reach of
+    the free end along the group's axis, plus a little for any contact."""
+    scores: dict[int, float] = {}
+    reach = config.free_end_reach * w
+    for b, n in neighbours.items():
+        sp = pieces[b]
+        if sp.part != Part.SHAFT or sp.owner < 0:
+            continue
+        end = ends[sp.owner]
+        px = contacts[(wp.index, b)][:, ::-1].astype(np.float64)
+        t = (px - end.axis.centre) @ end.axis.direction
+        at_end = np.zeros(t.shape, bool)
+        if "max" in end.free:
+            at_end |= t > end.axis.t_max - reach
+        if "min" in end.free:
+            at_end |= t < end.axis.t_min + reach
+        scores[sp.owner] = scores.get(sp.owner, 0.0) + float(at_end.sum()) + 0.1 * n
+    return scores
+
+
+def _split_by_nearest_shaft(wp: _Piece, groups: list[int], pieces: list[_Piece], shape: tuple[int, int]
+                            ) -> list[tuple[_Piece, int]]:
+    """Split a wrist piece's pixels by which shaft group's pixels lie nearest."""
+    from scipy import ndimage
+
+    distances = []
+    for g in groups:
+        shaft = np.ones(shape, bool)
+        for p in pieces:
+            if p.part == Part.SHAFT and p.owner == g:
+                shaft[p.rows, p.cols] = False
+        distances.append(ndimage.distance_transform_edt(shaft)[wp.rows, wp.cols])
+    nearest = np.argmin(np.stack(distances), axis=0)
+    out = []
+    for k, g in enumerate(groups):
+        sel = nearest == k
+        if sel.any():
+            out.append((_Piece(-1, wp.part, wp.rows[sel], wp.cols[sel]), g))
+    return out
+
+
+def _ridge_half_width(shape: tuple[int, int], pieces: list[_Piece]) -> float:
+    """Half the width of a band-like region: the median distance-to-background on its ridge (the pixels whose
+    distance is a local maximum), which a crossing of two bands does not inflate the way the maximum would."""
+    region = np.zeros(shape, np.uint8)
+    for p in pieces:
+        region[p.rows, p.cols] = 1
+    dist = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    ridge = (dist > 1.0) & (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8)))
+    return float(np.median(dist[ridge])) if ridge.any() else float(dist.max())
+
+
+def _half_line_length(start: np.ndarray, direction: np.ndarray, shape: tuple[int, int]) -> float:
+    h, w = shape
+    best = np.inf
+    for d, lo, hi, s in ((direction[0], -0.5, w - 0.5, start[0]), (direction[1], -0.5, h - 0.5, start[1])):
+        if abs(d) < 1e-9:
+            continue
+        for bound in (lo, hi):
+            t = (bound - s) / d
+            if t > 0:
+                best = min(best, t)
+    return float(best) if np.isfinite(best) else 0.0
+
+
+def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], contacts, shape: tuple[int, int],
+                           config: SplitConfig, min_fill: float = 0.7):
+    """Cut shaft pixels that two or more instruments share into one straight strip per wrist.
+
+    Each wrist meets its shaft's free end; from the middle of that contact the shaft runs in the direction, of
+    those pointing away from the wrist, along which a strip of the shaft's width is best filled with shaft
+    pixels. Shaft pixels go to the strip whose centre line is nearest, and those inside two strips (where the
+    shafts cross) to both. ``None`` where a strip is not filled to
+    ``min_fill`` (the shape is not straight shafts) or a wrist does not touch the shaft."""
+    if not shaft_pieces:
+        return None
+    points = np.concatenate([p.points for p in shaft_pieces])
+    ridge_half_width = max(1.0, _ridge_half_width(shape, shaft_pieces))
+    lines = []
+    for wp in wrists:
+        # Shafts running side by side widen the ridge; the wrist's own width bounds the shaft's (the LND's wrist
+        # is 6 mm across, its shaft 8.36 mm: a half-width of 0.7 wrist widths, 0.75 leaves room for perspective).
+        wrist_width = _ridge_half_width(shape, [wp]) * 2.0
+        half_width = max(1.0, min(ridge_half_width, 0.75 * wrist_width))
+        touch = [contacts[(sp.index, wp.index)] for sp in shaft_pieces if (sp.index, wp.index) in contacts]
+        if not touch:
+            return None
+        contact = np.concatenate(touch)[:, ::-1].astype(np.float64).mean(axis=0)
+        away = contact - wp.points.mean(axis=0)
+        away_angle = float(np.arctan2(away[1], away[0]))
+        # The wrist's own axis breaks ties (shafts side by side fill many strips equally well).
+        wrist_axis = _axis(wp.points).direction
+        angles = away_angle + np.radians(np.arange(-88, 89, 2))
+        fills = []
+        for angle in angles:
+            d = np.array([np.cos(angle), np.sin(angle)])
+            rel = points - contact
+            t = rel @ d
+            offset = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
+            count = np.count_nonzero((t >= 0) & (offset <= half_width))
+            length = _half_line_length(contact, d, shape)
+            fills.append(count / max(1.0, length * 2 * half_width))
+        fills = np.array(fills)
+        near_best = np.flatnonzero(fills >= fills.max() - 0.02)
+        alignment = [abs(np.cos(angles[i]) * wrist_axis[0] + np.sin(angles[i]) * wrist_axis[1]) for i in near_best]
+        pick = int(near_best[int(np.argmax(alignment))])
+        best = (float(fills[pick]), np.array([np.cos(angles[pick]), np.sin(angles[pick])]))
+        if best[0] < min_fill:
+            return None
+        lines.append((contact, best[1], half_width))
+    distances = []
+    for contact, d, _ in lines:
+        rel = points - contact
+        offset = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
+        behind = np.clip(-(rel @ d), 0, None)  # beyond the free end the distance grows again
+        distances.append(np.hypot(offset, behind))
+    distances = np.stack(distances)
+    nearest = np.argmin(distances, axis=0)
+    rows, cols = points[:, 1].astype(np.intp), points[:, 0].astype(np.intp)
+    # Where the strips cross, the pixels belong to both shafts (the nearer one hides the other there).
+    out = []
+    for k, (_, _, half_width) in enumerate(lines):
+        mine = (nearest == k) | (distances[k] <= half_width + 1.0)
+        out.append((rows[mine], cols[mine]))
+    return out
+
+
+def _piece_on_border(piece: _Piece, shape: tuple[int, int]) -> bool:
+    h, w = shape
+    return bool((piece.rows == 0).any() or (piece.rows == h - 1).any() or (piece.cols == 0).any()
+                or (piece.cols == w - 1).any())
+
+
+class _UnionFind:
+    def __init__(self, n: int):
+        self.parent = list(range(n))
+
+    def find(self, i: int) -> int:
+        while self.parent[i] != i:
+            self.parent[i] = self.parent[self.parent[i]]
+            i = self.parent[i]
+        return i
+
+    def union(self, i: int, j: int) -> None:
+        self.parent[self.find(i)] = self.find(j)
+
+
+def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> InstanceSplit:
+    """Split a frame's label map ``(H, W)`` into instruments (see the module docstring). Never raises on a mask
+    of valid labels; an empty mask gives no instance."""
+    from tooltipnet.sim.flaws import instrument_width_px
+
+    config = config or SplitConfig()
+    labels = np.asarray(labels, dtype=np.uint8)
+    h, w_img = labels.shape
+    fg = labels > 0
+    if not fg.any():
+        return InstanceSplit([], FRAME_EMPTY)
+    w = max(2.0, instrument_width_px(labels))
+    pieces, piece_map = _pieces(labels)
+    contacts = _contacts(piece_map)
+    min_piece = config.min_piece_area * w * w
+
+    neighbour_index = _neighbours(contacts)
+
+    def touching(i: int) -> dict[int, int]:
+        return neighbour_index.get(i, {})
+
+    if sum(p.area >= min_piece for p in pieces) > config.max_pieces:
+        mask = fg.copy()
+        inst = Instance(1, mask, labels.copy(), _entry_point(labels, mask), INSEPARABLE,
+                        f"mask too fragmented to split ({len(pieces)} pieces)")
+        return InstanceSplit([inst], FRAME_INSEPARABLE)
+
+    # Fragments (tiny pieces, e.g. a sliver left by a part-border error) join the big piece they touch most.
+    big = [p for p in pieces if p.area >= min_piece]
+    fragment_of: dict[int, int] = {}
+    for p in pieces:
+        if p.area >= min_piece:
+            continue
+        neighbours = {b: n for b, n in touching(p.index).items() if pieces[b].area >= min_piece}
+        if neighbours:
+            fragment_of[p.index] = max(neighbours, key=neighbours.get)
+
+    # Shafts: collinear shaft pieces joined across what lies over them.
+    shafts = sorted([p for p in big if p.part == Part.SHAFT], key=lambda p: -p.area)
+    uf = _UnionFind(len(pieces))
+    for i, a in enumerate(shafts):
+        for b in shafts[i + 1:]:
+            if uf.find(a.index) != uf.find(b.index) and _on_one_line(a, b, fg, w, config):
+                uf.union(b.index, a.index)
+    groups: dict[int, list[_Piece]] = {}
+    for p in shafts:
+        groups.setdefault(uf.find(p.index), []).append(p)
+    group_ids = list(groups)
+    for g, root in enumerate(group_ids):
+        for p in groups[root]:
+            p.owner = g
+    notes: dict[int, list[str]] = {g: [] for g in range(len(group_ids))}
+    shared: set[int] = set()
+
+    # Wrists: to the shaft whose free end they meet (not a shaft they lie across). A wrist piece that meets the
+    # free ends of two shafts about equally is two wrists run together: its pixels go to the nearer shaft.
+    ends = {g: _shaft_ends(groups[root], labels.shape) for g, root in enumerate(group_ids)}
+    wrists = [p for p in big if p.part == Part.WRIST]
+    wrists_of: dict[int, list[_Piece]] = {}
+    unowned_wrists = []
+    split_any = False
+    for wp in wrists:
+        scores = _free_end_scores(wp, pieces, contacts, touching(wp.index), ends, w, config)
+        if not scores:
+            unowned_wrists.append(wp)
+            continue
+        ranked = sorted(scores.items(), key=lambda kv: -kv[1])
+        if len(ranked) > 1 and ranked[1][1] >= config.shared_contact_share * ranked[0][1] \
+                and ranked[1][1] >= 0.1 * w:
+            for part_piece, g in _split_by_nearest_shaft(wp, [g for g, _ in ranked], pieces, labels.shape):
+                part_piece.index = len(pieces)
+                part_piece.owner = g
+                pieces.append(part_piece)
+                big.append(part_piece)
+                piece_map[part_piece.rows, part_piece.cols] = part_piece.index + 1
+                wrists_of.setdefault(g, []).append(part_piece)
+                notes[g].append("wrist run together with another instrument's, split by the nearer shaft")
+            big.remove(wp)
+            wp.rows, wp.cols, wp.owner = wp.rows[:0], wp.cols[:0], -2
+            split_any = True
+            continue
+        best = ranked[0][0]
+        wp.owner = best
+        wrists_of.setdefault(best, []).append(wp)
+    if split_any:
+        contacts = _contacts(piece_map)
+        neighbour_index = _neighbours(contacts)
+    n_shaft_groups = len(group_ids)
+    resplit = False
+    for g, ws in list(wrists_of.items()):
+        # Two wrist pieces on one shaft are one wrist broken by something lying over it when instrument fills the
+        # gap between them; with background between them they are two instruments whose shafts run together
+        # (crossing shafts share the shaft label, so they form one piece): try to cut it into straight strips.
+        apart = any(_background_between(a, b, fg) > 0.5 for i, a in enumerate(ws) for b in ws[i + 1:])
+        if not apart:
+            continue
+        shaft_pieces = [p for p in pieces if p.part == Part.SHAFT and p.owner == g]
+        strips = _split_shaft_by_wrists(shaft_pieces, ws, contacts, labels.shape, config)
+        if strips is None:
+            shared.add(g)
+            notes[g].append(f"{len(ws)} wrists meet one shaft that cannot be cut into straight shafts")
+            continue
+        for p in shaft_pieces:
+            p.rows, p.cols, p.owner = p.rows[:0], p.cols[:0], -2
+        for k, (wp, (rows, cols)) in enumerate(zip(ws, strips)):
+            owner = g if k == 0 else n_shaft_groups
+            if k:
+                n_shaft_groups += 1
+                notes[owner] = []
+            notes[owner].append("shaft crosses another instrument's shaft")
+            strip = _Piece(len(pieces), int(Part.SHAFT), rows, cols, owner)
+            pieces.append(strip)
+            piece_map[rows, cols] = strip.index + 1
+            wp.owner = owner
+        resplit = True
+    if resplit:
+        big = [p for p in pieces if p.area >= min_piece and p.owner != -2]
+        contacts = _contacts(piece_map)
+        neighbour_index = _neighbours(contacts)
+
+    # Wrists with no shaft, and grippers with neither, start groups of their own (joined by adjacency below).
+    n_groups = n_shaft_groups
+    for wp in unowned_wrists:
+        wp.owner = n_groups
+        notes[n_groups] = ["no shaft in view"]
+        n_groups += 1
+
+    # Grippers: to the wrist they touch most; else to a gripper already placed; else the nearest instrument.
+    grippers = [p for p in big if p.part == Part.GRIPPER]
+    pending = list(grippers)
+    for _ in range(len(grippers) + 1):
+        progressed = False
+        for gp in list(pending):
+            scores = {}
+            wrist_scores = {}
+            for b, n in touching(gp.index).items():
+                other = pieces[b]
+                if other.owner < 0 or other.area < min_piece:
+                    continue
+                if other.part == Part.WRIST:
+                    wrist_scores[other.owner] = wrist_scores.get(other.owner, 0) + n
+                scores[other.owner] = scores.get(other.owner, 0) + n
+            use = wrist_scores or scores
+            if not use:
+                continue
+            best = max(use, key=use.get)
+            ranked = sorted(use.values(), reverse=True)
+            if wrist_scores and len(ranked) > 1 and ranked[1] >= config.shared_contact_share * ranked[0]:
+                for g in use:
+                    shared.add(g)
+                    notes.setdefault(g, []).append("a gripper piece meets two instruments' wrists")
+            gp.owner = best
+            pending.remove(gp)
+            progressed = True
+        if not progressed:
+            break
+    # Grippers that touch nothing placed: the nearest instrument within reach, else a group of their own.
+    placed = [p for p in big if p.owner >= 0]
+    for gp in pending:
+        best, best_d = -1, np.inf
+        for other in placed:
+            if other.part == Part.SHAFT:
+                continue
+            d = _piece_distance(gp, other)
+            if d < best_d:
+                best, best_d = other.owner, d
+        if best >= 0 and best_d <= config.orphan_reach * w:
+            gp.owner = best
+        else:
+            gp.owner = n_groups
+            notes[n_groups] = ["no shaft in view"]
+            n_groups += 1
+        placed.append(gp)
+    # Shaftless groups that touch each other are one instrument (a wrist and its gripper).
+    merge = _UnionFind(n_groups)
+    for (a, b), _px in contacts.items():
+        pa, pb = pieces[a], pieces[b]
+        if pa.owner >= n_shaft_groups and pb.owner >= n_shaft_groups:
+            merge.union(pa.owner, pb.owner)
+    for p in big:
+        if p.owner >= n_shaft_groups:
+            p.owner = merge.find(p.owner)
+    # Fragments follow their big piece; pieces still without an owner are specks.
+    for i, j in fragment_of.items():
+        pieces[i].owner = pieces[j].owner
+
+    owners = sorted({p.owner for p in pieces if p.owner >= 0})
+    instances: list[Instance] = []
+    dropped = 0
+    for g in owners:
+        members = [p for p in pieces if p.owner == g]
+        mask = np.zeros(labels.shape, bool)
+        for p in members:
+            mask[p.rows, p.cols] = True
+        parts = {p.part for p in members}
+        has_shaft = Part.SHAFT in parts
+        speck = not _touches_border(mask) and (
+            (not has_shaft and mask.sum() < config.min_instance_area * w * w)
+            # A shaft enters from the border; a lone shaft-labelled blob inside the image is a speck.
+            or (parts == {int(Part.SHAFT)} and mask.sum() < config.lone_shaft_area * w * w))
+        if speck:
+            dropped += int(mask.sum())
+            continue
+        inst_labels = np.where(mask, labels, 0).astype(np.uint8)
+        entry = _entry_point(inst_labels, mask)
+        note = "; ".join(notes.get(g, []))
+        if g in shared:
+            case = INSEPARABLE
+        elif Part.GRIPPER not in parts:
+            case = SHAFT_ONLY if Part.WRIST not in parts else NO_GRIPPER
+        elif Part.WRIST not in parts:
+            case = NO_WRIST
+        else:
+            case = OK
+        instances.append(Instance(0, mask, inst_labels, entry, case, note))
+    dropped += sum(p.area for p in pieces if p.owner < 0)
+
+    size = (w_img, h)
+    instances.sort(key=lambda inst: _order_key(inst, size))
+    for k, inst in enumerate(instances, start=1):
+        inst.instance_id = k
+    return InstanceSplit(instances, _frame_case(instances, labels), dropped)
+
+
+def _piece_distance(a: _Piece, b: _Piece) -> float:
+    pa, pb = a.points, b.points
+    if len(pa) > 400:
+        pa = pa[:: len(pa) // 400 + 1]
+    if len(pb) > 400:
+        pb = pb[:: len(pb) // 400 + 1]
+    return float(np.sqrt(np.min(np.sum((pa[:, None] - pb[None]) ** 2, axis=-1))))
+
+
+def _background_between(a: _Piece, b: _Piece, fg: np.ndarray) -> float:
+    """Share of background on the straight line between the centres of two pieces, off both pieces."""
+    start, end = a.points.mean(axis=0), b.points.mean(axis=0)
+    n = max(3, int(np.ceil(np.linalg.norm(end - start))) + 1)
+    line = start + (end - start) * np.linspace(0, 1, n)[:, None]
+    rows = np.clip(np.round(line[:, 1]).astype(int), 0, fg.shape[0] - 1)
+    cols = np.clip(np.round(line[:, 0]).astype(int), 0, fg.shape[1] - 1)
+    own = np.zeros(fg.shape, bool)
+    own[a.rows, a.cols] = True
+    own[b.rows, b.cols] = True
+    off = ~own[rows, cols]
+    if not off.any():
+        return 0.0
+    return float(np.mean(~fg[rows, cols][off]))
+
+
+def _touches_border(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+def _entry_point(inst_labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Where the shaft (else any part) meets the border: the median of those border pixels, NaN if none."""
+    h, w = mask.shape
+    for region in (inst_labels == Part.SHAFT, mask):
+        border = np.zeros_like(region)
+        border[0], border[-1], border[:, 0], border[:, -1] = region[0], region[-1], region[:, 0], region[:, -1]
+        rows, cols = np.nonzero(border)
+        if rows.size:
+            return np.array([np.median(cols), np.median(rows)], np.float64)
+    return np.full(2, np.nan)
+
+
+def _order_key(inst: Instance, size: tuple[int, int]) -> tuple[float, float]:
+    if np.isfinite(inst.entry).all():
+        return (0.0, _border_perimeter(inst.entry, size))
+    rows, cols = np.nonzero(inst.mask)
+    centre = np.array([cols.mean(), rows.mean()])
+    return (1.0, _border_perimeter(centre, size))
+
+
+def _frame_case(instances: list[Instance], labels: np.ndarray) -> str:
+    if not instances:
+        return FRAME_EMPTY
+    if any(inst.case == INSEPARABLE for inst in instances):
+        return FRAME_INSEPARABLE
+    if len(instances) == 1:
+        return FRAME_SINGLE
+    count, _ = cv2.connectedComponents(np.any([inst.mask for inst in instances], axis=0).astype(np.uint8),
+                                       connectivity=8)
+    return FRAME_SEPARATE if count - 1 >= len(instances) else FRAME_OVERLAPPING
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Tips per instrument
+
+
+def _near_border(points: np.ndarray, size: tuple[int, int], margin: float) -> np.ndarray:
+    w, h = size
+    x, y = points[..., 0], points[..., 1]
+    return (x < margin - 0.5) | (y < margin - 0.5) | (x > w - 0.5 - margin) | (y > h - 0.5 - margin)
+
+
+def detect_instance(instance: Instance, detector: Detector, border_margin_px: float = 1.5) -> InstanceResult:
+    """Run ``detector`` on the mask holding only ``instance`` and check its answer.
+
+    No tip is asked for where the splitter met ``no_gripper``, ``shaft_only`` or ``instruments_inseparable``.
+    An answer is turned into ``tips_outside`` where a tip lies off the image, or on its border while the gripper
+    runs off the image there (the real tip is then beyond the frame). A detector that raises gives
+    ``detector_failed`` with its message in ``note``; nothing here raises."""
+    size = (instance.mask.shape[1], instance.mask.shape[0])
+    if instance.case in (NO_GRIPPER, SHAFT_ONLY, INSEPARABLE):
+        return InstanceResult(instance, TipPrediction.no_answer(instance.case, instance.instance_id), instance.note)
+    try:
+        prediction = detector(instance.labels)
+    except Exception as exc:  # noqa: BLE001 - a per-instrument failure must not lose the other instruments
+        message = " ".join(str(exc).split()) or type(exc).__name__
+        return InstanceResult(instance, TipPrediction.no_answer(DETECTOR_FAILED, instance.instance_id), message)
+    if not isinstance(prediction, TipPrediction):
+        return InstanceResult(instance, TipPrediction.no_answer(DETECTOR_FAILED, instance.instance_id),
+                              f"detector returned {type(prediction).__name__}, not a TipPrediction")
+    prediction = TipPrediction(prediction.tips.copy(), prediction.confidence.copy(), prediction.status,
+                               instance.instance_id)
+    if prediction.answered:
+        gripper = instance.labels == Part.GRIPPER
+        cut_by_border = _touches_border(gripper)
+        outside = ~inside_image(prediction.tips, size)
+        on_edge = _near_border(prediction.tips, size, border_margin_px) & cut_by_border
+        if outside.any() or on_edge.any():
+            note = "a tip lies off the image" if outside.any() else "the gripper runs off the image at a tip"
+            return InstanceResult(instance, TipPrediction.no_answer(TIPS_OUTSIDE, instance.instance_id), note)
+    return InstanceResult(instance, prediction, instance.note)
+
+
+def detect_instances(labels: np.ndarray, detector: Detector, config: SplitConfig | None = None
+                     ) -> tuple[InstanceSplit, list[InstanceResult]]:
+    """Split ``labels`` ``(H, W)`` into instruments and detect each one's tips: the split and one result per
+    instrument, in id order. An empty frame gives no result."""
+    split = split_instruments(labels, config)
+    return split, [detect_instance(inst, detector) for inst in split.instances]
+
+
+def match_instances(results: list[InstanceResult], true_tips: np.ndarray) -> list[tuple[int, int]]:
+    """Pair predicted instruments with true ones for evaluation: ``true_tips`` (K, 2, 2); returns
+    ``(result index, true index)`` pairs, greedily by the smallest RMSE (best tip pairing), unanswered results
+    matched by the distance of their mask to the true tips."""
+    from tooltipnet.eval.metrics import frame_rmse
+
+    true_tips = np.asarray(true_tips, np.float64).reshape(-1, 2, 2)
+    costs = np.full((len(results), len(true_tips)), np.inf)
+    for i, res in enumerate(results):
+        for j, t in enumerate(true_tips):
+            if res.prediction.answered:
+                costs[i, j] = float(frame_rmse(res.prediction.tips[None], t[None])[0])
+            else:
+                rows, cols = np.nonzero(res.instance.mask)
+                if rows.size and np.isfinite(t).all():
+                    pts = np.stack([cols, rows], axis=1)[:: max(1, rows.size // 2000)]
+                    costs[i, j] = 1e6 + float(np.min(np.linalg.norm(pts[:, None] - t[None], axis=-1)))
+    pairs: list[tuple[int, int]] = []
+    used_i: set[int] = set()
+    used_j: set[int] = set()
+    order = np.dstack(np.unravel_index(np.argsort(costs, axis=None), costs.shape))[0] if costs.size else []
+    for i, j in order:
+        if i in used_i or j in used_j or not np.isfinite(costs[i, j]):
+            continue
+        pairs.append((int(i), int(j)))
+        used_i.add(int(i))
+        used_j.add(int(j))
+    return pairs

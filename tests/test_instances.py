@@ -1,0 +1,210 @@
+"""Splitting a frame into instruments and detecting each one's tips; bad input answers per instrument."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from tooltipnet.errors import TooltipnetError
+from tooltipnet.eval.metrics import frame_rmse
+from tooltipnet.instances import (
+    DETECTOR_FAILED,
+    FRAME_EMPTY,
+    FRAME_INSEPARABLE,
+    FRAME_OVERLAPPING,
+    FRAME_SEPARATE,
+    FRAME_SINGLE,
+    detect_instances,
+    match_instances,
+    split_instruments,
+)
+from tooltipnet.labels import Part
+from tooltipnet.prediction import INSEPARABLE, NO_GRIPPER, NO_WRIST, OK, SHAFT_ONLY, TIPS_OUTSIDE, TipPrediction
+from tooltipnet.sim.flaws import find_jaws, make_realistic
+from tooltipnet.sim.multi import InstrumentSpec, compose_instruments, drawn_instrument, render_instruments
+
+SIZE = (320, 256)
+
+
+def far_end_detector(labels: np.ndarray) -> TipPrediction:
+    """A small geometric detector for the tests: the centre of each jaw's far end from the pivot."""
+    jaws = find_jaws(labels)
+    if jaws is None:
+        return TipPrediction.no_answer(NO_GRIPPER)
+    tips = np.array(jaws.tips if len(jaws.tips) == 2 else jaws.tips * 2)
+    return TipPrediction(tips, np.ones(2))
+
+
+def _rmse(pred: TipPrediction, true: np.ndarray) -> float:
+    return float(frame_rmse(pred.tips[None], np.asarray(true)[None])[0])
+
+
+def test_empty_frame_has_no_instance():
+    split, results = detect_instances(np.zeros((32, 32), np.uint8), far_end_detector)
+    assert split.case == FRAME_EMPTY and results == []
+
+
+def test_one_instrument_is_one_instance_with_its_tips():
+    inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_angle=0.4, shaft_width=36)
+    split, results = detect_instances(inst.labels, far_end_detector)
+    assert split.case == FRAME_SINGLE
+    assert [r.instance_id for r in results] == [1]
+    assert results[0].case == OK and results[0].status == OK
+    assert _rmse(results[0].prediction, inst.tips) < 2.5
+
+
+def test_specks_are_dropped_not_counted_as_instruments():
+    inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_angle=0.4, shaft_width=36)
+    labels = inst.labels.copy()
+    labels[20:24, 280:284] = Part.GRIPPER
+    labels[230:233, 40:43] = Part.WRIST
+    split = split_instruments(labels)
+    assert len(split.instances) == 1 and split.dropped_px == 16 + 9
+
+
+def test_two_separate_drawn_instruments_get_their_own_tips_and_stable_ids():
+    left = drawn_instrument(SIZE, pivot=(110, 150), shaft_angle=-0.3, shaft_width=30, opening=0.5)
+    right = drawn_instrument(SIZE, pivot=(220, 110), shaft_angle=np.pi + 0.4, shaft_width=30, opening=0.8)
+    frame = compose_instruments([left.labels, right.labels])
+    split, results = detect_instances(frame, far_end_detector)
+    assert split.case == FRAME_SEPARATE and len(results) == 2
+    # Ids follow the entry point clockwise from the top-left corner: the right edge comes before the left one.
+    assert results[0].instance.entry[0] > results[1].instance.entry[0]
+    for result, truth in zip(results, (right, left)):
+        assert result.status == OK
+        assert _rmse(result.prediction, truth.tips) < 2.5
+    # The same frame, mirrored in the order it was composed, gives the same ids.
+    again = split_instruments(compose_instruments([right.labels, left.labels]))
+    assert [i.entry.tolist() for i in again.instances] == [i.instance.entry.tolist() for i in results]
+
+
+def _assert_split_into(frame, truths, case):
+    split, results = detect_instances(frame, far_end_detector)
+    assert split.case == case and len(results) == len(truths)
+    pairs = match_instances(results, np.stack([t.tips for t in truths]))
+    assert sorted(j for _, j in pairs) == list(range(len(truths)))
+    for i, j in pairs:
+        assert results[i].status == OK
+        assert _rmse(results[i].prediction, truths[j].tips) < 2.5
+    return results
+
+
+def test_a_shaft_cut_in_two_by_another_instruments_wrist_stays_one_instrument():
+    under = drawn_instrument(SIZE, pivot=(230, 150), shaft_angle=0.0, shaft_width=30, opening=0.5)
+    over = drawn_instrument(SIZE, pivot=(140, 190), shaft_angle=-np.pi / 2, shaft_width=30, opening=0.6)
+    frame = compose_instruments([under.labels, over.labels])
+    under_pieces = cv2.connectedComponents(((frame == Part.SHAFT) & (under.labels == Part.SHAFT)
+                                            ).astype(np.uint8), connectivity=8)[0] - 1
+    assert under_pieces >= 2
+    _assert_split_into(frame, [under, over], FRAME_OVERLAPPING)
+
+
+def test_crossing_shafts_are_cut_into_two_straight_shafts():
+    under = drawn_instrument(SIZE, pivot=(230, 150), shaft_angle=0.0, shaft_width=30, opening=0.5)
+    over = drawn_instrument(SIZE, pivot=(140, 110), shaft_angle=-np.pi / 2, shaft_width=30, opening=0.6)
+    frame = compose_instruments([under.labels, over.labels])
+    assert cv2.connectedComponents((frame == Part.SHAFT).astype(np.uint8), connectivity=8)[0] - 1 == 1
+    results = _assert_split_into(frame, [under, over], FRAME_OVERLAPPING)
+    for result in results:
+        own = under if result.instance.mask[150, 300] or result.instance.mask[150, 5] else over
+        shaft = (own.labels == Part.SHAFT)
+        # Each instance holds its own shaft and little of the other's.
+        assert (result.instance.mask & shaft).sum() >= 0.95 * shaft.sum()
+        assert (result.instance.mask & ~(own.labels > 0)).sum() <= 0.1 * shaft.sum()
+
+
+def test_shafts_side_by_side_are_split_by_their_wrists():
+    a = drawn_instrument(SIZE, pivot=(170, 110), shaft_angle=0.0, shaft_width=36)
+    b = drawn_instrument(SIZE, pivot=(170, 146), shaft_angle=0.0, shaft_width=36)
+    _assert_split_into(compose_instruments([a.labels, b.labels]), [a, b], FRAME_OVERLAPPING)
+
+
+@pytest.fixture(scope="module")
+def rendered_pair():
+    specs = [InstrumentSpec((380, 300), 0.10, 0.0, (0.3, 0.2, 0.3, 0.7), tilt=0.2),
+             InstrumentSpec((250, 200), 0.08, 1.2, (0.0, -0.3, 0.1, 0.5))]
+    try:
+        return render_instruments(specs)
+    except TooltipnetError as exc:  # no EGL on this machine
+        pytest.skip(str(exc))
+
+
+def test_two_rendered_instruments_one_over_the_other_are_split_with_their_own_tips(rendered_pair):
+    r = rendered_pair
+    assert (r.instances == 1).any() and (r.instances == 2).any()
+    split, results = detect_instances(r.labels, far_end_detector)
+    assert len(results) == 2 and split.case == FRAME_OVERLAPPING
+    pairs = dict(match_instances(results, r.tips))
+    assert sorted(pairs.values()) == [0, 1]
+    for i, j in pairs.items():
+        inst = results[i].instance
+        # The instance holds (nearly) the rendered instrument's own pixels and not the other's.
+        own = r.instances == j + 1
+        assert (inst.mask & own).sum() >= 0.97 * own.sum()
+        assert (inst.mask & (r.instances == 2 - j)).sum() <= 0.03 * own.sum()
+        assert results[i].status == OK
+        assert _rmse(results[i].prediction, r.tips[j]) < 6.0
+        other = r.tips[1 - j]
+        assert _rmse(results[i].prediction, other) > 30.0
+
+
+def test_split_survives_realistic_flaws(rendered_pair):
+    for seed in range(3):
+        flawed = make_realistic(rendered_pair.labels, np.random.default_rng(seed), strength=1.0)
+        split, results = detect_instances(flawed, far_end_detector)
+        assert len(results) == 2
+
+
+def test_no_gripper_returns_no_tip():
+    inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_width=36, draw_gripper=False)
+    _, results = detect_instances(inst.labels, far_end_detector)
+    assert len(results) == 1
+    assert results[0].status == NO_GRIPPER and not results[0].prediction.answered
+
+
+def test_shaft_only_at_the_border_returns_shaft_only():
+    inst = drawn_instrument(SIZE, pivot=(400, 100), shaft_angle=0.0, shaft_width=36)  # wrist and jaws off image
+    assert set(np.unique(inst.labels)) == {0, int(Part.SHAFT)}
+    _, results = detect_instances(inst.labels, far_end_detector)
+    assert [r.status for r in results] == [SHAFT_ONLY]
+    assert np.isnan(results[0].prediction.tips).all()
+
+
+def test_gripper_without_wrist_says_so_and_still_answers():
+    inst = drawn_instrument(SIZE, pivot=(150, 128), shaft_width=36, draw_wrist=False)
+    _, results = detect_instances(inst.labels, far_end_detector)
+    gripper = [r for r in results if Part.GRIPPER in r.instance.parts]
+    assert len(gripper) == 1 and gripper[0].case == NO_WRIST
+    assert gripper[0].prediction.answered
+
+
+def test_instruments_whose_grippers_interlock_are_inseparable():
+    a = drawn_instrument(SIZE, pivot=(100, 128), shaft_angle=0.0, shaft_width=36)
+    b = drawn_instrument(SIZE, pivot=(220, 128), shaft_angle=np.pi, shaft_width=36)
+    split, results = detect_instances(compose_instruments([a.labels, b.labels]), far_end_detector)
+    assert split.case == FRAME_INSEPARABLE and len(results) == 2
+    assert all(r.status == INSEPARABLE and not r.prediction.answered for r in results)
+    assert all("gripper" in r.note for r in results)
+
+
+def test_tips_cut_by_the_border_are_tips_outside():
+    inst = drawn_instrument(SIZE, pivot=(285, 128), shaft_angle=0.0, shaft_width=36)  # jaws leave the image
+    _, results = detect_instances(inst.labels, far_end_detector)
+    assert [r.status for r in results] == [TIPS_OUTSIDE]
+
+
+def test_a_failing_detector_and_garbage_masks_never_crash():
+    def broken(labels):
+        raise RuntimeError("boom")
+
+    inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_width=36)
+    _, results = detect_instances(inst.labels, broken)
+    assert results[0].status == DETECTOR_FAILED and "boom" in results[0].note
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        noise = rng.integers(0, 4, size=(64, 80)).astype(np.uint8)
+        split, results = detect_instances(noise, far_end_detector)
+        assert all(isinstance(r.status, str) for r in results)
+    _, results = detect_instances(np.full((40, 40), Part.GRIPPER, np.uint8), far_end_detector)
+    assert all(isinstance(r.status, str) for r in results)

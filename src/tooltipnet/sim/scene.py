@@ -27,8 +27,9 @@ class SceneConfig:
     """The sampler's knobs. Angles in radians, lengths in metres, rates in [0, 1]."""
 
     camera: CameraRange = field(default_factory=CameraRange)
-    #: Distance from the camera centre to the tips' midpoint, drawn log-uniform.
+    #: Distance from the camera centre to the tips' midpoint, drawn log-uniform (or uniform).
     tip_distance: tuple[float, float] = (0.030, 0.150)
+    tip_distance_log: bool = True
     #: Jaw opening mixture: closed (q4 at its lower limit, clipped to >= 0), nearly closed, else uniform.
     closed_rate: float = 0.30
     nearly_closed_rate: float = 0.25
@@ -133,7 +134,8 @@ def sample_placement(rng: np.random.Generator, camera: PinholeCamera, config: Sc
         anchor_inst = instrument.tip_positions(q).mean(axis=0)
         ray = _unit(camera.ray(_anchor_pixel(rng, camera, config))[0])
         lo, hi = config.tip_distance
-        anchor_cam = ray * float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        dist = np.exp(rng.uniform(np.log(lo), np.log(hi))) if config.tip_distance_log else rng.uniform(lo, hi)
+        anchor_cam = ray * float(dist)
         if rng.uniform() < config.along_shaft_rate:
             # the shaft comes from behind the camera's shoulder: its direction is close to the line of sight
             angle = rng.uniform(*config.along_shaft_angle)

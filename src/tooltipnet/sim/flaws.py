@@ -137,9 +137,10 @@ def _smooth_noise(shape: tuple[int, int], correlation_px: float, rng: np.random.
     h, w = shape
     step = max(2.0, float(correlation_px))
     coarse = rng.standard_normal((int(np.ceil(h / step)) + 3, int(np.ceil(w / step)) + 3)).astype(np.float32)
+    # Smooth on the coarse grid (cheap), then cubic upsampling gives a field with no corners at grid cells.
+    coarse = cv2.GaussianBlur(coarse, (0, 0), sigmaX=0.6, borderType=cv2.BORDER_REFLECT)
     fine = cv2.resize(coarse, (int(round(coarse.shape[1] * step)), int(round(coarse.shape[0] * step))),
                       interpolation=cv2.INTER_CUBIC)
-    fine = cv2.GaussianBlur(fine, (0, 0), sigmaX=step / 4)
     off_y, off_x = int(step), int(step)
     field_ = fine[off_y:off_y + h, off_x:off_x + w]
     peak = float(np.abs(field_).max())

@@ -12,6 +12,7 @@ Shapes: ``N`` images, ``K`` keypoints (2 tips), ``D = 2`` coordinates ``(x, y)``
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,15 +26,12 @@ from tooltipnet.coords import resize_points
 class HeatmapCodec:
     """Geometry and target shape for heatmaps of ``input_size = (W, H)`` pixels at ``stride``.
 
-    ``sigma`` is the standard deviation of the Gaussian targets in heatmap cells. ``beta`` is the inverse
-    temperature of the soft-argmax applied to the (peak-1) heatmap: large enough that the background, where the
-    heatmap is about 0, weighs nothing against the peak.
+    ``sigma`` is the standard deviation of the Gaussian targets in heatmap cells.
     """
 
     input_size: tuple[int, int]
     stride: int
     sigma: float = 1.5
-    beta: float = 20.0
 
     def __post_init__(self) -> None:
         w, h = self.input_size
@@ -97,26 +95,36 @@ class HeatmapCodec:
         return torch.exp(-(dy[..., :, None] ** 2 + dx[..., None, :] ** 2) / (2 * sig**2))
 
     # -- decode ----------------------------------------------------------------------------------------------------
-    def soft_argmax(self, heatmaps: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-        """Differentiable expectation of ``softmax(beta * heatmap)`` over the cells: ``(N, K, h, w)`` ->
-        ``(N, K, 2)`` input pixels.
+    @property
+    def peak_scale(self) -> float:
+        """Sum of a peak-1 Gaussian target over the cells: a probability map times this is on the targets' scale."""
+        return 2.0 * math.pi * self.sigma**2
 
-        ``valid`` (broadcastable to the heatmaps, bool) restricts the expectation to some cells. Excluded cells get
-        a logit of ``-inf``; multiplying the logits by a 0/1 mask instead would give every excluded cell a weight
-        of ``exp(0) = 1`` and drag the answer towards the middle of the excluded area.
+    def soft_argmax(self, logits: torch.Tensor, valid: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Differentiable decoding of the network's logits ``(N, K, h, w)``: ``p = softmax(logits)`` over the cells,
+        keypoints ``(N, K, 2)`` = the expectation of the cell centres under ``p`` (input pixels), and the heatmap
+        ``p * peak_scale`` ``(N, K, h, w)`` on the scale of the peak-1 Gaussian targets (what the MSE compares).
+
+        The expectation is unbiased for a probability map shaped like a Gaussian of ``sigma >= 1`` cell: no
+        sharpening (an inverse temperature) that would pull the answer onto the nearest cell centre.
+
+        ``valid`` (broadcastable to the logits, bool) restricts the expectation to some cells. Excluded cells get
+        a logit of ``-inf``; multiplying the logits by a 0/1 mask instead gives every excluded cell a weight of
+        ``exp(0) = 1`` and drags the answer towards the middle of the excluded area.
         """
-        n, k, h, w = heatmaps.shape
-        logits = self.beta * heatmaps.float()
+        n, k, h, w = logits.shape
+        logits = logits.float()
         if valid is not None:
             valid = valid.expand_as(logits)
             # A map with no valid cell at all falls back to the whole map rather than NaN.
             any_valid = valid.flatten(2).any(-1)[..., None, None]
             logits = logits.masked_fill(~valid & any_valid, float("-inf"))
         prob = torch.softmax(logits.flatten(2), dim=-1).view(n, k, h, w)
-        xs, ys = self.cell_centres(heatmaps.device)
+        xs, ys = self.cell_centres(logits.device)
         x = (prob.sum(2) * xs).sum(-1)
         y = (prob.sum(3) * ys).sum(-1)
-        return torch.stack([x, y], dim=-1)
+        return torch.stack([x, y], dim=-1), prob * self.peak_scale
 
     def decode(self, heatmaps: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps ``(N, K, h, w)`` -> keypoints ``(N, K, 2)`` in input pixels and confidence ``(N, K)`` in [0, 1].

@@ -48,7 +48,6 @@ class ModelConfig:
     head_channels: int = 64
     attention: bool = True
     sigma: float = 1.5  # Gaussian target std, heatmap cells
-    beta: float = 20.0  # soft-argmax inverse temperature on peak-1 heatmaps
     refine: bool = True
     refine_crop: int = 64  # full-resolution crop side, pixels (even)
     refine_channels: tuple[int, ...] = (24, 48, 96, 128)
@@ -154,7 +153,7 @@ class TipRefiner(nn.Module):
         self.crop = cfg.refine_crop
         self.hint_sigma = cfg.hint_sigma_px
         chans = cfg.refine_channels
-        self.codec = HeatmapCodec((self.crop, self.crop), cfg.refine_stride, cfg.refine_sigma, cfg.beta)
+        self.codec = HeatmapCodec((self.crop, self.crop), cfg.refine_stride, cfg.refine_sigma)
         enc = []
         cin = IN_CHANNELS + 1
         for i, c in enumerate(chans):
@@ -216,9 +215,9 @@ class TipRefiner(nn.Module):
             lateral = block["lateral"](feats[level])
             y = F.interpolate(y, size=lateral.shape[-2:], mode="bilinear", align_corners=False) + lateral
             y = block["conv"](y)
-        heat = self.head(y).float()  # (BK, 1, c, c)
-        heat = heat.reshape(b, k, *heat.shape[-2:])
-        local = self.codec.soft_argmax(heat)  # crop pixels
+        logits = self.head(y).float()  # (BK, 1, c, c)
+        logits = logits.reshape(b, k, *logits.shape[-2:])
+        local, heat = self.codec.soft_argmax(logits)  # crop pixels
         tips = local + self.crop_origin(centres).to(local.dtype)
         return tips, heat
 
@@ -262,7 +261,7 @@ class ToolTipNet(nn.Module):
         self.attention = GripperAttention() if cfg.attention else None
         self.head = nn.Sequential(conv_bn_relu(cfg.neck_channels, cfg.head_channels),
                                   nn.Conv2d(cfg.head_channels, NUM_TIPS, 1))
-        self.codec = HeatmapCodec(cfg.input_size, FUSION_STRIDE, cfg.sigma, cfg.beta)
+        self.codec = HeatmapCodec(cfg.input_size, FUSION_STRIDE, cfg.sigma)
         self.refiner = TipRefiner(cfg) if cfg.refine else None
 
     def load_backbone_weights(self, path: str) -> list[str]:
@@ -293,8 +292,8 @@ class ToolTipNet(nn.Module):
         if self.attention is not None:
             gripper = F.avg_pool2d(x[:, GRIPPER_CHANNEL:GRIPPER_CHANNEL + 1], FUSION_STRIDE)
             fused = fused * self.attention(gripper)
-        heatmaps = self.head(fused).float()
-        coarse = self.to_frame(self.codec.soft_argmax(heatmaps))
+        coarse_in, heatmaps = self.codec.soft_argmax(self.head(fused).float())
+        coarse = self.to_frame(coarse_in)
         confidence = heatmaps.flatten(2).amax(-1).clamp(0.0, 1.0)
         out = {"heatmaps": heatmaps, "coarse": coarse, "confidence": confidence}
         if self.refiner is None:

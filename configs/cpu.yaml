@@ -1,0 +1,41 @@
+# The CPU preset: trains in about an hour on 2 cores and is more accurate than the paper's preset.
+# Two stages: a resnet18 heatmap network on the 640x512 mask averaged down 4x to 160x128 (area averaging keeps
+# every edge's position as a coverage fraction), then a small CNN on a 64x64 full-resolution crop around each
+# coarse tip that places it to sub-pixel precision. See docs/bench-model.md for the comparison behind it.
+seed: 0
+model:
+  backbone: resnet18
+  frame_size: [640, 512]
+  coarse_downsample: 4
+  neck_channels: 64
+  head_channels: 64
+  attention: true
+  sigma: 1.5
+  refine: true
+  refine_crop: 64
+  refine_channels: [24, 48, 96, 128]
+  refine_stride: 2
+  refine_sigma: 1.5
+  hint_sigma_px: 4.0
+data:
+  flip_p: 0.5
+  scale_p: 0.7
+  scale_range: [0.8, 1.25]
+  translate_frac: 0.05
+  flaw_p: 0.0
+  num_workers: 1
+train:
+  epochs: 24
+  batch_size: 32
+  lr: 1.0e-3
+  min_lr: 1.0e-6
+  warmup_epochs: 0.5
+  precision: bf16-mixed
+  channels_last: true
+  threads: 2
+  coord_weight: 0.1
+  heatmap_weight: 100.0
+  refine_coord_weight: 0.1
+  refine_heatmap_weight: 100.0
+  refine_jitter_px: 6.0
+  refine_jitter_max_px: 24.0

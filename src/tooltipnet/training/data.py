@@ -1,0 +1,294 @@
+"""Training data: the simulator's dataset folders, real folders (masks + a keypoint file) and their mixture.
+
+A **simulated folder** has ``annotations.json`` (COCO, :func:`tooltipnet.io.coco.read_coco`), ``split.json`` and
+``masks/*.png`` (``docs/architecture.md``). A **real folder** has mask files (in ``masks/`` or at its top) and one
+keypoint file (``keypoints.{json,csv,yaml}`` or the only such file there) read by
+:func:`tooltipnet.io.keypoints.read_keypoints`; without ``split.json`` all its frames are for training.
+
+Every mask is brought to the model's frame size (nearest-neighbour for labels, :func:`tooltipnet.coords.
+resize_points` for the tips), then augmented: random horizontal flip and random scale/shift about the frame centre
+(albumentations), and, with probability ``data.flaw_p``, the real-mask flaws of :mod:`tooltipnet.sim.flaws`.
+
+Albumentations' ``HorizontalFlip`` and ``Affine`` move keypoints exactly as they move pixel centres, which is the
+project convention; its ``Resize`` scales keypoints as ``x * s`` (pixel-edge convention) and is therefore not used
+(the test in ``tests/test_train_data.py`` checks both facts).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
+
+from tooltipnet.coords import resize_points
+from tooltipnet.errors import InputError
+from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
+from tooltipnet.training.config import Config, DataConfig
+
+MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
+KEYPOINT_SUFFIXES = (".json", ".csv", ".yaml", ".yml")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training mask: its file, the two tips ``(2, 2)`` in the file's pixels and its size ``(W, H)``."""
+
+    path: Path
+    tips: np.ndarray
+    size: tuple[int, int] | None
+    source: str  # "sim" or "real"
+
+
+def _read_split(folder: Path) -> dict[str, list[int]] | None:
+    path = folder / "split.json"
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        return {k: [int(i) for i in v] for k, v in doc.items()}
+    except (json.JSONDecodeError, TypeError, ValueError, AttributeError):
+        raise InputError(f"{path}: not a split file ({{'train': [ids], 'test': [ids]}})") from None
+
+
+def _sim_samples(folder: Path, split: str) -> list[Sample]:
+    from tooltipnet.io.coco import read_coco
+
+    images = read_coco(folder / "annotations.json")
+    ids = _read_split(folder)
+    if ids is not None:
+        if split not in ids:
+            raise InputError(f"{folder / 'split.json'}: has no {split!r} split")
+        wanted = set(ids[split])
+        images = [im for im in images if im.image_id in wanted]
+    elif split != "train":
+        images = []
+    out = []
+    for im in images:
+        if not im.instances:
+            continue
+        out.append(Sample(folder / im.file_name, im.tips.copy(), (im.width, im.height), "sim"))
+    return out
+
+
+def _real_samples(folder: Path, split: str) -> list[Sample]:
+    from tooltipnet.io.keypoints import frame_key, read_keypoints
+
+    candidates = [p for p in folder.iterdir() if p.suffix.lower() in KEYPOINT_SUFFIXES and p.name != "split.json"]
+    named = [p for p in candidates if p.stem in ("keypoints", "tips", "annotations")]
+    if len(named) == 1:
+        kp_path = named[0]
+    elif len(candidates) == 1:
+        kp_path = candidates[0]
+    else:
+        raise InputError(f"{folder}: expected one keypoint file (keypoints.json/.csv/.yaml), found "
+                         f"{len(candidates)}")
+    kps = read_keypoints(kp_path)
+    mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
+    masks = {frame_key(p.name): p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES}
+    ids = _read_split(folder)
+    out = []
+    for i, name in enumerate(kps.frames):
+        key = frame_key(name)
+        if key not in masks or not np.isfinite(kps.tips[i]).all():
+            continue
+        if ids is not None and split in ids and key.isdigit() and int(key) not in set(ids[split]):
+            continue
+        out.append(Sample(masks[key], kps.tips[i].copy(), kps.sizes[i] if kps.sizes else None, "real"))
+    if ids is None and split != "train":
+        return []
+    if not out:
+        raise InputError(f"{folder}: no mask file matches a frame of {kp_path.name}")
+    return out
+
+
+def load_samples(folder: str | Path, split: str = "train") -> list[Sample]:
+    """The samples of one dataset folder (simulated if it has ``annotations.json``, else real)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such dataset folder")
+    if (folder / "annotations.json").is_file():
+        return _sim_samples(folder, split)
+    return _real_samples(folder, split)
+
+
+def read_labels(path: Path) -> np.ndarray:
+    """A mask file -> part labels ``(H, W) uint8``. Plain indexed PNGs (the simulator's) take the fast OpenCV path;
+    anything else goes through :func:`tooltipnet.io.masks.read_mask`, which knows every encoding."""
+    if path.suffix.lower() == ".png":
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is not None and img.ndim == 2 and img.dtype == np.uint8 and int(img.max()) < NUM_LABELS:
+            return img
+    try:
+        from tooltipnet.io.masks import read_mask
+    except ImportError:  # pragma: no cover - the reader ships with the package
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(f"{path}: not a readable mask image") from None
+        return img
+    return read_mask(path)
+
+
+def to_frame(labels: np.ndarray, tips: np.ndarray, frame_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Resize labels ``(H, W)`` (nearest) and tips ``(2, 2)`` to ``frame_size = (W', H')``."""
+    h, w = labels.shape
+    if (w, h) == tuple(frame_size):
+        return labels, tips
+    resized = cv2.resize(labels, tuple(frame_size), interpolation=cv2.INTER_NEAREST)
+    return resized, resize_points(tips, (w, h), frame_size)
+
+
+def build_augmentation(cfg: DataConfig, seed: int | None = None):
+    """Albumentations pipeline on ``image = labels (H, W) uint8`` with ``keypoints (2, 2)``; nearest-neighbour so
+    labels stay labels; keypoints past the border are kept (a tip may leave the frame)."""
+    import albumentations as A
+
+    transforms = []
+    if cfg.flip_p > 0:
+        transforms.append(A.HorizontalFlip(p=cfg.flip_p))
+    if cfg.scale_p > 0:
+        transforms.append(A.Affine(scale=tuple(cfg.scale_range),
+                                   translate_percent={"x": (-cfg.translate_frac, cfg.translate_frac),
+                                                      "y": (-cfg.translate_frac, cfg.translate_frac)},
+                                   interpolation=cv2.INTER_NEAREST, mask_interpolation=cv2.INTER_NEAREST,
+                                   border_mode=cv2.BORDER_CONSTANT, fill=0, p=cfg.scale_p))
+    return A.Compose(transforms, keypoint_params=A.KeypointParams(format="xy", remove_invisible=False),
+                     seed=seed)
+
+
+class TipDataset(Dataset):
+    """Samples -> ``{"labels": (H, W) uint8, "tips": (2, 2) float32, "valid": (2,) bool}`` at the frame size.
+
+    ``valid`` marks labelled tips. A tip past the frame edge stays valid: the coarse soft-argmax is pulled to the
+    nearest edge, and the refiner's crop reaches past the edge (zero padding) to place it.
+    """
+
+    def __init__(self, samples: Sequence[Sample], frame_size: tuple[int, int], cfg: DataConfig | None = None,
+                 augment: bool = False, seed: int = 0):
+        self.samples = list(samples)
+        self.frame_size = tuple(frame_size)
+        self.cfg = cfg or DataConfig()
+        self.augment = augment
+        self.seed = seed
+        self.transform = build_augmentation(self.cfg, seed) if augment else None
+        self._rng: np.random.Generator | None = None
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def reseed(self, seed: int) -> None:
+        """Give this copy of the dataset (one per loader worker) its own random streams."""
+        self._rng = np.random.default_rng(seed)
+        if self.transform is not None:
+            self.transform.set_random_seed(seed)
+
+    @property
+    def rng(self) -> np.random.Generator:
+        if self._rng is None:
+            self._rng = np.random.default_rng(self.seed)
+        return self._rng
+
+    def augment_flaws(self, labels: np.ndarray) -> np.ndarray:
+        """With probability ``data.flaw_p``, turn a clean simulated mask into a realistic one
+        (:func:`tooltipnet.sim.flaws.make_realistic`); ``flaw_p = 0`` never imports the flaw model."""
+        if self.cfg.flaw_p <= 0 or self.rng.random() >= self.cfg.flaw_p:
+            return labels
+        from tooltipnet.sim.flaws import make_realistic
+
+        return make_realistic(labels, self.rng, strength=self.cfg.flaw_strength)
+
+    def __getitem__(self, index: int) -> dict:
+        s = self.samples[index]
+        labels = read_labels(s.path)
+        if s.size is not None and (labels.shape[1], labels.shape[0]) != tuple(s.size):
+            raise InputError(f"{s.path}: mask is {labels.shape[1]}x{labels.shape[0]}, annotations say "
+                             f"{s.size[0]}x{s.size[1]}")
+        labels, tips = to_frame(labels, s.tips, self.frame_size)
+        if self.augment:
+            if s.source == "sim":
+                labels = self.augment_flaws(labels)
+            out = self.transform(image=labels, keypoints=np.asarray(tips, np.float32))
+            labels = out["image"]
+            tips = np.asarray(out["keypoints"], np.float64).reshape(2, 2)
+        valid = np.isfinite(tips).all(-1)
+        return {"labels": torch.from_numpy(np.ascontiguousarray(labels)),
+                "tips": torch.from_numpy(np.asarray(tips, np.float32)),
+                "valid": torch.from_numpy(valid)}
+
+
+def _worker_init(worker_id: int) -> None:
+    info = torch.utils.data.get_worker_info()
+    seed = int(info.seed % (2**31))
+    ds = info.dataset
+    for d in (ds.datasets if isinstance(ds, ConcatDataset) else [ds]):
+        if isinstance(d, TipDataset):
+            d.reseed(seed)
+
+
+def labels_to_parts(labels: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``(B, H, W)`` uint8 labels -> ``(B, 3, H, W)`` one-hot parts (shaft, wrist, gripper), the network input.
+    The torch twin of :func:`tooltipnet.labels.one_hot`."""
+    return torch.stack([(labels == int(p)) for p in INSTRUMENT_PARTS], dim=1).to(dtype)
+
+
+def split_train_val(samples: list[Sample], cfg: DataConfig, seed: int) -> tuple[list[Sample], list[Sample]]:
+    """Hold out a seeded ``val_fraction`` (at most ``val_max``) of the simulated training masks for validation."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(samples))
+    n_val = min(cfg.val_max, int(math.ceil(len(samples) * cfg.val_fraction))) if cfg.val_fraction > 0 else 0
+    n_val = min(n_val, max(len(samples) - 1, 0))
+    val_idx = set(order[:n_val].tolist())
+    train = [s for i, s in enumerate(samples) if i not in val_idx]
+    val = [s for i, s in enumerate(samples) if i in val_idx]
+    return train, val
+
+
+class TipDataModule(L.LightningDataModule):
+    """Training and validation loaders for ``folders`` (sim, real, or both, mixed by concatenation)."""
+
+    def __init__(self, config: Config, folders: Sequence[str | Path]):
+        super().__init__()
+        self.config = config
+        self.folders = [Path(f) for f in folders]
+        if not self.folders:
+            raise InputError("no dataset folder given (--data DIR)")
+        self.train_set: Dataset | None = None
+        self.val_set: Dataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        cfg = self.config
+        train_parts, val_samples = [], []
+        for folder in self.folders:
+            samples = load_samples(folder, "train")
+            if not samples:
+                raise InputError(f"{folder}: no training masks")
+            tr, va = split_train_val(samples, cfg.data, cfg.seed)
+            if cfg.data.limit_train:
+                tr = tr[: cfg.data.limit_train]
+            repeat = cfg.data.real_repeat if samples[0].source == "real" else 1
+            train_parts.append(TipDataset(tr * max(repeat, 1), cfg.model.frame_size, cfg.data, augment=True,
+                                          seed=cfg.seed))
+            val_samples += va
+        self.train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
+        self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False)
+
+    def _loader(self, ds, shuffle: bool) -> DataLoader:
+        workers = self.config.data.num_workers
+        return DataLoader(ds, batch_size=self.config.train.batch_size, shuffle=shuffle, num_workers=workers,
+                          persistent_workers=workers > 0, worker_init_fn=_worker_init if workers else None,
+                          drop_last=shuffle and len(ds) > self.config.train.batch_size)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, False)

@@ -1,0 +1,180 @@
+"""The LightningModule: loss, optimiser, schedule and validation metrics around the plain :class:`ToolTipNet`.
+
+Loss (shapes: ``B`` images, ``K = 2`` tips), computed for both pairings of predicted to true tips, the smaller per
+image kept (one gripper label cannot tell the jaws apart; a fixed pairing teaches the network the tips' average):
+
+* coarse: ``coord_weight * L1(coarse tips, true)`` (frame pixels) ``+ heatmap_weight * MSE(heatmaps, Gaussians)``;
+* refiner: the same with its own weights, on crops centred on jittered true tips; the crops are built around
+  true tip k, so the pairing is fixed by construction.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import lightning as L
+import numpy as np
+import torch
+
+from tooltipnet.errors import TooltipnetError
+from tooltipnet.eval.metrics import frame_rmse, summarize
+from tooltipnet.models.codec import heatmap_mse
+from tooltipnet.models.network import ToolTipNet
+from tooltipnet.training.config import Config, config_from_dict
+from tooltipnet.training.data import labels_to_parts
+
+
+def coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: ToolTipNet, coord_weight: float,
+                heatmap_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-image coarse loss ``(B,)`` with the better pairing, and the chosen pairing ``(B,)`` (True: swapped)."""
+    d = float(net.cfg.coarse_downsample)
+    tips_in = (tips + 0.5) / d - 0.5  # frame -> backbone-input pixels (coords.resize_points)
+    losses = []
+    for order in ((0, 1), (1, 0)):
+        t = tips[:, order]
+        v = valid[:, order].float()
+        l1 = ((out["coarse"] - t).abs().sum(-1) * v).sum(-1) / 4.0  # mean over K*D elements
+        target = net.codec.encode_torch(tips_in[:, order])
+        mse = heatmap_mse(out["heatmaps"], target).mean(-1)
+        losses.append(coord_weight * l1 + heatmap_weight * mse)
+    stacked = torch.stack(losses, 0)
+    best, which = stacked.min(0)
+    return best, which.bool()
+
+
+def refine_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, centres: torch.Tensor, net: ToolTipNet,
+                coord_weight: float, heatmap_weight: float) -> torch.Tensor:
+    """Per-image refiner loss ``(B,)``; crop k was centred near true tip k."""
+    refiner = net.refiner
+    # A tip so far past the frame that a crop centred at the frame edge cannot hold it teaches nothing.
+    w, h = net.cfg.frame_size
+    reach = refiner.crop / 2 - 4
+    x, y = tips[..., 0], tips[..., 1]
+    within = (x > -0.5 - reach) & (x < w - 0.5 + reach) & (y > -0.5 - reach) & (y < h - 0.5 + reach)
+    v = (valid & within).float()
+    l1 = ((out["tips"] - tips).abs().sum(-1) * v).sum(-1) / 4.0
+    local = tips - refiner.crop_origin(centres)  # true tips in crop pixels
+    target = refiner.codec.encode_torch(local)
+    mse = heatmap_mse(out["refine_heatmaps"], target).mean(-1)
+    return coord_weight * l1 + heatmap_weight * mse
+
+
+class TipNetModule(L.LightningModule):
+    def __init__(self, config: dict):
+        super().__init__()
+        self.save_hyperparameters({"config": config})
+        self.config: Config = config_from_dict(config, "checkpoint config")
+        self.net = ToolTipNet(self.config.model)
+        if self.config.train.channels_last:
+            self.net = self.net.to(memory_format=torch.channels_last)
+        self._val_pred: list[np.ndarray] = []
+        self._val_coarse: list[np.ndarray] = []
+        self._val_true: list[np.ndarray] = []
+        self._epoch_start = time.time()
+        self.train_seconds = 0.0  # wall time spent in training (kept across resumes)
+        self._last_tick: float | None = None
+
+    def _parts(self, labels: torch.Tensor) -> torch.Tensor:
+        parts = labels_to_parts(labels)
+        return parts.contiguous(memory_format=torch.channels_last) if self.config.train.channels_last else parts
+
+    def _jittered(self, tips: torch.Tensor) -> torch.Tensor:
+        t = self.config.train
+        noise = torch.randn_like(tips) * t.refine_jitter_px
+        return tips + noise.clamp(-t.refine_jitter_max_px, t.refine_jitter_max_px)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        t = self.config.train
+        parts = self._parts(batch["labels"])
+        tips, valid = batch["tips"], batch["valid"]
+        centres = others = None
+        if self.net.refiner is not None:
+            centres = self._jittered(tips)
+            others = self._jittered(tips).flip(1)
+        out = self.net(parts, centres, others)
+        loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight)
+        loss = loss_c.mean()
+        logs = {"train/loss_coarse": loss_c.mean()}
+        if self.net.refiner is not None:
+            loss_r = refine_loss(out, tips, valid, centres, self.net, t.refine_coord_weight, t.refine_heatmap_weight)
+            loss = loss + loss_r.mean()
+            logs["train/loss_refine"] = loss_r.mean()
+        if not torch.isfinite(loss):
+            raise TooltipnetError(f"training stopped: the loss became {loss.item()} at step {self.global_step} "
+                                  f"(epoch {self.current_epoch}); lower train.lr or check the data")
+        logs["train/loss"] = loss
+        self.log_dict(logs, prog_bar=False, on_step=True, on_epoch=True, batch_size=len(tips))
+        self.log("loss", loss, prog_bar=True, on_step=True, on_epoch=False, logger=False)
+        return loss
+
+    def on_train_epoch_start(self) -> None:
+        self._epoch_start = time.time()
+
+    def on_train_epoch_end(self) -> None:
+        self.log("train/epoch_seconds", time.time() - self._epoch_start)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        out = self.net(self._parts(batch["labels"]))
+        self._val_pred.append(out["tips"].float().cpu().numpy())
+        self._val_coarse.append(out["coarse"].float().cpu().numpy())
+        self._val_true.append(batch["tips"].float().cpu().numpy())
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val_true:
+            return
+        true = np.concatenate(self._val_true)
+        rmse = frame_rmse(np.concatenate(self._val_pred), true)
+        coarse = frame_rmse(np.concatenate(self._val_coarse), true)
+        s = summarize(rmse)
+        self.log_dict({"val/rmse": s.rmse_mean, "val/accuracy": s.accuracy, "val/rmse_median": s.rmse_median,
+                       "val/rmse_coarse": float(np.nanmean(coarse))}, prog_bar=False)
+        self.log("val_rmse", s.rmse_mean, prog_bar=True, logger=False)
+        self._val_pred.clear(), self._val_coarse.clear(), self._val_true.clear()
+
+    # -- schedule: cosine over steps, or over wall time on a machine whose speed is not known in advance --------
+    def progress(self) -> float:
+        """Share of the run done, in [0, 1]: steps over the planned steps, or time over ``time_budget_min``,
+        whichever is further (a shared machine may be slower than planned; the schedule still ends annealed)."""
+        t = self.config.train
+        total = max(int(self.trainer.estimated_stepping_batches), 1)
+        done = self.global_step / total
+        if t.time_budget_min > 0:
+            done = max(done, self.train_seconds / (60.0 * t.time_budget_min))
+        return min(done, 1.0)
+
+    def on_train_batch_start(self, batch, batch_idx: int) -> None:
+        now = time.time()
+        if self._last_tick is not None and now - self._last_tick < 600:  # a gap that long is a kill and resume
+            self.train_seconds += now - self._last_tick
+        self._last_tick = now
+
+    def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        budget = self.config.train.time_budget_min
+        if budget > 0 and self.train_seconds >= 60.0 * budget and not self.trainer.should_stop:
+            self.print(f"time budget of {budget:g} min reached at step {self.global_step}: stopping")
+            self.trainer.should_stop = True  # Lightning validates once more, so the best checkpoint sees this
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["train_seconds"] = self.train_seconds
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.train_seconds = float(checkpoint.get("train_seconds", 0.0))
+
+    def configure_optimizers(self):
+        t = self.config.train
+        opt = torch.optim.Adam(self.net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+        total = max(int(self.trainer.estimated_stepping_batches), 1)
+        epochs = max(self.trainer.max_epochs or 1, 1)
+        warmup = int(round(t.warmup_epochs * total / epochs)) if t.max_steps < 0 else 0
+        floor = t.min_lr / t.lr
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            if self._trainer is None:
+                return 1.0
+            return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * self.progress()))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

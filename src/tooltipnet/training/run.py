@@ -1,0 +1,153 @@
+"""One training run: a run folder with its config, checkpoints and logs, resumable after a kill.
+
+Layout of ``RUN/``::
+
+    config.yaml            the full config of the run (a resume reads it back)
+    checkpoints/last.ckpt  the latest state (every epoch and every ``checkpoint_every_steps`` steps)
+    checkpoints/best-*.ckpt  the best by validation RMSE
+    logs/csv/...           Lightning CSV logs (metrics.csv)
+    logs/tensorboard/...   TensorBoard events
+    train.log              what the run said (incl. "training from scratch" when no pretrained file was given)
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Sequence
+
+import yaml
+
+from tooltipnet.errors import InputError
+from tooltipnet.training.config import Config, config_from_dict, load_config
+
+log = logging.getLogger("tooltipnet.train")
+
+CHECKPOINT_EVERY_STEPS = 100
+
+
+def _last_checkpoint_callback():
+    import lightning as L
+
+    class LastCheckpoint(L.Callback):
+        """``last.ckpt`` at the end of every epoch and every ``every_n_steps`` steps, written to a temporary name
+        and renamed, so a kill never leaves a truncated ``last.ckpt`` behind."""
+
+        def __init__(self, path: Path, every_n_steps: int):
+            self.path = Path(path)
+            self.every_n_steps = every_n_steps
+
+        def _save(self, trainer) -> None:
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            trainer.save_checkpoint(str(tmp))
+            if trainer.is_global_zero:
+                os.replace(tmp, self.path)
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+            if self.every_n_steps and trainer.global_step % self.every_n_steps == 0:
+                self._save(trainer)
+
+        def on_train_epoch_end(self, trainer, pl_module) -> None:
+            self._save(trainer)
+
+    return LastCheckpoint
+
+
+def _setup_logging(out: Path) -> None:
+    handler = logging.FileHandler(out / "train.log")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    if not any(isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler) for h in log.handlers):
+        log.addHandler(logging.StreamHandler())
+
+
+def resolve_config(out: Path, config_path: str | None, overrides: Sequence[str], resume: bool) -> Config:
+    """The run's config: read back from ``RUN/config.yaml`` on ``--resume``, else from the file and overrides."""
+    stored = out / "config.yaml"
+    if resume:
+        if not stored.is_file():
+            raise InputError(f"{out}: nothing to resume (no config.yaml); start the run without --resume")
+        return load_config(stored, list(overrides))
+    return load_config(config_path, list(overrides))
+
+
+def train(config_path: str | None, data: Sequence[str], out: str | Path, overrides: Sequence[str] = (),
+          resume: bool = False, devices: int | None = None, num_nodes: int | None = None,
+          progress: bool = True) -> Path:
+    """Train ToolTipNet; returns the path of the best checkpoint."""
+    import lightning as L
+    import torch
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, TQDMProgressBar
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    from tooltipnet.training.data import TipDataModule
+    from tooltipnet.training.module import TipNetModule
+
+    LastCheckpoint = _last_checkpoint_callback()
+
+    out = Path(out)
+    last = out / "checkpoints" / "last.ckpt"
+    if resume and not last.is_file():
+        raise InputError(f"{out}: nothing to resume (no checkpoints/last.ckpt)")
+    if not resume and last.is_file():
+        raise InputError(f"{out}: holds a run already; add --resume to continue it or pick another --out")
+    config = resolve_config(out, config_path, overrides, resume)
+    if devices is not None:
+        config.train.devices = devices
+    if num_nodes is not None:
+        config.train.num_nodes = num_nodes
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    _setup_logging(out)
+    t = config.train
+    torch.set_num_threads(max(int(t.threads), 1))
+    os.environ.setdefault("OMP_NUM_THREADS", str(t.threads))
+    L.seed_everything(config.seed, workers=True, verbose=False)
+
+    datamodule = TipDataModule(config, data)
+    datamodule.setup("fit")
+    log.info("data: %d training masks, %d validation masks from %s", len(datamodule.train_set),
+             len(datamodule.val_set), ", ".join(str(d) for d in data))
+    module = TipNetModule(config.to_dict())
+    if t.pretrained and not resume:
+        missing = module.net.load_backbone_weights(t.pretrained)
+        log.info("backbone weights from %s (%d backbone tensors left at their initialisation)", t.pretrained,
+                 len(missing))
+    elif not resume:
+        log.info("training from scratch: no pretrained backbone file given (train.pretrained)")
+    log.info("model %s, frame %s, backbone input %s, refiner %s; %d parameters", config.model.backbone,
+             config.model.frame_size, config.model.input_size, config.model.refine,
+             sum(p.numel() for p in module.net.parameters()))
+
+    best = ModelCheckpoint(dirpath=out / "checkpoints", filename="best-{epoch:03d}", monitor="val/rmse", mode="min",
+                           save_top_k=1, auto_insert_metric_name=False, every_n_epochs=1)
+    callbacks = [best, LastCheckpoint(last, CHECKPOINT_EVERY_STEPS), LearningRateMonitor(logging_interval="step")]
+    if progress:
+        callbacks.append(TQDMProgressBar(refresh_rate=10))
+    multi = t.devices * t.num_nodes > 1
+    trainer = L.Trainer(
+        default_root_dir=out,
+        accelerator=t.accelerator,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        strategy="ddp" if multi else "auto",
+        precision=t.precision,
+        max_epochs=t.epochs,
+        max_steps=t.max_steps,
+        check_val_every_n_epoch=t.val_every,
+        limit_val_batches=t.limit_val_batches,
+        gradient_clip_val=t.grad_clip or None,
+        log_every_n_steps=t.log_every,
+        num_sanity_val_steps=0,
+        logger=[CSVLogger(out / "logs", name="csv", version=0),
+                TensorBoardLogger(out / "logs", name="tensorboard", version=0)],
+        callbacks=callbacks,
+        enable_progress_bar=progress,
+        enable_model_summary=False,
+    )
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
+    best_path = best.best_model_path or str(last)
+    log.info("finished: best checkpoint %s (val RMSE %s)", best_path, best.best_model_score)
+    return Path(best_path)

@@ -91,7 +91,11 @@ def _load_instrument(spec_instrument: str | None):
     return builtin_lnd() if spec_instrument is None else load_instrument(spec_instrument)
 
 
-def _init_worker(out: str, spec: DatasetSpec) -> None:
+def _init_worker(out: str, spec: DatasetSpec, single_thread_gl: bool = False) -> None:
+    if single_thread_gl:
+        # Mesa's llvmpipe otherwise starts a render thread per core in every worker; with one worker per core
+        # rendering in the calling thread avoids the contention (and is no slower for these small scenes).
+        os.environ.setdefault("LP_NUM_THREADS", "0")
     from tooltipnet.sim.render import Renderer
 
     _WORKER.clear()
@@ -101,7 +105,11 @@ def _init_worker(out: str, spec: DatasetSpec) -> None:
 def _encode_png(image: np.ndarray) -> bytes:
     import cv2
 
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    # No PNG row filter + zlib RLE: label maps are long runs of one value, so this is both the fastest encoding
+    # (~1 ms at 640 x 512, 3x faster than the default filters) and the smallest (~1 KiB).
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+                                           cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER,
+                                           cv2.IMWRITE_PNG_FILTER_NONE])
     if not ok:
         raise TooltipnetError("PNG encoding failed")
     return buf.tobytes()
@@ -217,7 +225,7 @@ def _run(out: Path, spec: DatasetSpec, todo: list[int], workers: int, progress: 
 
     # spawn, not fork: each worker makes its own GL context, which does not survive a fork.
     ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), spec)) as pool:
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), spec, True)) as pool:
         chunk = max(1, min(32, len(todo) // (workers * 8)))
         for i in pool.imap_unordered(_write_sample, todo, chunksize=chunk):
             progress(i)

@@ -163,7 +163,8 @@ def track_cmd(
     measurement_std: Optional[float] = typer.Option(None, help="Detection noise (px); default: estimated."),
     accel_std: Optional[float] = typer.Option(None, help="Motion's acceleration noise (px/frame^2); default: "
                                                           "maximum likelihood."),
-    no_gate: bool = typer.Option(False, "--no-gate", help="Feed every detection to the filter, however far off."),
+    gate: bool = typer.Option(False, "--gate/--no-gate", help="Keep detections far off the prediction out of the "
+                                                             "filter (default: feed every detection)."),
     fps: Optional[float] = typer.Option(None, help="Frame rate for speeds in px/s (default: the video's)."),
     overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
                                                    "'none' for no overlay."),
@@ -187,7 +188,7 @@ def track_cmd(
     total = len(list_mask_frames(source)) if source.is_dir() else None
     fps = fps or video_fps(source)
     trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
-                                      accel_std, None if no_gate else DEFAULT_GATE, progress=True, total=total)
+                                      accel_std, DEFAULT_GATE if gate else None, progress=True, total=total)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,

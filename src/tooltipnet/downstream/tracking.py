@@ -13,8 +13,9 @@ strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with i
    ``mode="offline"`` adds the Rauch-Tung-Striebel smoother (uses future frames), ``mode="online"`` keeps the causal
    filter, ``mode="none"`` returns the associated detections. The measurement noise is estimated from the data
    (robust second differences) and the acceleration noise by maximum likelihood over a grid, unless given.
-   Detections far outside the predicted innovation (a gate) are not fed to the filter; the frame still gets the
-   filtered/smoothed estimate, since the detector did see a tip there.
+   Optionally (``gate``), detections far outside the predicted innovation are not fed to the filter; the frame
+   still gets the filtered/smoothed estimate, since the detector did see a tip there. The gate is off by default:
+   on detectors whose errors come in runs (the SVD baseline) it made the error larger on simulated sequences.
 4. **Gaps**: a frame where the detector gives no tip stays NaN in every output. The filter predicts through it,
    but no point is invented for it.
 """
@@ -43,6 +44,10 @@ VIDEO_COLOUR_TOLERANCE = 442.0
 #: Innovation gate: squared Mahalanobis distance beyond which a detection is not fed to the filter
 #: (chi-square with 2 dof has this tail probability about 1e-4).
 DEFAULT_GATE = 18.4
+#: Prior spread of a new track's velocity (px/frame): tips seldom move faster than this between frames.
+INITIAL_SPEED_STD = 10.0
+#: Tips closer than this many innovation standard deviations count as "together" for the jaw association.
+CLOSE_FACTOR = 3.0
 #: After this many gated detections in a row the track restarts at the detection (the motion model was wrong).
 MAX_REJECTIONS = 3
 #: Grid of acceleration noise (px / frame^2) searched by maximum likelihood.
@@ -69,9 +74,8 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None) -
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
         if not Path(checkpoint).exists():
             raise InputError(f"{checkpoint}: no such checkpoint")
-        loader = getattr(TipDetector, "from_checkpoint", None) or TipDetector
-        detector = loader(checkpoint)
-        return detector if callable(detector) else detector.predict
+        detector = TipDetector.from_checkpoint(checkpoint)
+        return detector.predict
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib
@@ -273,9 +277,11 @@ def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, me
     filtered = np.full((n, 2, 4), np.nan)
     accepted = np.zeros((n, 2), bool)
     tracks = [_TrackState(), _TrackState()]
-    velocity_std = max(10.0 * meas_std, 20.0)
+    velocity_std = INITIAL_SPEED_STD
     last_frame = [None, None]
     total_ll = 0.0
+    jaw_axis = None  # tip 1 minus tip 2 at the last frame where the two were well apart
+
     for k in range(n):
         dets = [j for j in range(2) if np.isfinite(detections[k, j]).all()]
         # predict every started track to this frame
@@ -286,7 +292,7 @@ def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, me
                 last_frame[t] = frames[k]
                 tr.fs.append(f)
                 tr.qs.append(q)
-        assignment = _assign(tracks, detections[k], dets, associate)
+        assignment = _assign(tracks, detections[k], dets, associate, jaw_axis)
         for t, j in enumerate(assignment):
             tr = tracks[t]
             if j < 0:
@@ -327,6 +333,10 @@ def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, me
         for t, tr in enumerate(tracks):
             if tr.started:
                 filtered[k, t] = tr.xs[-1]
+        if tracks[0].started and tracks[1].started:
+            apart = filtered[k, 0, :2] - filtered[k, 1, :2]
+            if np.linalg.norm(apart) > CLOSE_FACTOR * meas_std:
+                jaw_axis = apart
     smoothed = filtered.copy()
     if smooth:
         for t, tr in enumerate(tracks):
@@ -339,8 +349,15 @@ def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, me
     return _ForwardPass(order, filtered, smoothed, accepted, total_ll)
 
 
-def _assign(tracks: list[_TrackState], dets_k: np.ndarray, dets: list[int], associate: bool) -> list[int]:
-    """Which detection (index into the frame's two, or -1) goes to each of the two tracks."""
+def _assign(tracks: list[_TrackState], dets_k: np.ndarray, dets: list[int], associate: bool,
+            jaw_axis: np.ndarray | None = None) -> list[int]:
+    """Which detection (index into the frame's two, or -1) goes to each of the two tracks.
+
+    Apart, the tips go to the tracks whose predictions they fit best (Mahalanobis). Close together (the jaws
+    closing or closed) the predictions say nothing about identity, and a constant-velocity model would even carry
+    the two tracks *through* each other as the jaws bounce open again; jaws cannot pass through each other, so
+    there the pairing that keeps the tip-1-minus-tip-2 direction of the last well-separated frame (``jaw_axis``) wins.
+    """
     if not associate:
         return [j if j in dets else -1 for j in range(2)]
     started = [tr.started for tr in tracks]
@@ -353,6 +370,11 @@ def _assign(tracks: list[_TrackState], dets_k: np.ndarray, dets: list[int], asso
 
     if len(dets) == 2:
         if started[0] and started[1]:
+            predicted = [tr.kf.H @ tr.kf.x for tr in tracks]
+            spread = np.sqrt(np.mean([np.trace(tr.kf.H @ tr.kf.P @ tr.kf.H.T + tr.kf.R) / 2 for tr in tracks]))
+            close = np.linalg.norm(predicted[0] - predicted[1]) < CLOSE_FACTOR * spread
+            if close and jaw_axis is not None:
+                return [0, 1] if float((dets_k[0] - dets_k[1]) @ jaw_axis) >= 0 else [1, 0]
             direct = cost(0, 0) + cost(1, 1)
             swapped = cost(0, 1) + cost(1, 0)
             return [1, 0] if swapped < direct else [0, 1]
@@ -420,7 +442,7 @@ class Trajectory:
 
 def track_detections(
     frames: Sequence[int], tips: np.ndarray, confidence: np.ndarray | None = None, mode: str = "offline",
-    measurement_std: float | None = None, accel_std: float | None = None, gate: float | None = DEFAULT_GATE,
+    measurement_std: float | None = None, accel_std: float | None = None, gate: float | None = None,
     associate: bool = True, status: Sequence[str] | None = None, instance_id: int = 0,
 ) -> Trajectory:
     """Associate and smooth one instrument's detections: ``tips`` (F, 2, 2) (NaN = no tip), ``confidence`` (F, 2)
@@ -450,6 +472,22 @@ def track_detections(
                for a in ACCEL_GRID]
         accel_std = float(ACCEL_GRID[int(np.argmax(lls))])
     run = _forward(frames, tips, weights, measurement_std, accel_std, gate, associate, mode == "offline")
+    if mode == "offline" and associate:
+        # Offline, the smoothed tracks are far less noisy than the predictions the forward pass associated
+        # against: re-associate every frame against them and filter again, until the order settles.
+        # The forward pass decided each frame from the past alone. Over the whole sequence, choose the flips that
+        # keep the jaw-opening vector (tip 1 minus tip 2) continuous: the jaws cannot pass through each other.
+        order = _continuous_opening(tips, run.order, CLOSE_FACTOR * np.sqrt(2.0) * measurement_std)
+        if not np.array_equal(order, run.order):
+            run = _forward(frames, _reorder(tips, order), _reorder_weights(weights, order), measurement_std,
+                           accel_std, gate, False, True)
+            run.order = order
+        # A frame with one tip: it goes to the nearer smoothed track.
+        order = _associate_to_tracks(tips, run.smoothed[..., :2], run.order, single_only=True)
+        if not np.array_equal(order, run.order):
+            run = _forward(frames, _reorder(tips, order), _reorder_weights(weights, order), measurement_std,
+                           accel_std, gate, False, True)
+            run.order = order
     assoc = _reorder(tips, run.order)
     seen = np.isfinite(assoc).all(axis=-1)  # (F, 2)
     if mode == "none":
@@ -467,6 +505,85 @@ def track_detections(
     return Trajectory(instance_id, frames, tips, assoc, out, vel, conf_assoc,
                       list(status) if status is not None else ["ok"] * len(frames), reordered, mode,
                       float(measurement_std), float(accel_std))
+
+
+def _continuous_opening(tips: np.ndarray, order: np.ndarray, min_opening: float = 0.0) -> np.ndarray:
+    """Flip the pairing of frames with two tips so that the opening vector ``d = tip1 - tip2`` changes least from
+    one frame to the next (Viterbi over flip / keep, cost ``|d_k - d_k-1|^2``).
+
+    Only frames whose opening exceeds ``min_opening`` (px) take part: where the tips are closer than the noise
+    the direction of ``d`` is noise, and a chain through those frames would let the identity flip for free. A
+    frame left out takes the flip of its neighbours in the chain when they agree, and keeps its order otherwise.
+    Of the two mirror-image answers the one that agrees with ``order`` on more frames is kept.
+    """
+    both = np.flatnonzero((order >= 0).all(axis=1))
+    if len(both) < 2:
+        return order
+    assoc = _reorder(tips, order)
+    d_all = assoc[both, 0] - assoc[both, 1]
+    apart = np.linalg.norm(d_all, axis=1) > min_opening
+    chain = both[apart]
+    if len(chain) < 2:
+        return order
+    d = d_all[apart]  # (M, 2)
+    m = len(chain)
+    signs = np.array([1.0, -1.0])
+    cost = np.zeros(2)
+    back = np.zeros((m, 2), int)
+    for i in range(1, m):
+        # trans[a, b]: previous state a, this state b
+        trans = np.sum((signs[None, :, None] * d[i] - signs[:, None, None] * d[i - 1]) ** 2, axis=-1)
+        total = cost[:, None] + trans
+        back[i] = np.argmin(total, axis=0)
+        cost = total[back[i], [0, 1]]
+    states = np.zeros(m, int)
+    states[-1] = int(np.argmin(cost))
+    for i in range(m - 1, 0, -1):
+        states[i - 1] = back[i, states[i]]
+    if np.count_nonzero(states) > m / 2:
+        states = 1 - states
+    flip = np.zeros(len(order), bool)
+    flip[chain] = states == 1
+    # frames outside the chain: follow the chain when the chain frames on both sides agree
+    pos = np.searchsorted(chain, both[~apart])
+    for k, p in zip(both[~apart], pos):
+        before = flip[chain[p - 1]] if p > 0 else None
+        after = flip[chain[p]] if p < m else None
+        sides = [v for v in (before, after) if v is not None]
+        flip[k] = bool(sides) and all(sides)
+    out = order.copy()
+    out[flip] = out[flip][:, ::-1]
+    return out
+
+
+def _associate_to_tracks(tips: np.ndarray, tracks: np.ndarray, previous: np.ndarray,
+                         single_only: bool = False) -> np.ndarray:
+    """Order (F, 2) of each frame's detections (F, 2, 2) against known track positions (F, 2, 2): the pairing
+    with the smaller squared distance; a single detection goes to the nearer track. Frames where a track has no
+    position (and, with ``single_only``, frames with two detections) keep the ``previous`` order."""
+    order = previous.copy()
+    for k in range(len(tips)):
+        have = [j for j in range(2) if np.isfinite(tips[k, j]).all()]
+        if not np.isfinite(tracks[k]).all() or not have or (single_only and len(have) == 2):
+            continue
+        if len(have) == 2:
+            direct = np.sum((tips[k] - tracks[k]) ** 2)
+            swapped = np.sum((tips[k, ::-1] - tracks[k]) ** 2)
+            order[k] = [1, 0] if swapped < direct else [0, 1]
+        else:
+            j = have[0]
+            t = int(np.argmin(np.sum((tracks[k] - tips[k, j]) ** 2, axis=1)))
+            order[k] = -1
+            order[k, t] = j
+    return order
+
+
+def _reorder_weights(weights: np.ndarray, order: np.ndarray) -> np.ndarray:
+    out = np.ones_like(weights)
+    for t in range(2):
+        has = order[:, t] >= 0
+        out[has, t] = weights[np.flatnonzero(has), order[has, t]]
+    return out
 
 
 def _reorder(tips: np.ndarray, order: np.ndarray) -> np.ndarray:
@@ -513,7 +630,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
 
 def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector, mode: str = "offline",
                 measurement_std: float | None = None, accel_std: float | None = None,
-                gate: float | None = DEFAULT_GATE, progress: bool = False, total: int | None = None,
+                gate: float | None = None, progress: bool = False, total: int | None = None,
                 ) -> tuple[list[Trajectory], np.ndarray | None]:
     """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask."""
     frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total)

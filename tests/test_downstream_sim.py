@@ -68,3 +68,32 @@ def test_stereo_pair_triangulates_to_the_known_tips(toe_in):
     res = triangulate_tips(rig.calibration(), sample.left_tips, sample.right_tips)
     np.testing.assert_allclose(res.points, sample.tips_3d_mm, atol=1e-6)
     assert 30 < sample.tips_3d_mm[:, 2].min() < 130
+
+
+def test_cli_triangulate_stereo_masks(tmp_path):
+    import csv
+
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+    from tooltipnet.downstream.calibration import write_stereo_calibration
+    from tooltipnet.io.masks import write_mask
+
+    rig = endoscope_rig(camera=default_camera(320, 256, 400))
+    sample = sample_stereo(np.random.default_rng(5), rig)
+    write_mask(tmp_path / "left.png", sample.left_labels)
+    write_mask(tmp_path / "right.png", sample.right_labels)
+    write_stereo_calibration(tmp_path / "StereoCalibrationDVRK.ini", rig.calibration())
+    out = tmp_path / "tips3d.csv"
+    r = CliRunner().invoke(app, ["triangulate", str(tmp_path / "StereoCalibrationDVRK.ini"), "--left",
+                                 str(tmp_path / "left.png"), "--right", str(tmp_path / "right.png"),
+                                 "--method", "svd", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader(out.open()))
+    assert [row["tip"] for row in rows] == ["1", "2"]
+    z = np.array([float(row["z_mm"]) if row["z_mm"] else np.nan for row in rows])
+    # The SVD tips are a few pixels off (or, in one view here, far off: that tip has no consistent 3D point and
+    # stays empty); at 4.5 mm baseline the triangulated depth stays close to the truth.
+    assert np.isfinite(z).any()
+    assert np.all(np.abs(z[np.isfinite(z)] - sample.tips_3d_mm[:, 2].mean()) < 0.2 * sample.tips_3d_mm[:, 2].mean())
+    assert all(row["reprojection_left_px"] == "" for row, zz in zip(rows, z) if not np.isfinite(zz))

@@ -154,11 +154,15 @@ def _lnd_meshes() -> dict[str, list[tuple["object", Part, Jaw]]]:
                  transform=at(z=tube_end - SHAFT_VISIBLE_LENGTH / 2)),
         cylinder(SHAFT_RADIUS, collar_end - tube_end + 0.2 * MM, sections=48, transform=at(z=(tube_end + collar_end) / 2)),
     ]
-    lug_y0, lug_y1 = 2.0 * MM, 3.9 * MM
+    # Each lug is the tube's wall beyond |y| = 2.0 mm (a circular segment), ending in a half disc round the pitch
+    # pin: a convex solid, so the hull of its sampled boundary is exact.
+    lug_y0, lug_r = 2.0 * MM, 3.3 * MM
+    angles = np.linspace(0.0, np.pi, 25)
+    profile = [(x, collar_end - 0.1 * MM) for x in np.linspace(-lug_r, lug_r, 9)]
+    profile += [(lug_r * np.cos(a), lug_r * np.sin(a)) for a in angles]  # the rounded distal end in x-z
     for sign in (1.0, -1.0):
-        y = sign * (lug_y0 + lug_y1) / 2
-        shaft.append(box((6.6 * MM, lug_y1 - lug_y0, 5.7 * MM), transform=at(y=y, z=collar_end + 2.8 * MM)))
-        shaft.append(cylinder(3.3 * MM, lug_y1 - lug_y0, sections=32, transform=at(y=y, **along_y)))
+        pts = [(x, sign * y, z) for x, z in profile for y in (lug_y0, np.sqrt(SHAFT_RADIUS ** 2 - x ** 2))]
+        shaft.append(trimesh.convex.convex_hull(np.array(pts)))
     shaft.append(cylinder(0.65 * MM, 8.0 * MM, sections=16, transform=at(**along_y)))
 
     # Wrist (pitch link, origin on the pitch axis): a rounded tongue inside the clevis slot, a 6 x 6 body, and the

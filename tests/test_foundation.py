@@ -104,3 +104,25 @@ def test_cli_version():
 
     result = CliRunner().invoke(app, ["version"])
     assert result.exit_code == 0 and result.stdout.strip()
+
+
+def test_cli_turns_library_errors_into_one_line():
+    import typer
+
+    from tooltipnet.cli import _Group
+
+    local = typer.Typer(cls=_Group)
+
+    @local.command()
+    def boom() -> None:
+        raise InputError("masks/000001.png: no gripper\nsecond line")
+
+    @local.command()
+    def missing() -> None:
+        open("/nonexistent/file.png")
+
+    runner = CliRunner()
+    r = runner.invoke(local, ["boom"])
+    assert r.exit_code == 2 and r.output == "error: masks/000001.png: no gripper\n"
+    r = runner.invoke(local, ["missing"])
+    assert r.exit_code == 2 and "No such file or directory: /nonexistent/file.png" in r.output

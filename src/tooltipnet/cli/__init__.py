@@ -10,32 +10,33 @@ import errno
 import importlib
 import sys
 
-import click
 import typer
 from typer.core import TyperGroup
 
 from tooltipnet.errors import TooltipnetError
 
 
-class UserFacingError(click.ClickException):
-    """Shown as one line ``error: ...`` on stderr, exit code 2, no traceback."""
-
-    exit_code = 2
-
-    def show(self, file=None) -> None:  # noqa: D401 - click's signature
-        click.echo(f"error: {self.message}", err=True)
+def fail(message: str) -> "typer.Exit":
+    """Print ``error: message`` as one line on stderr and return the exit to raise (code 2)."""
+    typer.echo(f"error: {message.splitlines()[0] if message else 'failed'}", err=True)
+    return typer.Exit(code=2)
 
 
 class _Group(TyperGroup):
-    def invoke(self, ctx: click.Context):
+    """Turns the library's user-facing errors into one line on stderr and exit code 2, for every command.
+
+    Typer 0.29 vendors its own click, so the error is printed here and ``typer.Exit`` carries the code (a
+    ``click.ClickException`` from the separate click package would not be recognised)."""
+
+    def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except TooltipnetError as exc:
-            raise UserFacingError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+            raise fail(str(exc) or type(exc).__name__) from None
         except OSError as exc:
             if exc.errno in (errno.ENOENT, errno.EACCES, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.ENOSPC):
                 where = f": {exc.filename}" if exc.filename else ""
-                raise UserFacingError(f"{exc.strerror}{where}") from None
+                raise fail(f"{exc.strerror}{where}") from None
             raise
 
 

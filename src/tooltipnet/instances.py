@@ -371,8 +371,9 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
 
     Each wrist meets its shaft's free end; from the middle of that contact the shaft runs in the direction, of
     those pointing away from the wrist, along which a strip of the shaft's width is best filled with shaft
-    pixels. Shaft pixels go to the strip whose centre line is nearest, and those inside two strips (where the
-    shafts cross) to both. ``None`` where a strip is not filled to
+    pixels. Wrist pieces whose lines coincide share one strip. Shaft pixels go to the strip whose centre line is
+    nearest, and those inside two strips (where the shafts cross) to both. Returns ``[(wrists, rows, cols)]``
+    per strip. ``None`` where a strip is not filled to
     ``min_fill`` (the shape is not straight shafts) or a wrist does not touch the shaft."""
     if not shaft_pieces:
         return None
@@ -410,8 +411,21 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
         if best[0] < min_fill:
             return None
         lines.append((contact, best[1], half_width))
+    # Wrist pieces whose shaft lines coincide continue one shaft (a wrist broken by something lying over it).
+    clusters: list[list[int]] = []
+    for k, (contact, d, hw) in enumerate(lines):
+        for cluster in clusters:
+            c0, d0, hw0 = lines[cluster[0]]
+            normal = np.array([-d0[1], d0[0]])
+            if abs(float(d @ d0)) > np.cos(np.radians(config.shaft_angle_tolerance_deg)) \
+                    and abs(float((contact - c0) @ normal)) <= max(hw, hw0):
+                cluster.append(k)
+                break
+        else:
+            clusters.append([k])
     distances = []
-    for contact, d, _ in lines:
+    for cluster in clusters:
+        contact, d, _ = lines[cluster[0]]
         rel = points - contact
         offset = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
         behind = np.clip(-(rel @ d), 0, None)  # beyond the free end the distance grows again
@@ -421,9 +435,10 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
     rows, cols = points[:, 1].astype(np.intp), points[:, 0].astype(np.intp)
     # Where the strips cross, the pixels belong to both shafts (the nearer one hides the other there).
     out = []
-    for k, (_, _, half_width) in enumerate(lines):
+    for k, cluster in enumerate(clusters):
+        half_width = lines[cluster[0]][2]
         mine = (nearest == k) | (distances[k] <= half_width + 1.0)
-        out.append((rows[mine], cols[mine]))
+        out.append(([wrists[i] for i in cluster], rows[mine], cols[mine]))
     return out
 
 
@@ -540,27 +555,29 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         # Two wrist pieces on one shaft are one wrist broken by something lying over it when instrument fills the
         # gap between them; with background between them they are two instruments whose shafts run together
         # (crossing shafts share the shaft label, so they form one piece): try to cut it into straight strips.
-        apart = any(_background_between(a, b, fg) > 0.5 for i, a in enumerate(ws) for b in ws[i + 1:])
-        if not apart:
-            continue
         shaft_pieces = [p for p in pieces if p.part == Part.SHAFT and p.owner == g]
         strips = _split_shaft_by_wrists(shaft_pieces, ws, contacts, labels.shape, config)
         if strips is None:
-            shared.add(g)
-            notes[g].append(f"{len(ws)} wrists meet one shaft that cannot be cut into straight shafts")
+            apart = any(_background_between(a, b, fg) > 0.5 for i, a in enumerate(ws) for b in ws[i + 1:])
+            if apart:
+                shared.add(g)
+                notes[g].append(f"{len(ws)} wrists meet one shaft that cannot be cut into straight shafts")
             continue
+        if len(strips) == 1:
+            continue  # every wrist piece continues the same shaft: one wrist broken by something over it
         for p in shaft_pieces:
             p.rows, p.cols, p.owner = p.rows[:0], p.cols[:0], -2
-        for k, (wp, (rows, cols)) in enumerate(zip(ws, strips)):
+        for k, (strip_wrists, rows, cols) in enumerate(strips):
             owner = g if k == 0 else n_shaft_groups
             if k:
                 n_shaft_groups += 1
                 notes[owner] = []
-            notes[owner].append("shaft crosses another instrument's shaft")
+            notes[owner].append("shaft runs into another instrument's shaft; cut along its line")
             strip = _Piece(len(pieces), int(Part.SHAFT), rows, cols, owner)
             pieces.append(strip)
             piece_map[rows, cols] = strip.index + 1
-            wp.owner = owner
+            for wp in strip_wrists:
+                wp.owner = owner
         resplit = True
     if resplit:
         big = [p for p in pieces if p.area >= min_piece and p.owner != -2]

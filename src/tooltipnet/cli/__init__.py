@@ -63,7 +63,7 @@ def version() -> None:
 
 
 #: Modules of this package that each define ``register(app)``, in the order data flows.
-COMMAND_MODULES = ("sim", "evaluation", "model", "downstream", "demo")
+COMMAND_MODULES = ("sim", "evaluation", "model", "downstream", "demo", "realmasks")
 
 for _name in COMMAND_MODULES:
     importlib.import_module(f"{__name__}.{_name}").register(app)

@@ -1,0 +1,265 @@
+"""Realistic masks: how the detectors fare on masks with real-mask flaws, with two instruments in a frame, and how
+well their confidence is calibrated.
+
+    .venv/bin/python benchmarks/bench_realistic.py --out /tmp/bench_realistic
+
+1. Writes clean and realistic (``simulate --realistic``) datasets of 96 and 1,000 masks with the same seeds, so
+   each realistic mask is its clean twin plus flaws, and measures the SVD baseline (and ToolTipNet when a
+   checkpoint is given or found under runs/) on all four; per flaw, the accuracy of the masks that have it.
+2. Gives the SVD baseline a raw confidence (consistency under mild flaws), fits the calibration on one half of
+   the 1,000 realistic masks and measures ECE on the other half; writes the reliability plot.
+3. Renders frames with two instruments (independent poses, so some cross and some do not) and the same
+   instruments alone, and compares per-instrument accuracy (split + detect each) with the one-instrument figure.
+
+Prints the figures and writes them to OUT/bench_realistic.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from tooltipnet.baseline.svd import detect_tips_svd
+from tooltipnet.eval.calibration import (
+    expected_calibration_error,
+    fit_tip_calibration,
+    frame_hits,
+    frame_raw_confidence,
+    plot_reliability,
+    selective_curve,
+    tip_hits,
+)
+from tooltipnet.eval.metrics import frame_rmse, summarize
+from tooltipnet.eval.truth import load_dataset_dir
+from tooltipnet.instances import detect_instances, match_instances
+from tooltipnet.labels import Part
+from tooltipnet.sim.flaws import FLAW_NAMES, draw_flaws, make_realistic
+
+
+def _datasets(out: Path, sizes: dict[str, int], workers: int) -> dict[str, Path]:
+    from tooltipnet.sim.dataset import DatasetSpec, generate_dataset
+
+    folders = {}
+    for name, num in sizes.items():
+        for realistic in (False, True):
+            folder = out / f"{name}-{'realistic' if realistic else 'clean'}"
+            generate_dataset(folder, DatasetSpec(num=num, seed=num, realistic=realistic), workers=workers,
+                             overwrite=True, show_progress=False)
+            folders[f"{name}-{'realistic' if realistic else 'clean'}"] = folder
+    return folders
+
+
+def _run_detector(detector, folder: Path, desc: str, with_consistency: int = 0):
+    from tooltipnet.eval.calibration import consistency_confidence
+
+    truth = load_dataset_dir(folder, split="all")
+    preds, trues, confs, ids = [], [], [], []
+    for frame in tqdm(truth.frames, desc=desc, unit="mask", leave=False):
+        labels, _ = truth.read_labels(frame)
+        p = detector(labels)
+        if with_consistency and p.answered:
+            p = consistency_confidence(detector, labels, p, n_perturbations=with_consistency,
+                                       seed=int(Path(frame.name).stem))
+        preds.append(p.tips)
+        confs.append(p.confidence)
+        trues.append(frame.tips)
+        ids.append(int(Path(frame.name).stem))
+    return np.array(preds), np.array(trues), np.array(confs), np.array(ids)
+
+
+def _summary(pred, true) -> dict:
+    return summarize(frame_rmse(pred, true)).to_dict()
+
+
+def _per_flaw(pred, true, ids, seed: int) -> dict:
+    """Accuracy of the masks that have each flaw; the plan is redrawn from the simulator's flaw seed."""
+    hits = frame_hits(pred, true)
+    plans = [set(draw_flaws(np.random.default_rng([seed, int(i), 1])).names()) for i in ids]
+    out = {}
+    for name in FLAW_NAMES:
+        has = np.array([name in p for p in plans])
+        if has.any():
+            out[name] = {"n": int(has.sum()), "accuracy_with": float(hits[has].mean()),
+                         "accuracy_without": float(hits[~has].mean()) if (~has).any() else float("nan")}
+    return out
+
+
+def _find_checkpoint(explicit: str | None) -> Path | None:
+    if explicit:
+        return Path(explicit)
+    for root in (Path("runs/cpu"), Path("runs")):
+        found = sorted(root.glob("**/*.ckpt"), key=lambda p: p.stat().st_mtime) if root.is_dir() else []
+        if found:
+            return found[-1]
+    return None
+
+
+def _tooltipnet_detector(checkpoint: Path):
+    try:
+        from tooltipnet.models.detector import TipDetector
+    except ImportError as exc:
+        print(f"ToolTipNet skipped: {exc}")
+        return None
+    try:
+        model = TipDetector.load(checkpoint) if hasattr(TipDetector, "load") else TipDetector(checkpoint)
+    except Exception as exc:  # noqa: BLE001 - a benchmark reports what it could not run
+        print(f"ToolTipNet skipped: cannot load {checkpoint}: {exc}")
+        return None
+    return model.predict
+
+
+def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dict:
+    """Two instruments per frame vs the same instruments alone (same camera, same poses)."""
+    from tooltipnet.sim.camera import sample_camera
+    from tooltipnet.sim.render import Scene, default_renderer
+    from tooltipnet.sim.scene import SceneConfig, sample_placement
+
+    config = SceneConfig()
+    renderer = default_renderer()
+    rng = np.random.default_rng(seed)
+    alone_hits, pair_hits, cases, statuses, visible_flags = [], [], {}, {}, []
+    done = 0
+    bar = tqdm(total=n_pairs, desc=desc, unit="frame", leave=False)
+    while done < n_pairs:
+        camera = sample_camera(rng, config.camera)
+        placed = [sample_placement(rng, camera, config, instance_id=k + 1) for k in range(2)]
+        pair = renderer.render(Scene(camera, placed))
+        alone = [renderer.render(Scene(camera, [p])) for p in placed]
+        # Keep frames where each instrument, alone, shows a gripper and both tips on the image.
+        if not all((a.labels == Part.GRIPPER).sum() >= config.min_gripper_pixels and a.tips_inside[0].all()
+                   for a in alone):
+            continue
+        flaw_rng = np.random.default_rng([seed, done, 1])
+        pair_labels = make_realistic(pair.labels, flaw_rng) if realistic else pair.labels
+        true = pair.tips  # (2, 2, 2)
+        for k, a in enumerate(alone):
+            labels = make_realistic(a.labels, np.random.default_rng([seed, done, 2 + k])) if realistic else a.labels
+            p = detector(labels)
+            alone_hits.append(bool(frame_hits(p.tips[None], true[k][None])[0]))
+        split, results = detect_instances(pair_labels, detector)
+        cases[split.case] = cases.get(split.case, 0) + 1
+        matched = dict((j, i) for i, j in match_instances(results, true))
+        for k in range(2):
+            # "Visible": the other instrument hides neither tip and at most a tenth of this one's gripper.
+            own_gripper = (pair.instances == k + 1) & (pair.labels == Part.GRIPPER)
+            shown = own_gripper.sum() / max(1, (alone[k].labels == Part.GRIPPER).sum())
+            visible_flags.append(bool(not pair.tips_occluded[k].any() and shown >= 0.9))
+            if k in matched:
+                res = results[matched[k]]
+                statuses[res.status] = statuses.get(res.status, 0) + 1
+                pair_hits.append(bool(frame_hits(res.prediction.tips[None], true[k][None])[0]))
+            else:
+                statuses["not_found"] = statuses.get("not_found", 0) + 1
+                pair_hits.append(False)
+        done += 1
+        bar.update(1)
+    bar.close()
+    alone_hits, pair_hits, vis = np.array(alone_hits), np.array(pair_hits), np.array(visible_flags)
+    return {
+        "n_frames": n_pairs, "n_instruments": int(pair_hits.size),
+        "accuracy_alone": float(alone_hits.mean()), "accuracy_in_pair": float(pair_hits.mean()),
+        "n_visible": int(vis.sum()),
+        "accuracy_alone_visible": float(alone_hits[vis].mean()) if vis.any() else float("nan"),
+        "accuracy_in_pair_visible": float(pair_hits[vis].mean()) if vis.any() else float("nan"),
+        "frame_cases": cases, "instrument_statuses": statuses,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_realistic"))
+    ap.add_argument("--num-small", type=int, default=96)
+    ap.add_argument("--num-large", type=int, default=1000)
+    ap.add_argument("--pairs", type=int, default=150)
+    ap.add_argument("--perturbations", type=int, default=3, help="consistency-confidence perturbations per mask")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint (default: newest under runs/)")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    t0 = time.time()
+
+    folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
+    results["datasets"] = {k: str(v) for k, v in folders.items()}
+
+    detectors = {"svd": detect_tips_svd}
+    checkpoint = _find_checkpoint(args.checkpoint)
+    if checkpoint is not None:
+        model = _tooltipnet_detector(checkpoint)
+        if model is not None:
+            detectors["tooltipnet"] = model
+            results["checkpoint"] = str(checkpoint)
+    results["methods"] = {}
+    for method, det in detectors.items():
+        table = {}
+        for key, folder in folders.items():
+            pred, true, conf, ids = _run_detector(det, folder, f"{method} {key}")
+            table[key] = _summary(pred, true)
+            if key.endswith("realistic"):
+                table[key]["per_flaw"] = _per_flaw(pred, true, ids, args.num_large if key.startswith("large")
+                                                   else args.num_small)
+            s = table[key]
+            print(f"{method:10s} {key:16s} n={s['n_frames']:5d} coverage={s['coverage']:.3f} "
+                  f"rmse_mean={s['rmse_mean']:.2f} rmse_median={s['rmse_median']:.2f} accuracy={s['accuracy']:.3f}")
+        results["methods"][method] = table
+
+    # Calibration of the SVD baseline's consistency confidence, fitted on even ids, measured on odd ids.
+    pred, true, conf, ids = _run_detector(detect_tips_svd, folders["large-realistic"], "svd confidence",
+                                          with_consistency=args.perturbations)
+    fit, held = ids % 2 == 0, ids % 2 == 1
+    calib = fit_tip_calibration(conf[fit], pred[fit], true[fit], source={"detector": "svd+consistency",
+                                                                        "dataset": str(folders["large-realistic"])})
+    calib.save(args.out / "svd.calibration.json")
+    answered = np.isfinite(pred[held]).all(axis=(1, 2))
+    raw_t, hit_t = conf[held][answered].ravel(), tip_hits(pred[held], true[held])[answered].ravel()
+    raw_f = frame_raw_confidence(conf[held][answered])
+    hit_f = frame_hits(pred[held], true[held])[answered]
+    cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
+    plot_reliability(args.out / "reliability_svd.png", {"raw (tip)": (raw_t, hit_t), "calibrated (tip)":
+                                                        (cal_t, hit_t), "calibrated (frame)": (cal_f, hit_f)},
+                     title="SVD baseline, realistic masks (held-out half)")
+    rmse_held = frame_rmse(pred[held], true[held])
+    frame_conf_held = np.full(held.sum(), np.nan)
+    frame_conf_held[answered] = cal_f
+    curve = selective_curve(frame_conf_held, rmse_held, thresholds=np.array([0.0, 0.3, 0.5, 0.7, 0.9]))
+    results["calibration_svd"] = {
+        "n_fit_frames": int(fit.sum()), "n_held_frames": int(held.sum()),
+        "tip_ece_raw": expected_calibration_error(raw_t, hit_t), "tip_ece_calibrated":
+            expected_calibration_error(cal_t, hit_t),
+        "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
+        "mean_raw_conf_hit": float(raw_t[hit_t].mean()) if hit_t.any() else float("nan"),
+        "mean_raw_conf_miss": float(raw_t[~hit_t].mean()) if (~hit_t).any() else float("nan"),
+        "selective": {f"{t:.1f}": {"coverage": float(c), "accuracy_answered": float(a)}
+                      for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
+    }
+    c = results["calibration_svd"]
+    print(f"svd confidence: tip ECE raw {c['tip_ece_raw']:.3f} -> calibrated {c['tip_ece_calibrated']:.3f}, "
+          f"frame ECE {c['frame_ece_calibrated']:.3f}; raw conf hits {c['mean_raw_conf_hit']:.3f} vs misses "
+          f"{c['mean_raw_conf_miss']:.3f}")
+    for t, row in c["selective"].items():
+        print(f"  answer if frame conf >= {t}: coverage {row['coverage']:.3f} accuracy(answered) "
+              f"{row['accuracy_answered']:.3f}")
+
+    results["two_instruments"] = {}
+    for method, det in detectors.items():
+        for realistic in (False, True):
+            key = f"{method}-{'realistic' if realistic else 'clean'}"
+            r = _pairs(args.pairs, 7, det, realistic, f"pairs {key}")
+            results["two_instruments"][key] = r
+            print(f"two instruments {key:18s} alone {r['accuracy_alone']:.3f} in pair {r['accuracy_in_pair']:.3f} "
+                  f"(visible, n={r['n_visible']}: {r['accuracy_alone_visible']:.3f} / {r['accuracy_in_pair_visible']:.3f}) "
+                  f"cases {r['frame_cases']} statuses {r['instrument_statuses']}")
+    results["seconds"] = round(time.time() - t0, 1)
+    (args.out / "bench_realistic.json").write_text(json.dumps(results, indent=1))
+    print(f"wrote {args.out / 'bench_realistic.json'} in {results['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""Commands for real masks: ``flaws-sheet`` (clean vs flawed contact sheet), ``instruments`` (split masks into
+instruments and find each one's tips) and ``calibrate`` (fit a confidence calibration on held-out masks)."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def _one_line_errors(command):
+    """Print a TooltipnetError (or an OS error on a named file) as one ``error: ...`` line and exit 2."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        from tooltipnet.errors import TooltipnetError
+
+        try:
+            return command(*args, **kwargs)
+        except TooltipnetError as exc:
+            typer.echo(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", err=True)
+            raise typer.Exit(2) from None
+        except OSError as exc:
+            where = f": {exc.filename}" if exc.filename else ""
+            typer.echo(f"error: {exc.strerror or exc}{where}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _detector(checkpoint: Optional[Path]):
+    """The SVD baseline, or ToolTipNet from a checkpoint."""
+    if checkpoint is None:
+        from tooltipnet.baseline.svd import detect_tips_svd
+
+        return detect_tips_svd, "svd"
+    from tooltipnet.errors import InputError
+
+    if not checkpoint.is_file():
+        raise InputError(f"--checkpoint {checkpoint}: no such file")
+    try:
+        from tooltipnet.models.detector import TipDetector
+    except ImportError as exc:
+        raise InputError(f"--checkpoint needs tooltipnet.models.detector ({exc})") from None
+    model = TipDetector.load(checkpoint) if hasattr(TipDetector, "load") else TipDetector(checkpoint)
+    return model.predict, f"tooltipnet:{checkpoint.name}"
+
+
+@_one_line_errors
+def flaws_sheet(
+    out: Path = typer.Option(..., "--out", help="PNG to write."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="A clean dataset folder to take masks from "
+                                           "(default: render fresh samples)."),
+    n: int = typer.Option(16, "--n", help="Number of masks on the sheet."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the flaws (and of the samples when rendering)."),
+    strength: float = typer.Option(1.0, "--strength", help="Flaw strength (0 = clean, 1 = the default mix)."),
+    columns: int = typer.Option(4, "--columns", help="Clean/flawed pairs per row."),
+) -> None:
+    """Draw clean masks beside their flawed copies (tooltipnet.sim.flaws), each captioned with its flaws."""
+    import cv2
+    import numpy as np
+
+    from tooltipnet.errors import InputError
+    from tooltipnet.io.atomic import atomic_path
+    from tooltipnet.sim.flaws import flaw_contact_sheet
+
+    if n < 1:
+        raise InputError(f"--n must be >= 1, got {n}")
+    if strength < 0:
+        raise InputError(f"--strength must be >= 0, got {strength}")
+    if columns < 1:
+        raise InputError(f"--columns must be >= 1, got {columns}")
+    masks = []
+    if dataset is not None:
+        from tooltipnet.io.masks import read_mask
+
+        files = sorted((dataset / "masks").glob("*.png")) if (dataset / "masks").is_dir() else []
+        if not files:
+            raise InputError(f"--dataset {dataset}: no masks/*.png (a folder written by `tooltipnet simulate`)")
+        masks = [read_mask(f) for f in files[:n]]
+    else:
+        from tooltipnet.sim.scene import render_sample
+
+        rng = np.random.default_rng(seed)
+        masks = [render_sample(rng).labels for _ in range(n)]
+    sheet = flaw_contact_sheet(masks, seed=seed, strength=strength, columns=columns)
+    with atomic_path(out) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(sheet[:, :, ::-1])):
+            raise InputError(f"--out {out}: could not write a PNG there")
+    typer.echo(f"wrote {out} ({len(masks)} masks, strength {strength})")
+
+
+@_one_line_errors
+def instruments(
+    masks: List[Path] = typer.Argument(..., help="Mask files (any encoding tooltipnet reads)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint (default: the "
+                                              "SVD baseline)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the answers as JSON here."),
+) -> None:
+    """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
+    import json
+
+    import numpy as np
+
+    from tooltipnet.instances import detect_instances
+    from tooltipnet.io.atomic import write_text_atomic
+    from tooltipnet.io.masks import read_mask
+
+    detector, name = _detector(checkpoint)
+    records = []
+    for path in masks:
+        labels = read_mask(path)
+        split, results = detect_instances(labels, detector)
+        if not results:
+            typer.echo(f"{path}: no instrument ({split.case})")
+        for r in results:
+            tips = "  ".join(f"({x:.1f}, {y:.1f})" for x, y in r.prediction.tips) if r.prediction.answered \
+                else "no tip"
+            conf = " ".join(f"{c:.2f}" for c in r.prediction.confidence) if r.prediction.answered else ""
+            note = f"  [{r.note}]" if r.note else ""
+            typer.echo(f"{path}: instrument {r.instance_id} case={r.case} status={r.status} {tips} {conf}{note}")
+            records.append({"mask": str(path), "frame_case": split.case, "instance_id": r.instance_id,
+                            "case": r.case, "status": r.status,
+                            "tips": np.where(np.isfinite(r.prediction.tips), r.prediction.tips, None).tolist(),
+                            "confidence": [None if not np.isfinite(c) else float(c) for c in r.prediction.confidence],
+                            "entry": [None if not np.isfinite(v) else float(v) for v in r.instance.entry],
+                            "note": r.note})
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps({"detector": name, "instruments": records}, indent=1) + "\n")
+        typer.echo(f"wrote {json_out}")
+
+
+@_one_line_errors
+def calibrate(
+    dataset: Path = typer.Option(..., "--dataset", help="Held-out dataset folder (tooltipnet simulate)."),
+    split: str = typer.Option("test", "--split", help="test, train or all."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint to calibrate "
+                                              "(default: the SVD baseline with its consistency confidence)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Calibration JSON (default: beside the checkpoint, "
+                                       "or DATASET/svd.calibration.json)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Reliability plot PNG (default: beside --out)."),
+    method: str = typer.Option("isotonic", "--method", help="isotonic or platt."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Use the first N frames only."),
+) -> None:
+    """Fit the confidence calibration (P(tip within 10 px)) on held-out masks; write it and its reliability plot."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from tooltipnet.eval.calibration import (
+        calibration_path,
+        consistency_confidence,
+        expected_calibration_error,
+        fit_tip_calibration,
+        plot_reliability,
+        tip_hits,
+    )
+    from tooltipnet.eval.truth import load_dataset_dir
+
+    detector, name = _detector(checkpoint)
+    truth = load_dataset_dir(dataset, split, limit=limit)
+    if not truth.frames:
+        from tooltipnet.errors import InputError
+
+        raise InputError(f"--dataset {dataset}: no frames in split {split!r}")
+    preds, trues, confs = [], [], []
+    for k, frame in enumerate(tqdm(truth.frames, desc="calibrate", unit="mask")):
+        labels, _ = truth.read_labels(frame)
+        p = detector(labels)
+        if checkpoint is None and p.answered:
+            p = consistency_confidence(detector, labels, p, seed=k)
+        preds.append(p.tips)
+        trues.append(frame.tips)
+        confs.append(p.confidence)
+    pred, true, conf = np.array(preds), np.array(trues), np.array(confs)
+    calib = fit_tip_calibration(conf, pred, true, method=method,
+                                source={"detector": name, "dataset": str(dataset), "split": split})
+    if out is None:
+        out = calibration_path(checkpoint) if checkpoint is not None else dataset / "svd.calibration.json"
+    calib.save(out)
+    answered = np.isfinite(pred).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1)
+    raw, hit = conf[answered].ravel(), tip_hits(pred, true)[answered].ravel()
+    plot_path = plot if plot is not None else out.with_name(out.name.replace(".json", "") + ".png")
+    plot_reliability(plot_path, {"raw": (raw, hit), "calibrated": (calib.tip(raw), hit)},
+                     title=f"{name} on {dataset.name} ({split}, fitted here)")
+    typer.echo(f"wrote {out} and {plot_path}: {int(answered.sum())} answered frames, tip ECE "
+               f"{expected_calibration_error(raw, hit):.3f} raw -> {calib.metrics['fit_tip_ece']:.3f} calibrated "
+               f"(on the fitting frames; measure on other frames for an honest figure)")
+
+
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to the ``tooltipnet`` app."""
+    app.command("flaws-sheet")(flaws_sheet)
+    app.command()(instruments)
+    app.command("calibrate-confidence")(calibrate)

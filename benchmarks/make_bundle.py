@@ -1,0 +1,76 @@
+"""Build what ships inside the package: the sample masks of the demo and the bundled CPU-preset weights.
+
+    python benchmarks/make_bundle.py --samples                  # tooltipnet/assets/samples/{clean,flawed}
+    python benchmarks/make_bundle.py --weights runs/cpu/best.ckpt   # tooltipnet/assets/model/
+
+The samples are simulated with fixed seeds (disjoint from the training seed 0) and kept only where both tips lie
+inside the image, so every sample has an answer to compare with; the flawed set passes the same kind of masks
+through the real-mask flaw model. The weights are exported from a training checkpoint as safetensors + JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from tooltipnet.demo import SAMPLES_DIR
+from tooltipnet.io.coco import read_coco, write_coco
+from tooltipnet.sim.dataset import DatasetSpec, generate_dataset
+
+SAMPLE_SEEDS = {"clean": 1000, "flawed": 1001}
+SAMPLES_PER_SET = 24
+
+
+def build_samples(out_root: Path = SAMPLES_DIR, per_set: int = SAMPLES_PER_SET) -> None:
+    import json
+
+    for name, seed in SAMPLE_SEEDS.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            raw = Path(tmp) / name
+            generate_dataset(raw, DatasetSpec(num=per_set * 2, seed=seed, realistic=(name == "flawed")),
+                             workers=1, show_progress=False)
+            images = [img for img in read_coco(raw / "annotations.json")
+                      if all(img.meta.get("tips_inside", [True, True]))][:per_set]
+            dest = out_root / name
+            if dest.exists():
+                shutil.rmtree(dest)
+            (dest / "masks").mkdir(parents=True)
+            for img in images:
+                shutil.copy2(raw / img.file_name, dest / img.file_name)
+                img.meta.pop("jaws_file", None)  # the jaw maps stay out of the wheel: the demo needs none
+            write_coco(dest / "annotations.json", images)
+            ids = [img.image_id for img in images]
+            (dest / "split.json").write_text(json.dumps({"train": [], "test": ids}))
+            (dest / "dataset.json").write_text((raw / "dataset.json").read_text())
+            print(f"{dest}: {len(images)} masks (seed {seed}{', flawed' if name == 'flawed' else ''})")
+
+
+def bundle_weights(checkpoint: Path) -> None:
+    from tooltipnet.models.detector import ASSET_DIR, TipDetector
+    from tooltipnet.models.export import export_weights
+
+    detector = TipDetector.from_checkpoint(checkpoint)
+    path = export_weights(detector, ASSET_DIR, meta={"source_checkpoint": checkpoint.name})
+    print(f"{path}: {path.stat().st_size / 1e6:.1f} MB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", action="store_true", help="regenerate the bundled sample masks")
+    parser.add_argument("--weights", type=Path, help="export this checkpoint as the bundled model")
+    args = parser.parse_args()
+    if not (args.samples or args.weights):
+        parser.error("give --samples and/or --weights CKPT")
+    if args.samples:
+        build_samples()
+    if args.weights:
+        bundle_weights(args.weights)
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    main()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -18,21 +19,31 @@ from pathlib import Path
 import numpy as np
 
 
-def whole_runs(num: int, workers: int, repeats: int) -> list[float]:
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of this process and its finished children."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def whole_runs(num: int, workers: int, repeats: int) -> tuple[list[float], list[float]]:
+    """Wall-clock masks/s per run, and CPU-milliseconds per mask (all processes), which the machine's load does
+    not change much: on a shared machine the wall-clock figure is what this run got, not what the code can do."""
     from tooltipnet.sim.dataset import DatasetSpec, generate_dataset
 
-    rates = []
+    rates, cpu_ms = [], []
     for r in range(repeats):
         folder = Path(tempfile.mkdtemp(prefix="bench_sim_"))
         try:
-            t0 = time.perf_counter()
+            c0, t0 = _cpu_seconds(), time.perf_counter()
             generate_dataset(folder / "ds", DatasetSpec(num=num, seed=r), workers=workers, show_progress=False)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, _cpu_seconds() - c0
         finally:
             shutil.rmtree(folder, ignore_errors=True)
         rates.append(num / dt)
-        print(f"run {r + 1}: {num} masks, {workers} processes: {dt:.2f} s -> {num / dt:.1f} masks/s", flush=True)
-    return rates
+        cpu_ms.append(1e3 * dc / num)
+        print(f"run {r + 1}: {num} masks, {workers} processes: {dt:.2f} s -> {num / dt:.1f} masks/s; "
+              f"{1e3 * dc / num:.2f} CPU-ms per mask; load average {os.getloadavg()[0]:.1f}", flush=True)
+    return rates, cpu_ms
 
 
 def stages(n: int = 200) -> None:
@@ -81,8 +92,11 @@ def main() -> None:
     from tooltipnet.sim.render import default_renderer
 
     print(f"GL renderer: {default_renderer().ctx.info['GL_RENDERER']}; CPUs: {os.cpu_count()}")
-    rates = whole_runs(args.num, args.workers, args.repeats)
+    rates, cpu_ms = whole_runs(args.num, args.workers, args.repeats)
     print(f"masks/s (whole run, 640x512): median {np.median(rates):.1f}, min {min(rates):.1f}, max {max(rates):.1f}")
+    cores = min(args.workers, os.cpu_count() or 1)
+    print(f"CPU per mask (all processes, start-up included): median {np.median(cpu_ms):.2f} ms -> "
+          f"{cores} idle cores would give ~{cores * 1e3 / np.median(cpu_ms):.0f} masks/s")
     stages()
 
 

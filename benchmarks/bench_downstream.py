@@ -77,22 +77,27 @@ def bench_tracking(args, figures: Path | None) -> None:
         t_render += time.perf_counter() - t0
         true = seq.tips
         valid = seq.tips_inside.all(axis=1)
-        sources = {f"oracle sigma={sg:g}": (_oracle_detections(true, sg, rng), None) for sg in args.oracle_sigma}
+        sources = []
+        for sg in args.oracle_sigma:
+            for _ in range(args.noise_seeds):
+                sources.append((f"oracle sigma={sg:g}", (_oracle_detections(true, sg, rng), None)))
         for name, det in detectors.items():
-            sources[name] = _detect_all(det, seq.labels)
-        for name, (tips, conf) in sources.items():
+            sources.append((name, _detect_all(det, seq.labels)))
+        for name, (tips, conf) in sources:
             for mode in MODES:
                 t0 = time.perf_counter()
                 tr = track_detections(np.arange(len(seq)), tips, conf, mode=mode)
                 t_track += time.perf_counter() - t0
                 n_track += 1
                 out = tr.tips if mode != "none" else tips  # "none" = the detector's own answers, its own order
-                entry = stats.setdefault((name, mode), {"best": [], "identity": [], "swaps": [], "coverage": []})
+                entry = stats.setdefault((name, mode), {"best": [], "identity": [], "swaps": [], "flips": [],
+                                                        "coverage": []})
                 entry["best"].append(frame_rmse(out[valid], true[valid]))
                 entry["identity"].append(_identity_rmse(out[valid], true[valid]))
                 entry["swaps"].append(count_swaps(out[valid], true[valid]))
+                entry["flips"].append(count_swaps(out[valid], true[valid], min_separation=4.0))
                 entry["coverage"].append(np.isfinite(out[valid]).all(axis=(1, 2)).mean())
-                if mode == "offline" and s == 0 and figures is not None:
+                if mode == "offline" and s == 0 and figures is not None and len(entry["swaps"]) == 1:
                     slug = name.split()[0] if name.startswith("oracle") else name
                     plot_trajectories(figures / f"bench-downstream-track-{slug}.png", [tr], seq.labels[0],
                                       title=f"simulated sequence 0, detector {name}, offline smoothing "
@@ -100,15 +105,16 @@ def bench_tracking(args, figures: Path | None) -> None:
         print(f"sequence {s}: {len(seq)} frames, both tips on the image in {int(valid.sum())}", flush=True)
     print(f"\nrender {t_render / args.sequences:.1f} s per sequence; track_detections "
           f"{1000 * t_track / n_track / args.frames:.2f} ms per frame (noise estimate + likelihood grid included)")
-    print("\n| detector | smoothing | RMSE best pairing (px) | RMSE identity (px) | jaw swaps | coverage |")
-    print("|---|---|---|---|---|---|")
+    print("\n| detector | smoothing | RMSE best pairing (px) | RMSE identity (px) | jaw swaps (tips >= 10 px apart) "
+          "| flips (tips >= 4 px apart) | tracks | coverage |")
+    print("|---|---|---|---|---|---|---|---|")
     for (name, mode), e in stats.items():
         best = np.concatenate(e["best"])
         ident = np.concatenate(e["identity"])
         label = {"none": "none (raw detections)", "online": "online (causal Kalman)",
                  "offline": "offline (Kalman + RTS)"}[mode]
         print(f"| {name} | {label} | {np.nanmean(best):.2f} | {np.nanmean(ident):.2f} | {int(np.sum(e['swaps']))} "
-              f"| {np.mean(e['coverage']):.3f} |")
+              f"| {int(np.sum(e['flips']))} | {len(e['swaps'])} | {np.mean(e['coverage']):.3f} |")
 
 
 def bench_stereo(args, figures: Path | None) -> None:
@@ -230,6 +236,7 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=4)
     parser.add_argument("--frames", type=int, default=90)
     parser.add_argument("--oracle-sigma", type=float, nargs="+", default=[2.0, 5.0])
+    parser.add_argument("--noise-seeds", type=int, default=5, help="oracle noise draws per sequence")
     parser.add_argument("--pairs", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=20, help="noise draws per stereo pair")
     parser.add_argument("--pixel-sigma", type=float, nargs="+", default=[0.0, 0.25, 0.5, 1.0, 2.0, 4.0])

@@ -646,12 +646,13 @@ def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: De
 # --------------------------------------------------------------------------------------------- evaluation
 
 
-def count_swaps(tracked: np.ndarray, true: np.ndarray, min_separation: float = 4.0) -> int:
+def count_swaps(tracked: np.ndarray, true: np.ndarray, min_separation: float = 10.0) -> int:
     """How often the tracked jaw identity flips against the truth, (F, 2, 2) each, identity order in ``true``.
 
-    In each frame with both tips tracked and the true tips at least ``min_separation`` px apart (closer than that
-    the two jaws' tips are indistinguishable and the pairing means nothing) the better pairing is read off; a
-    change of pairing between two such frames is one swap.
+    Only frames with both tips tracked and the true tips at least ``min_separation`` px apart take part (default
+    10 px, the paper's accuracy threshold): closer than that, nearly closed jaws have tips that no mask can tell
+    apart. The better pairing is read off in each such frame; a change between two consecutive such frames is
+    one swap, so jaws that close and reopen with their identities exchanged count once.
     """
     from tooltipnet.eval.metrics import best_pairing
 

@@ -79,7 +79,8 @@ def test_holes_are_enclosed_background_of_the_drawn_radius(clean):
     assert n_holes == 2
     # Every hole is enclosed: background components grow by the number of holes.
     assert ndimage.label(out == 0)[1] == ndimage.label(clean.labels == 0)[1] + 2
-    assert 2 * 0.6 * np.pi * r**2 * 0.8 <= removed.sum() <= 2 * np.pi * r**2 * 1.2
+    # Each hole is an ellipse of axes r and 0.6-1 r whose edge wanders by up to r / 4.
+    assert 2 * 0.6 * np.pi * (0.75 * r) ** 2 <= removed.sum() <= 2 * np.pi * (1.25 * r) ** 2
 
 
 def test_specks_are_separate_blobs_near_the_instrument(clean):
@@ -95,8 +96,8 @@ def test_specks_are_separate_blobs_near_the_instrument(clean):
     gap = ndimage.distance_transform_edt(clean.labels == 0)
     for k in range(1, n + 1):
         area = (blobs == k).sum()
-        assert 0.6 * np.pi * r**2 * 0.8 <= area <= np.pi * r**2 * 1.2
-        assert gap[blobs == k].max() <= 2 * r + 2 + config.specks_reach * SHAFT_W
+        assert 0.6 * np.pi * (0.75 * r) ** 2 <= area <= np.pi * (1.25 * r) ** 2
+        assert gap[blobs == k].max() <= 2.6 * r + 2 + config.specks_reach * SHAFT_W
 
 
 def _reaches(labels):

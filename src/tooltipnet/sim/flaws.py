@@ -177,6 +177,24 @@ def _ellipse(canvas_shape: tuple[int, int], centre: np.ndarray, axes: tuple[floa
     return mask.astype(bool)
 
 
+def _lumpy_blob(shape: tuple[int, int], centre: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
+    """A blob of about ``radius`` (an ellipse of axes ``radius`` and 0.6-1 ``radius`` whose edge wanders by up to a
+    quarter of the radius), not a perfect ellipse: the specks a segmenter leaves are irregular."""
+    r = int(np.ceil(radius * 1.3)) + 2
+    cx, cy = int(round(centre[0])), int(round(centre[1]))
+    box = (2 * r + 1, 2 * r + 1)
+    local = _ellipse(box, np.array([r + centre[0] - cx, r + centre[1] - cy]),
+                     (radius, radius * rng.uniform(0.6, 1.0)), rng.uniform(0, 180))
+    lumpy = (_signed_distance(local) + 0.25 * radius * _smooth_noise(box, max(2.0, radius), rng)) > 0
+    out = np.zeros(shape, bool)
+    y0, x0 = cy - r, cx - r
+    ys, xs = np.nonzero(lumpy)
+    ys, xs = ys + y0, xs + x0
+    keep = (ys >= 0) & (ys < shape[0]) & (xs >= 0) & (xs < shape[1])
+    out[ys[keep], xs[keep]] = True
+    return out
+
+
 @dataclass
 class JawTips:
     """Where the jaws are, as the flaws see them: the pivot ``(2,)`` (where the gripper meets the wrist), and per
@@ -263,16 +281,16 @@ def _holes(labels, w, amount, rng, config):
     radius = max(1.0, amount * w)
     count = int(rng.integers(config.holes_count[0], config.holes_count[1] + 1))
     depth = cv2.distanceTransform((labels > 0).astype(np.uint8), cv2.DIST_L2, 5)
-    allowed = depth > radius + 2.0
+    allowed = depth > 1.3 * radius + 2.0  # a lumpy blob reaches 1.25 radius
     for _ in range(count):
         ys, xs = np.nonzero(allowed)
         if ys.size == 0:
             break
         k = int(rng.integers(ys.size))
         centre = np.array([xs[k], ys[k]], np.float64)
-        blob = _ellipse(labels.shape, centre, (radius, radius * rng.uniform(0.6, 1.0)), rng.uniform(0, 180))
+        blob = _lumpy_blob(labels.shape, centre, radius, rng)
         out[blob] = Part.BACKGROUND
-        keep_apart = _ellipse(labels.shape, centre, (2 * radius + 3, 2 * radius + 3), 0.0)
+        keep_apart = _ellipse(labels.shape, centre, (2.6 * radius + 3, 2.6 * radius + 3), 0.0)
         allowed &= ~keep_apart
     return out
 
@@ -287,9 +305,9 @@ def _specks(labels, w, amount, rng, config):
     radius = max(1.0, amount * w)
     count = int(rng.integers(config.specks_count[0], config.specks_count[1] + 1))
     gap, (iy, ix) = ndimage.distance_transform_edt(~fg, return_indices=True)
-    allowed = (gap > radius + 2.0) & (gap < radius + 2.0 + config.specks_reach * w)
+    allowed = (gap > 1.3 * radius + 2.0) & (gap < 1.3 * radius + 2.0 + config.specks_reach * w)
     # Keep the whole speck on the image, so its area is what its radius says.
-    border = int(np.ceil(radius)) + 1
+    border = int(np.ceil(1.3 * radius)) + 1
     allowed[:border], allowed[-border:], allowed[:, :border], allowed[:, -border:] = False, False, False, False
     for _ in range(count):
         ys, xs = np.nonzero(allowed)
@@ -297,9 +315,9 @@ def _specks(labels, w, amount, rng, config):
             break
         k = int(rng.integers(ys.size))
         centre = np.array([xs[k], ys[k]], np.float64)
-        blob = _ellipse(labels.shape, centre, (radius, radius * rng.uniform(0.6, 1.0)), rng.uniform(0, 180))
+        blob = _lumpy_blob(labels.shape, centre, radius, rng)
         out[blob] = labels[iy[ys[k], xs[k]], ix[ys[k], xs[k]]]
-        allowed &= ~_ellipse(labels.shape, centre, (2 * radius + 3, 2 * radius + 3), 0.0)
+        allowed &= ~_ellipse(labels.shape, centre, (2.6 * radius + 3, 2.6 * radius + 3), 0.0)
     return out
 
 

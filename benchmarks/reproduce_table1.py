@@ -1,0 +1,114 @@
+"""Reproduce the paper's Table 1 on this machine, end to end, and print ours beside the paper's figures.
+
+    python benchmarks/reproduce_table1.py [--data-root data] [--run runs/cpu] [--budget-min 75]
+
+1. simulates the paper-sized dataset (9,915 masks, seed 0: 8,092 train / 1,823 test), the realistic test splits
+   (1,000 masks seed 1, 96 masks seed 2) and a realistic training supplement (3,000 masks seed 3) that stands in
+   for the paper's 266 real training masks; every step resumes where a killed run stopped;
+2. trains the CPU preset (configs/cpu.yaml) on the mixture, resuming a run folder that exists;
+3. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
+
+The simulated test rows count the frames whose two tips lie inside the image (the paper's frames each show one
+instrument with two tips); frames with a tip past the border are reported apart, as the share a method answers.
+The realistic splits are wholly test data (``--split all``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PAPER = {  # Table 1 of the paper: (RMSE px, accuracy)
+    "SVD (Yang et al.)": {"sim": (28.14, 0.287), "real": (27.64, 0.583)},
+    "ToolTipNet": {"sim": (3.73, 0.959), "real": (9.04, 0.813)},
+}
+DATASETS = {  # name: (num, seed, realistic)
+    "sim9915": (9915, 0, False),
+    "realistic1000": (1000, 1, True),
+    "realistic96": (96, 2, True),
+    "realistic_train3000": (3000, 3, True),
+}
+
+
+def tooltipnet(*args: str) -> None:
+    cmd = [sys.executable, "-m", "tooltipnet.cli", *args]
+    print("$ tooltipnet " + " ".join(args), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-root", type=Path, default=Path("data"))
+    parser.add_argument("--run", type=Path, default=Path("runs/cpu"))
+    parser.add_argument("--out", type=Path, default=Path("runs/table1"))
+    parser.add_argument("--config", type=Path, default=Path("configs/cpu.yaml"))
+    parser.add_argument("--budget-min", type=float, default=None, help="wall-time budget of the training run")
+    parser.add_argument("--skip-train", action="store_true", help="evaluate the checkpoint already in --run")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+
+    for name, (num, seed, realistic) in DATASETS.items():
+        extra = ["--realistic"] if realistic else []
+        tooltipnet("simulate", "--out", str(args.data_root / name), "--num", str(num), "--seed", str(seed),
+                   "--workers", str(args.workers), "--no-progress", *extra)
+
+    t0 = time.time()
+    if not args.skip_train:
+        train = ["train", "--config", str(args.config), "--out", str(args.run), "--no-progress",
+                 "--data", str(args.data_root / "sim9915"), "--data", str(args.data_root / "realistic_train3000")]
+        if args.budget_min:
+            train += ["--set", f"train.time_budget_min={args.budget_min}"]
+        if (args.run / "last.ckpt").exists() or (args.run / "checkpoints" / "last.ckpt").exists():
+            train.append("--resume")
+        tooltipnet(*train)
+    train_min = (time.time() - t0) / 60
+
+    checkpoint = next((p for p in (args.run / "model.safetensors", args.run / "best.ckpt",
+                                   args.run / "checkpoints" / "best.ckpt") if p.exists()), None)
+    if checkpoint is None:
+        sys.exit(f"no checkpoint in {args.run}")
+    tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
+               "--dataset", f"sim={args.data_root / 'sim9915'}", "--split", "test", "--tips-inside",
+               "--no-progress")
+    tooltipnet("evaluate", "--out", str(args.out / "realistic"), "--checkpoint", f"ToolTipNet={checkpoint}",
+               "--method", "svd", "--dataset", f"realistic1000={args.data_root / 'realistic1000'}",
+               "--dataset", f"realistic96={args.data_root / 'realistic96'}", "--split", "all", "--no-progress")
+    sim = json.loads((args.out / "report.json").read_text())
+    real = json.loads((args.out / "realistic" / "report.json").read_text())
+    print_table(sim, real, train_min if not args.skip_train else None)
+
+
+def _cell(report: dict, dataset: str, method: str) -> tuple[float, float] | None:
+    for cell in report["cells"]:
+        if cell["dataset"] == dataset and cell["method"] == method:
+            s = cell["summary"]
+            return s["rmse_mean"], s["accuracy"]
+    return None
+
+
+def print_table(sim: dict, real: dict, train_min: float | None) -> None:
+    rows = []
+    head = ("Method", "sim RMSE", "sim acc", "realistic1000 RMSE", "acc", "realistic96 RMSE", "acc",
+            "paper sim", "paper real")
+    for method, paper_key in (("svd", "SVD (Yang et al.)"), ("ToolTipNet", "ToolTipNet")):
+        cells = [_cell(sim, "sim", method), _cell(real, "realistic1000", method), _cell(real, "realistic96", method)]
+        row = [paper_key]
+        for c in cells:
+            row += ["—", "—"] if c is None else [f"{c[0]:.2f}", f"{c[1]:.3f}"]
+        p = PAPER[paper_key]
+        row += [f"{p['sim'][0]:.2f} / {p['sim'][1]:.3f}", f"{p['real'][0]:.2f} / {p['real'][1]:.3f}"]
+        rows.append(row)
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+    if train_min is not None:
+        print(f"training wall time: {train_min:.1f} min")
+
+
+if __name__ == "__main__":
+    main()

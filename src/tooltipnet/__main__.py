@@ -1,0 +1,3 @@
+from tooltipnet.cli import main
+
+main()

@@ -29,6 +29,9 @@ def _one_line_errors(command):
             where = f": {exc.filename}" if exc.filename else ""
             typer.echo(f"error: {exc.strerror or exc}{where}", err=True)
             raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted: finished samples are kept; rerun the same command to resume", err=True)
+            raise typer.Exit(130) from None
 
     return wrapper
 

@@ -353,8 +353,8 @@ def write_contact_sheet(folder: str | Path, out: str | Path, n: int = 16) -> Pat
         with atomic_path(out) as tmp:
             if not cv2.imwrite(str(tmp), sheet[..., ::-1]):
                 raise InputError(f"--out {out}: could not write the PNG")
-    except PermissionError as exc:
-        raise InputError(f"--out {out}: cannot write there ({exc.strerror})") from None
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     return out
 
 

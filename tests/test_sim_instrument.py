@@ -168,3 +168,24 @@ def test_mesh_that_does_not_load(tmp_path):
 ])
 def test_yaml_mistakes_are_named(tmp_path, edit, words):
     assert words in broken(tmp_path, edit_yaml=edit)
+
+
+def test_rotated_joint_origins_and_visual_origins_are_honoured(tmp_path, renderer):
+    """Jaw frames turned 90 deg about z (axis given in the turned frame), meshes turned back by their visual origin."""
+    yaml_path = write_cad_instrument(tmp_path)
+    urdf = (tmp_path / "cad.urdf").read_text()
+    quarter = 1.5707963267948966
+    for jaw, name in (("jaw1", "j_left"), ("jaw2", "j_right")):
+        urdf = urdf.replace(f'<mesh filename="meshes/{jaw}.obj" scale="0.001 0.001 0.001"/></geometry>',
+                            f'<mesh filename="meshes/{jaw}.obj" scale="0.001 0.001 0.001"/></geometry>'
+                            f'<origin xyz="0 0 0" rpy="0 0 {-quarter!r}"/>')
+        urdf = urdf.replace(f'<child link="{"left" if jaw == "jaw1" else "right"}"/><axis xyz="1 0 0"/>',
+                            f'<child link="{"left" if jaw == "jaw1" else "right"}"/>'
+                            f'<origin xyz="0 0 0" rpy="0 0 {quarter!r}"/><axis xyz="0 -1 0"/>')
+    assert urdf.count('rpy="0 0 1.57') == 2 and urdf.count('rpy="0 0 -1.57') == 2
+    (tmp_path / "cad.urdf").write_text(urdf)
+    cad = load_instrument(yaml_path)
+    for q in np.random.default_rng(6).uniform(kin.LND_LIMITS.lower, kin.LND_LIMITS.upper, (20, 4)):
+        np.testing.assert_allclose(cad.tip_positions(q), kin.lnd_tips_closed_form(q), atol=1e-6)
+    ra, rb = render_labels(renderer, builtin_lnd()), render_labels(renderer, cad)
+    assert (ra.labels == rb.labels).mean() >= 0.9995

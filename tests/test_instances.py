@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tooltipnet.errors import TooltipnetError
+from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.eval.metrics import frame_rmse
 from tooltipnet.instances import (
     DETECTOR_FAILED,
@@ -208,3 +208,10 @@ def test_a_failing_detector_and_garbage_masks_never_crash():
         assert all(isinstance(r.status, str) for r in results)
     _, results = detect_instances(np.full((40, 40), Part.GRIPPER, np.uint8), far_end_detector)
     assert all(isinstance(r.status, str) for r in results)
+
+
+def test_what_is_not_a_label_map_is_a_clear_error():
+    with pytest.raises(InputError, match="2-D"):
+        split_instruments(np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(InputError, match="Part"):
+        split_instruments(np.full((4, 4), 7, np.uint8))

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from tooltipnet.coords import inside_image
+from tooltipnet.errors import InputError
 from tooltipnet.labels import Part
 from tooltipnet.prediction import (
     INSEPARABLE,
@@ -464,11 +465,16 @@ class _UnionFind:
 
 def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> InstanceSplit:
     """Split a frame's label map ``(H, W)`` into instruments (see the module docstring). Never raises on a mask
-    of valid labels; an empty mask gives no instance."""
+    of valid labels (:class:`InputError` for anything else); an empty mask gives no instance."""
     from tooltipnet.sim.flaws import instrument_width_px
 
     config = config or SplitConfig()
-    labels = np.asarray(labels, dtype=np.uint8)
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise InputError(f"a label map must be 2-D (H, W), got shape {labels.shape}")
+    if labels.size and (int(labels.max()) >= len(Part) or int(labels.min()) < 0):
+        raise InputError(f"label map holds value {int(labels.max())}, not a tooltipnet.labels.Part")
+    labels = labels.astype(np.uint8, copy=False)
     h, w_img = labels.shape
     fg = labels > 0
     if not fg.any():

@@ -28,3 +28,40 @@ def register(app: typer.Typer) -> None:
         best = run_training(str(config) if config else None, [str(d) for d in data], out, set_, resume, devices,
                             num_nodes, progress=not no_progress)
         typer.echo(f"best checkpoint: {best}")
+
+    @app.command()
+    def predict(
+        masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks (any encoding read_mask knows)."),
+        out: Path = typer.Option(..., "--out", help="Folder for predictions.csv, predictions.json, overlays/."),
+        checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Exported folder, .safetensors or "
+                                                  ".ckpt; default: the bundled model."),
+        overlay: bool = typer.Option(False, "--overlay", help="Also draw each mask with its predicted tips."),
+        batch_size: int = typer.Option(16, "--batch-size", min=1, help="Masks per forward pass."),
+        mask_encoding: str = typer.Option("auto", "--mask-encoding", help="auto, indexed, endovis or colour."),
+        strict: bool = typer.Option(False, "--strict", help="Stop at a mask without a gripper instead of "
+                                    "writing a no-answer row."),
+        threads: int = typer.Option(2, "--threads", min=1, help="CPU threads."),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    ) -> None:
+        """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask."""
+        from tooltipnet.models.predict import predict_files
+
+        summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
+                                progress)
+        typer.echo(summary)
+
+    @app.command()
+    def export(
+        checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint (.ckpt) or exported folder."),
+        out: Path = typer.Option(..., "--out", help="Folder for model.safetensors + model.json (+ model.onnx)."),
+        onnx: bool = typer.Option(False, "--onnx", help="Also write the whole pipeline as ONNX (model.onnx)."),
+    ) -> None:
+        """Export weights as safetensors + JSON config (no pickle), optionally ONNX."""
+        from tooltipnet.models.detector import TipDetector
+        from tooltipnet.models.export import ONNX_NAME, export_onnx, export_weights
+
+        detector = TipDetector.from_checkpoint(checkpoint)
+        weights = export_weights(detector, out)
+        typer.echo(f"wrote {weights} and {weights.with_suffix('.json')}")
+        if onnx:
+            typer.echo(f"wrote {export_onnx(detector, out / ONNX_NAME)}")

@@ -141,7 +141,7 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
         gradient_clip_val=t.grad_clip or None,
         log_every_n_steps=t.log_every,
         num_sanity_val_steps=0,
-        logger=[CSVLogger(out / "logs", name="csv", version=0),
+        logger=[CSVLogger(out / "logs", name="csv", version=0, flush_logs_every_n_steps=max(t.log_every, 1) * 5),
                 TensorBoardLogger(out / "logs", name="tensorboard", version=0)],
         callbacks=callbacks,
         enable_progress_bar=progress,

@@ -1,0 +1,206 @@
+"""Inference: part labels of any size in, the two jaw tips in the pixels of that same image out.
+
+    detector = TipDetector.from_checkpoint("runs/cpu/export")   # or a .ckpt, or TipDetector.pretrained()
+    prediction = detector.predict(labels)                        # labels (H, W) uint8, tooltipnet.labels.Part
+    prediction.tips, prediction.confidence, prediction.status
+
+Weights come as safetensors with a JSON config beside them (``model.safetensors`` + ``model.json``, written by
+:func:`tooltipnet.models.export.export_weights`); Lightning ``.ckpt`` files load too (read with
+``weights_only=True``), for use straight after training.
+
+A mask of another size is resized to the network's frame by area averaging of its one-hot parts (an edge pixel
+becomes a fractional coverage, not a jagged step), and the tips are mapped back with
+:func:`tooltipnet.coords.resize_points`. A mask without a gripper gets no answer (NaN tips) with a status word
+saying why; a mask that is not a label map at all (an RGB photo, values past the labels) is an
+:class:`~tooltipnet.errors.InputError`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from tooltipnet.coords import resize_points
+from tooltipnet.errors import InputError, TooltipnetError
+from tooltipnet.labels import NUM_LABELS, Part, one_hot
+from tooltipnet.models.network import ModelConfig, ToolTipNet
+from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
+
+#: Where the bundled CPU-preset weights live inside the package.
+ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "model.json"
+
+
+def check_labels(labels: np.ndarray, where: str = "mask") -> np.ndarray:
+    """A part label map ``(H, W)`` as uint8, or an :class:`InputError` saying what kind of thing it is instead."""
+    a = np.asarray(labels)
+    if a.ndim == 3 and a.shape[-1] in (3, 4):
+        raise InputError(f"{where}: a {a.shape[1]}x{a.shape[0]} colour image, not a part label map; read colour "
+                         f"masks with tooltipnet.io.masks.read_mask (a photo is not a mask)")
+    if a.ndim != 2:
+        raise InputError(f"{where}: expected a 2-D label map (H, W), got an array of shape {a.shape}")
+    if a.shape[0] < 8 or a.shape[1] < 8:
+        raise InputError(f"{where}: a {a.shape[1]}x{a.shape[0]} mask is too small")
+    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.bool_)):
+        if not np.all(np.equal(np.mod(a, 1), 0)):
+            raise InputError(f"{where}: label map of non-integer values ({a.dtype})")
+    if a.size and (a.min() < 0 or a.max() >= NUM_LABELS):
+        values = np.unique(a)
+        raise InputError(f"{where}: values {values[:6].tolist()} are not part labels 0..{NUM_LABELS - 1} "
+                         f"(background, shaft, wrist, gripper); decode other encodings with "
+                         f"tooltipnet.io.masks.read_mask")
+    return a.astype(np.uint8, copy=False)
+
+
+def no_answer_status(labels: np.ndarray) -> str | None:
+    """The status word for a mask the network cannot answer for (no gripper), else ``None``."""
+    if not np.any(labels == Part.GRIPPER):
+        present = set(np.unique(labels).tolist()) - {int(Part.BACKGROUND)}
+        return SHAFT_ONLY if present == {int(Part.SHAFT)} else NO_GRIPPER
+    return None
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such model config (expected beside the weights)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a readable model config ({exc})") from None
+
+
+class TipDetector:
+    """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads)."""
+
+    def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2):
+        self.net = net.eval()
+        self.config: ModelConfig = net.cfg
+        self.meta = dict(meta or {})
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.net = self.net.to(memory_format=torch.channels_last)
+
+    # -- loading --------------------------------------------------------------------------------------------------
+    @classmethod
+    def from_state(cls, model_config: dict, state: dict[str, torch.Tensor], source: str, meta: dict | None = None,
+                   threads: int | None = 2) -> "TipDetector":
+        try:
+            cfg = ModelConfig.from_dict(dict(model_config))
+        except TypeError as exc:
+            raise InputError(f"{source}: model config does not fit: {exc}") from None
+        net = ToolTipNet(cfg)
+        own = net.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        wrong = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+        if missing or unexpected or wrong:
+            what = (f"{len(missing)} missing (e.g. {missing[0]})" if missing else
+                    f"{len(unexpected)} unexpected (e.g. {unexpected[0]})" if unexpected else
+                    f"{wrong[0]} is {tuple(state[wrong[0]].shape)}, the model wants {tuple(own[wrong[0]].shape)}")
+            raise InputError(f"{source}: weights do not fit a {cfg.backbone} ToolTipNet: {what}")
+        net.load_state_dict(state)
+        return cls(net, meta, threads)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, threads: int | None = 2) -> "TipDetector":
+        """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
+        ``.json`` beside it, or a Lightning ``.ckpt`` of a training run."""
+        from tooltipnet.models.weights import read_state_dict
+
+        path = Path(path)
+        if path.is_dir():
+            path = path / WEIGHTS_NAME
+        if not path.exists():
+            raise InputError(f"{path}: no such checkpoint")
+        if path.suffix == ".ckpt":
+            try:
+                ckpt = torch.load(str(path), map_location="cpu", weights_only=True)
+            except Exception as exc:  # torch raises many types for a damaged file
+                raise InputError(f"{path}: not a readable checkpoint (truncated or corrupt?): "
+                                 f"{type(exc).__name__}") from None
+            try:
+                model_cfg = ckpt["hyper_parameters"]["config"]["model"]
+                state = {k[len("net."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")}
+            except (KeyError, TypeError):
+                raise InputError(f"{path}: not a tooltipnet training checkpoint (no model config inside)") from None
+            meta = {"source": str(path), "epoch": ckpt.get("epoch"), "global_step": ckpt.get("global_step")}
+            return cls.from_state(model_cfg, state, str(path), meta, threads)
+        if path.suffix != ".safetensors":
+            raise InputError(f"{path}: expected a .safetensors, a .ckpt or an exported folder")
+        doc = _read_json(path.with_suffix(".json"))
+        if "model" not in doc:
+            raise InputError(f"{path.with_suffix('.json')}: no 'model' section")
+        return cls.from_state(doc["model"], read_state_dict(path), str(path), doc.get("meta", {}), threads)
+
+    #: Alias of :meth:`from_checkpoint`.
+    load = from_checkpoint
+
+    @classmethod
+    def pretrained(cls, threads: int | None = 2) -> "TipDetector":
+        """The CPU-preset weights bundled with the package (``tooltipnet/assets/model/``)."""
+        weights = ASSET_DIR / WEIGHTS_NAME
+        if not weights.is_file():
+            raise TooltipnetError(f"no bundled model weights in {ASSET_DIR} (this build ships none yet); train one "
+                                  f"with 'tooltipnet train --config configs/cpu.yaml' and pass --checkpoint")
+        return cls.from_checkpoint(weights, threads)
+
+    # -- inference ------------------------------------------------------------------------------------------------
+    def parts_tensor(self, labels: np.ndarray) -> torch.Tensor:
+        """Labels ``(H, W)`` -> one-hot parts ``(3, H', W')`` at the network's frame size (area resampling)."""
+        parts = one_hot(labels)  # (3, H, W) float32
+        w, h = self.config.frame_size
+        if parts.shape[1:] != (h, w):
+            parts = np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA) for c in parts])
+        return torch.from_numpy(np.ascontiguousarray(parts))
+
+    @torch.inference_mode()
+    def run(self, parts: torch.Tensor) -> dict[str, np.ndarray]:
+        """The raw network on a batch ``(B, 3, H, W)`` at frame size -> numpy ``tips``, ``coarse`` ``(B, 2, 2)``
+        and ``confidence`` ``(B, 2)``, frame pixels."""
+        out = self.net(parts.contiguous(memory_format=torch.channels_last))
+        conf = out["confidence"]
+        if "refine_heatmaps" in out:
+            refine_peak = out["refine_heatmaps"].flatten(2).amax(-1).clamp(0, 1)
+            conf = torch.sqrt(conf * refine_peak)
+        return {"tips": out["tips"].double().numpy(), "coarse": out["coarse"].double().numpy(),
+                "confidence": conf.double().numpy()}
+
+    def predict(self, labels: np.ndarray, where: str = "mask") -> TipPrediction:
+        """One label map ``(H, W)`` -> :class:`TipPrediction` in its own pixels."""
+        return self.predict_batch([labels], wheres=[where])[0]
+
+    def predict_batch(self, masks: Sequence[np.ndarray], batch_size: int = 16,
+                      wheres: Sequence[str] | None = None) -> list[TipPrediction]:
+        """Many label maps (any sizes) -> one :class:`TipPrediction` each, run ``batch_size`` at a time."""
+        wheres = list(wheres) if wheres is not None else [f"mask {i}" for i in range(len(masks))]
+        results: list[TipPrediction | None] = [None] * len(masks)
+        todo: list[tuple[int, tuple[int, int]]] = []
+        tensors: list[torch.Tensor] = []
+
+        def flush() -> None:
+            if not tensors:
+                return
+            out = self.run(torch.stack(tensors))
+            for j, (i, size) in enumerate(todo):
+                tips = resize_points(out["tips"][j], self.config.frame_size, size)
+                results[i] = TipPrediction(tips, np.clip(out["confidence"][j], 0.0, 1.0), OK)
+            todo.clear(), tensors.clear()
+
+        for i, labels in enumerate(masks):
+            labels = check_labels(labels, wheres[i])
+            status = no_answer_status(labels)
+            if status is not None:
+                results[i] = TipPrediction.no_answer(status)
+                continue
+            todo.append((i, (labels.shape[1], labels.shape[0])))
+            tensors.append(self.parts_tensor(labels))
+            if len(tensors) >= batch_size:
+                flush()
+        flush()
+        return results  # type: ignore[return-value]

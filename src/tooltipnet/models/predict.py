@@ -1,0 +1,100 @@
+"""Predicting tips for mask files: the library side of ``tooltipnet predict``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from tooltipnet.errors import InputError
+from tooltipnet.labels import TIP_COLOURS_PRED, colourize
+from tooltipnet.prediction import TipPrediction
+
+MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg", ".webp")
+
+
+def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
+    """Files as given, folders expanded to their mask files (sorted); an error names what is missing."""
+    files: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir() if f.suffix.lower() in MASK_SUFFIXES)
+            if not found:
+                raise InputError(f"{p}: folder holds no mask files ({', '.join(MASK_SUFFIXES)})")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise InputError(f"{p}: no such mask file or folder")
+    return files
+
+
+def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
+    """The mask in part colours with the predicted tips marked: RGB ``(H, W, 3)`` uint8."""
+    img = np.ascontiguousarray(colourize(labels))
+    radius = max(3, round(min(labels.shape) / 90))
+    for k, (x, y) in enumerate(prediction.tips):
+        if not (np.isfinite(x) and np.isfinite(y)):
+            continue
+        centre = (int(round(x * 16)), int(round(y * 16)))  # 4 fractional bits: sub-pixel marks
+        cv2.circle(img, centre, radius * 16, TIP_COLOURS_PRED[k], 1, cv2.LINE_AA, shift=4)
+        cv2.circle(img, centre, 16, TIP_COLOURS_PRED[k], -1, cv2.LINE_AA, shift=4)
+    return img
+
+
+def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str | Path | None = None,
+                  overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
+                  threads: int = 2, progress: bool = True) -> str:
+    """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
+    Returns a one-line summary."""
+    from tqdm import tqdm
+
+    from tooltipnet.io.atomic import atomic_path
+    from tooltipnet.io.keypoints import keypoints_from_predictions, write_keypoints
+    from tooltipnet.io.masks import read_mask
+    from tooltipnet.models.detector import TipDetector, check_labels, no_answer_status
+
+    files = collect_mask_files(inputs)
+    detector = TipDetector.pretrained(threads) if checkpoint is None else TipDetector.from_checkpoint(checkpoint,
+                                                                                                       threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    predictions: list[TipPrediction] = []
+    sizes: list[tuple[int, int]] = []
+    warnings: list[str] = []
+    bar = tqdm(total=len(files), unit="mask", disable=not progress)
+    for start in range(0, len(files), batch_size):
+        chunk = files[start:start + batch_size]
+        masks = []
+        for f in chunk:
+            labels = check_labels(read_mask(f, mask_encoding), str(f))
+            status = no_answer_status(labels)
+            if status is not None:
+                if strict:
+                    raise InputError(f"{f}: no gripper in the mask ({status}); nothing to find tips on")
+                warnings.append(f"{f}: no answer ({status})")
+            masks.append(labels)
+        preds = detector.predict_batch(masks, batch_size, wheres=[str(f) for f in chunk])
+        for f, labels, pred in zip(chunk, masks, preds):
+            predictions.append(pred)
+            sizes.append((labels.shape[1], labels.shape[0]))
+            if overlay:
+                path = out / "overlays" / f"{f.stem}.png"
+                with atomic_path(path) as tmp:
+                    cv2.imwrite(str(tmp), cv2.cvtColor(draw_overlay(labels, pred), cv2.COLOR_RGB2BGR))
+        bar.update(len(chunk))
+    bar.close()
+    frames = [str(f) for f in files]
+    kps = keypoints_from_predictions(frames, predictions, sizes=sizes)
+    write_keypoints(out / "predictions.csv", kps)
+    write_keypoints(out / "predictions.json", kps)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    answered = sum(p.answered for p in predictions)
+    return (f"{answered} of {len(predictions)} masks answered; wrote {out / 'predictions.csv'} and "
+            f"{out / 'predictions.json'}" + (f" and {len(predictions)} overlays in {out / 'overlays'}" if overlay
+                                             else ""))

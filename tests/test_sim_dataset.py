@@ -142,12 +142,14 @@ def write_bad_instrument(folder: Path, kind: str) -> Path:
     return yaml_path
 
 
-@pytest.mark.parametrize("case", ["negative", "zero", "workers", "unwritable", "urdf", "yaml", "limits", "mesh"])
+@pytest.mark.parametrize("case", ["negative", "zero", "workers", "unwritable", "urdf", "yaml", "limits", "mesh",
+                                  "config"])
 def test_bad_input_one_line_nonzero_nothing_written(tmp_path, case):
     out = tmp_path / "out"
     args = ["simulate", "--out", out, "--num", 3, "--no-progress"]
     expect = {"negative": "--num", "zero": "--num", "workers": "--workers", "unwritable": "cannot write",
-              "urdf": "lnd.urdf", "yaml": "lnd.yaml", "limits": "reversed", "mesh": "wrist.obj"}[case]
+              "urdf": "lnd.urdf", "yaml": "lnd.yaml", "limits": "reversed", "mesh": "wrist.obj",
+              "config": "clossed_rate"}[case]
     if case == "negative":
         args[4] = -5
     elif case == "zero":
@@ -159,6 +161,9 @@ def test_bad_input_one_line_nonzero_nothing_written(tmp_path, case):
         blocker.write_text("")
         out = blocker / "out"
         args[2] = out
+    elif case == "config":
+        (tmp_path / "sim.yaml").write_text("clossed_rate: 0.5\n")
+        args += ["--scene-config", tmp_path / "sim.yaml"]
     else:
         args += ["--instrument", write_bad_instrument(tmp_path / "inst", case)]
     r = run_cli(*args)
@@ -207,3 +212,16 @@ def test_show_draws_a_contact_sheet(tmp_path):
     assert r.returncode != 0 and r.stderr.startswith("error: ") and "annotations.json" in r.stderr
     with pytest.raises(InputError):
         contact_sheet(out, n=0)
+
+
+def test_scene_config_file_changes_the_dataset_and_its_identity(tmp_path):
+    (tmp_path / "sim.yaml").write_text("closed_rate: 1.0\nnearly_closed_rate: 0.0\ncamera: {width: 160, height: 128}\n")
+    out = tmp_path / "ds"
+    r = run_cli("simulate", "--out", out, "--num", 6, "--workers", 1, "--no-progress", "--scene-config",
+                tmp_path / "sim.yaml")
+    assert r.returncode == 0, r.stderr
+    images = read_coco(out / "annotations.json")
+    assert all(im.meta["joints"]["q4"] == 0.0 and (im.width, im.height) == (160, 128) for im in images)
+    assert json.loads((out / "dataset.json").read_text())["scene_config"]["closed_rate"] == 1.0
+    r = run_cli("simulate", "--out", out, "--num", 6, "--no-progress")  # default config: a different dataset
+    assert r.returncode != 0 and "scene_config" in r.stderr

@@ -107,3 +107,21 @@ def test_bad_config_is_refused(kwargs):
 def test_config_round_trips_through_a_dict():
     cfg = SceneConfig(camera=SMALL, border_rate=0.3)
     assert SceneConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("values, words", [({"clossed_rate": 0.1}, "unknown field"), ({"closed_rate": "x"}, "closed_rate"),
+                                           ({"camera": {"focal": [900, 400]}}, "focal"),
+                                           ({"tip_distance": 0.1}, "tip_distance"), ({"max_tries": 2.5}, "max_tries")])
+def test_config_from_a_mapping_names_the_bad_field(values, words):
+    with pytest.raises(InputError) as err:
+        SceneConfig.from_dict(values, "sim.yaml")
+    assert str(err.value).startswith("sim.yaml: ") and words in str(err.value)
+
+
+def test_config_from_a_file(tmp_path):
+    (tmp_path / "c.yaml").write_text("border_rate: 0.5\ncamera: {focal: [500, 800]}\n")
+    cfg = SceneConfig.from_file(tmp_path / "c.yaml")
+    assert cfg.border_rate == 0.5 and cfg.camera.focal == (500.0, 800.0) and cfg.closed_rate == SceneConfig().closed_rate
+    (tmp_path / "bad.yaml").write_text("border_rate: [0.5\n")
+    with pytest.raises(InputError, match="malformed YAML"):
+        SceneConfig.from_file(tmp_path / "bad.yaml")

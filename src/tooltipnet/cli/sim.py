@@ -47,12 +47,16 @@ def simulate(
                                    "(tooltipnet.sim.flaws); the tips stay the clean ground truth."),
     instrument: Optional[Path] = typer.Option(None, "--instrument", help="YAML of a URDF instrument "
                                               "(default: the built-in Large Needle Driver)."),
+    scene_config: Optional[Path] = typer.Option(None, "--scene-config", help="YAML/JSON of pose-sampler knobs "
+                                                "(tooltipnet.sim.scene.SceneConfig fields; the rest keep defaults)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Simulate part-level masks of the instrument with their true jaw tips (resumes an interrupted run)."""
     from tooltipnet.sim.dataset import DatasetSpec, generate_dataset, split_sizes
+    from tooltipnet.sim.scene import SceneConfig
 
-    spec = DatasetSpec(num=num, seed=seed, realistic=realistic,
+    config = SceneConfig.from_file(scene_config) if scene_config is not None else SceneConfig()
+    spec = DatasetSpec(num=num, seed=seed, realistic=realistic, config=config,
                        instrument=str(instrument) if instrument is not None else None)
     path = generate_dataset(out, spec, workers=workers, overwrite=overwrite, show_progress=progress)
     n_train, n_test = split_sizes(num)

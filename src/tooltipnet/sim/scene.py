@@ -10,6 +10,7 @@ gripper with too few pixels. Every knob is a field of :class:`SceneConfig`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -36,7 +37,7 @@ class SceneConfig:
     nearly_closed_max: float = 0.20
     #: Fraction of views whose shaft lies within ``along_shaft_angle`` of the line of sight (seen from behind).
     along_shaft_rate: float = 0.15
-    along_shaft_angle: tuple[float, float] = (np.deg2rad(8.0), np.deg2rad(30.0))
+    along_shaft_angle: tuple[float, float] = (math.radians(8.0), math.radians(30.0))
     #: Fraction of samples whose tips' midpoint lands in a band about the image border; the band runs from
     #: ``border_band[0]`` (negative: outside) to ``border_band[1]`` (inside), as fractions of the image size.
     border_rate: float = 0.12
@@ -69,10 +70,72 @@ class SceneConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SceneConfig":
+    def from_dict(cls, d: dict, where: str = "scene config") -> "SceneConfig":
+        """Build from a (partial) mapping of field values; unknown or mistyped fields raise :class:`InputError`."""
+        import dataclasses
+
+        if not isinstance(d, dict):
+            raise InputError(f"{where}: expected a mapping of SceneConfig fields")
+
+        def coerce(value, default, name: str):
+            """The value in the type of the field's default (bool, int, float or a tuple of floats)."""
+            try:
+                if isinstance(default, bool):
+                    if not isinstance(value, bool):
+                        raise ValueError
+                    return value
+                if isinstance(default, int):
+                    if isinstance(value, bool) or float(value) != int(value):
+                        raise ValueError
+                    return int(value)
+                if isinstance(default, float):
+                    return float(value)
+                if isinstance(default, tuple):
+                    out = tuple(float(v) for v in value)
+                    if len(out) != len(default):
+                        raise ValueError
+                    return out
+            except (TypeError, ValueError):
+                raise InputError(f"{where}: {name} = {value!r} is not like its default {default!r}") from None
+            return value
+
+        def build(kind, values, prefix: str) -> dict:
+            if not isinstance(values, dict):
+                raise InputError(f"{where}: '{prefix.rstrip('.')}' must be a mapping")
+            defaults = {f.name: getattr(kind(), f.name) for f in dataclasses.fields(kind)}
+            unknown = sorted(set(values) - set(defaults))
+            if unknown:
+                raise InputError(f"{where}: unknown field(s) {', '.join(prefix + u for u in unknown)} "
+                                 f"(known: {', '.join(sorted(defaults))})")
+            return {k: coerce(v, defaults[k], prefix + k) for k, v in values.items() if k != "camera"}
+
         d = dict(d)
-        cam = CameraRange(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("camera", {}).items()})
-        return cls(camera=cam, **{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        camera_values = d.pop("camera", {}) or {}
+        kwargs = build(cls, d, "")
+        try:
+            return cls(camera=CameraRange(**build(CameraRange, camera_values, "camera.")), **kwargs)
+        except InputError as exc:
+            if str(exc).startswith(where):
+                raise
+            raise InputError(f"{where}: {exc}") from None
+
+    @classmethod
+    def from_file(cls, path) -> "SceneConfig":
+        """Read a YAML or JSON file of SceneConfig fields (any subset; the rest keep their defaults)."""
+        from pathlib import Path
+
+        import yaml
+
+        path = Path(path)
+        try:
+            values = yaml.safe_load(path.read_text()) or {}
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read ({exc})") from None
+        except yaml.YAMLError as exc:
+            raise InputError(f"{path}: malformed YAML ({' '.join(str(exc).split())})") from None
+        return cls.from_dict(values, str(path))
 
 
 def sample_joints(rng: np.random.Generator, limits: kin.JointLimits, config: SceneConfig) -> np.ndarray:

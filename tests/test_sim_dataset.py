@@ -225,3 +225,20 @@ def test_scene_config_file_changes_the_dataset_and_its_identity(tmp_path):
     assert json.loads((out / "dataset.json").read_text())["scene_config"]["closed_rate"] == 1.0
     r = run_cli("simulate", "--out", out, "--num", 6, "--no-progress")  # default config: a different dataset
     assert r.returncode != 0 and "scene_config" in r.stderr
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_no_gl_context_is_one_error_before_anything_is_written(tmp_path, monkeypatch, workers):
+    import moderngl
+
+    import tooltipnet.sim.render as render
+
+    def fail(*args, **kwargs):
+        raise Exception("cannot open EGL display")
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", fail)
+    monkeypatch.setattr(render, "_RENDERER", None)
+    with pytest.raises(Exception) as err:
+        generate_dataset(tmp_path / "ds", DatasetSpec(num=3), workers=workers, show_progress=False)
+    assert "apt-get install libegl1" in str(err.value)
+    assert not (tmp_path / "ds").exists()

@@ -259,10 +259,14 @@ def generate_dataset(out: str | Path, spec: DatasetSpec, workers: int = 2, overw
             from tooltipnet.sim.flaws import make_realistic  # noqa: F401
         except ImportError as exc:
             raise TooltipnetError(f"--realistic needs tooltipnet.sim.flaws.make_realistic ({exc})") from None
-    from tooltipnet.sim.render import default_renderer
+    from tooltipnet.sim.render import create_context, default_renderer
 
+    # Fail early, in one line, where no GL context can be made (a worker that failed in its initializer would be
+    # restarted by the pool forever).
     if workers == 1:
-        default_renderer()  # fail early, in one line, where no GL context can be made
+        default_renderer()
+    else:
+        create_context().release()
     identity = spec.identity(instrument.fingerprint)
     _prepare_folder(out, identity, overwrite)
 

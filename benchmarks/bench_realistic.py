@@ -123,7 +123,7 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
     config = SceneConfig()
     renderer = default_renderer()
     rng = np.random.default_rng(seed)
-    alone_hits, pair_hits, cases, statuses, visible_flags = [], [], {}, {}, []
+    alone_hits, alone_pipeline_hits, pair_hits, cases, statuses, visible_flags = [], [], [], {}, {}, []
     done = 0
     bar = tqdm(total=n_pairs, desc=desc, unit="frame", leave=False)
     while done < n_pairs:
@@ -142,6 +142,12 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
             labels = make_realistic(a.labels, np.random.default_rng([seed, done, 2 + k])) if realistic else a.labels
             p = detector(labels)
             alone_hits.append(bool(frame_hits(p.tips[None], true[k][None])[0]))
+            # The same per-instrument pipeline on the one-instrument frame, so that only the second instrument
+            # differs between the two figures.
+            _, alone_results = detect_instances(labels, detector)
+            best = match_instances(alone_results, true[k][None])
+            pipeline_tips = alone_results[best[0][0]].prediction.tips if best else np.full((2, 2), np.nan)
+            alone_pipeline_hits.append(bool(frame_hits(pipeline_tips[None], true[k][None])[0]))
         split, results = detect_instances(pair_labels, detector)
         cases[split.case] = cases.get(split.case, 0) + 1
         matched = dict((j, i) for i, j in match_instances(results, true))
@@ -161,9 +167,12 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
         bar.update(1)
     bar.close()
     alone_hits, pair_hits, vis = np.array(alone_hits), np.array(pair_hits), np.array(visible_flags)
+    alone_pipe = np.array(alone_pipeline_hits)
     return {
         "n_frames": n_pairs, "n_instruments": int(pair_hits.size),
-        "accuracy_alone": float(alone_hits.mean()), "accuracy_in_pair": float(pair_hits.mean()),
+        "accuracy_alone": float(alone_hits.mean()), "accuracy_alone_pipeline": float(alone_pipe.mean()),
+        "accuracy_in_pair": float(pair_hits.mean()),
+        "accuracy_alone_pipeline_visible": float(alone_pipe[vis].mean()) if vis.any() else float("nan"),
         "n_visible": int(vis.sum()),
         "accuracy_alone_visible": float(alone_hits[vis].mean()) if vis.any() else float("nan"),
         "accuracy_in_pair_visible": float(pair_hits[vis].mean()) if vis.any() else float("nan"),
@@ -171,45 +180,8 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_realistic"))
-    ap.add_argument("--num-small", type=int, default=96)
-    ap.add_argument("--num-large", type=int, default=1000)
-    ap.add_argument("--pairs", type=int, default=150)
-    ap.add_argument("--perturbations", type=int, default=3, help="consistency-confidence perturbations per mask")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint (default: newest under runs/)")
-    args = ap.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    results: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-    t0 = time.time()
-
-    folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
-    results["datasets"] = {k: str(v) for k, v in folders.items()}
-
-    detectors = {"svd": detect_tips_svd}
-    checkpoint = _find_checkpoint(args.checkpoint)
-    if checkpoint is not None:
-        model = _tooltipnet_detector(checkpoint)
-        if model is not None:
-            detectors["tooltipnet"] = model
-            results["checkpoint"] = str(checkpoint)
-    results["methods"] = {}
-    for method, det in detectors.items():
-        table = {}
-        for key, folder in folders.items():
-            pred, true, conf, ids = _run_detector(det, folder, f"{method} {key}")
-            table[key] = _summary(pred, true)
-            if key.endswith("realistic"):
-                table[key]["per_flaw"] = _per_flaw(pred, true, ids, args.num_large if key.startswith("large")
-                                                   else args.num_small)
-            s = table[key]
-            print(f"{method:10s} {key:16s} n={s['n_frames']:5d} coverage={s['coverage']:.3f} "
-                  f"rmse_mean={s['rmse_mean']:.2f} rmse_median={s['rmse_median']:.2f} accuracy={s['accuracy']:.3f}")
-        results["methods"][method] = table
-
-    # Calibration of the SVD baseline's consistency confidence, fitted on even ids, measured on odd ids.
+def _calibration(args, folders: dict, results: dict) -> None:
+    """The SVD baseline's consistency confidence, calibrated on even ids and measured on odd ids."""
     pred, true, conf, ids = _run_detector(detect_tips_svd, folders["large-realistic"], "svd confidence",
                                           with_consistency=args.perturbations)
     fit, held = ids % 2 == 0, ids % 2 == 1
@@ -246,15 +218,64 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  answer if frame conf >= {t}: coverage {row['coverage']:.3f} accuracy(answered) "
               f"{row['accuracy_answered']:.3f}")
 
-    results["two_instruments"] = {}
-    for method, det in detectors.items():
-        for realistic in (False, True):
-            key = f"{method}-{'realistic' if realistic else 'clean'}"
-            r = _pairs(args.pairs, 7, det, realistic, f"pairs {key}")
-            results["two_instruments"][key] = r
-            print(f"two instruments {key:18s} alone {r['accuracy_alone']:.3f} in pair {r['accuracy_in_pair']:.3f} "
-                  f"(visible, n={r['n_visible']}: {r['accuracy_alone_visible']:.3f} / {r['accuracy_in_pair_visible']:.3f}) "
-                  f"cases {r['frame_cases']} statuses {r['instrument_statuses']}")
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_realistic"))
+    ap.add_argument("--num-small", type=int, default=96)
+    ap.add_argument("--num-large", type=int, default=1000)
+    ap.add_argument("--pairs", type=int, default=150)
+    ap.add_argument("--perturbations", type=int, default=3, help="consistency-confidence perturbations per mask")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint (default: newest under runs/)")
+    ap.add_argument("--only", choices=("all", "datasets", "calibration", "pairs"), default="all",
+                    help="run one part (its figures replace that part in an existing bench_realistic.json)")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    json_path = args.out / "bench_realistic.json"
+    results: dict = json.loads(json_path.read_text()) if args.only != "all" and json_path.exists() else {}
+    results["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    t0 = time.time()
+
+    folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
+    results["datasets"] = {k: str(v) for k, v in folders.items()}
+
+    detectors = {"svd": detect_tips_svd}
+    checkpoint = _find_checkpoint(args.checkpoint)
+    if checkpoint is not None:
+        model = _tooltipnet_detector(checkpoint)
+        if model is not None:
+            detectors["tooltipnet"] = model
+            results["checkpoint"] = str(checkpoint)
+    if args.only in ("all", "datasets"):
+        results["methods"] = {}
+    for method, det in (detectors.items() if args.only in ("all", "datasets") else []):
+        table = {}
+        for key, folder in folders.items():
+            pred, true, conf, ids = _run_detector(det, folder, f"{method} {key}")
+            table[key] = _summary(pred, true)
+            if key.endswith("realistic"):
+                table[key]["per_flaw"] = _per_flaw(pred, true, ids, args.num_large if key.startswith("large")
+                                                   else args.num_small)
+            s = table[key]
+            print(f"{method:10s} {key:16s} n={s['n_frames']:5d} coverage={s['coverage']:.3f} "
+                  f"rmse_mean={s['rmse_mean']:.2f} rmse_median={s['rmse_median']:.2f} accuracy={s['accuracy']:.3f}")
+        results["methods"][method] = table
+
+    if args.only in ("all", "calibration"):
+        _calibration(args, folders, results)
+    if args.only in ("all", "pairs"):
+        results["two_instruments"] = {}
+        for method, det in detectors.items():
+            for realistic in (False, True):
+                key = f"{method}-{'realistic' if realistic else 'clean'}"
+                r = _pairs(args.pairs, 7, det, realistic, f"pairs {key}")
+                results["two_instruments"][key] = r
+                print(f"two instruments {key:18s} alone {r['accuracy_alone']:.3f} (through the splitter "
+                      f"{r['accuracy_alone_pipeline']:.3f}) in pair {r['accuracy_in_pair']:.3f}; visible, "
+                      f"n={r['n_visible']}: alone {r['accuracy_alone_visible']:.3f} (splitter "
+                      f"{r['accuracy_alone_pipeline_visible']:.3f}) in pair {r['accuracy_in_pair_visible']:.3f}; "
+                      f"cases {r['frame_cases']} statuses {r['instrument_statuses']}")
     results["seconds"] = round(time.time() - t0, 1)
     (args.out / "bench_realistic.json").write_text(json.dumps(results, indent=1))
     print(f"wrote {args.out / 'bench_realistic.json'} in {results['seconds']} s")

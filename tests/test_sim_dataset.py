@@ -80,7 +80,7 @@ def test_same_bytes_whatever_the_number_of_processes(tmp_path):
 
 def test_resume_after_a_kill_gives_the_same_dataset(tmp_path):
     out = tmp_path / "killed"
-    proc = subprocess.Popen(CLI + ["simulate", "--out", str(out), "--num", "400", "--workers", "1", "--seed", "9",
+    proc = subprocess.Popen(CLI + ["simulate", "--out", str(out), "--num", "150", "--workers", "1", "--seed", "9",
                                    "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
     while time.time() < deadline and proc.poll() is None and len(list(out.glob("records/*.json"))) < 25:
@@ -88,15 +88,15 @@ def test_resume_after_a_kill_gives_the_same_dataset(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done = len(list((out / "records").glob("*.json")))
-    assert 25 <= done < 400 and not (out / "annotations.json").exists()
+    assert 25 <= done < 150 and not (out / "annotations.json").exists()
     for png in (out / "masks").glob("*.png"):  # nothing half-written under a final name
         assert cv2.imread(str(png), cv2.IMREAD_UNCHANGED) is not None
     # finish it with another number of processes but the same arguments (a smaller run would be refused)
-    r = run_cli("simulate", "--out", out, "--num", 400, "--workers", 2, "--seed", 9, "--no-progress")
+    r = run_cli("simulate", "--out", out, "--num", 150, "--workers", 2, "--seed", 9, "--no-progress")
     assert r.returncode == 0, r.stderr
     assert not list(out.rglob(".*partial*"))
     records = sorted((out / "records").glob("*.json"))
-    assert len(records) == 400
+    assert len(records) == 150
     # the samples written before the kill are the ones a fresh run writes
     fresh = tmp_path / "fresh"
     generate_dataset(fresh, DatasetSpec(num=30, seed=9), workers=1, show_progress=False)

@@ -98,7 +98,11 @@ def bench_tracking(args, figures: Path | None) -> None:
                 entry["flips"].append(count_swaps(out[valid], true[valid], min_separation=4.0))
                 entry["coverage"].append(np.isfinite(out[valid]).all(axis=(1, 2)).mean())
                 if mode == "offline" and s == 0 and figures is not None and len(entry["swaps"]) == 1:
-                    slug = name.split()[0] if name.startswith("oracle") else name
+                    slug = name.replace(" sigma=", "-sigma")
+                    # name the tracks as the truth does (one pairing for the whole sequence) so the colours agree
+                    if np.nanmean(frame_rmse(tr.tips, true, "identity")) > np.nanmean(
+                            frame_rmse(tr.tips[:, ::-1], true, "identity")):
+                        tr.tips, tr.associated = tr.tips[:, ::-1], tr.associated[:, ::-1]
                     plot_trajectories(figures / f"bench-downstream-track-{slug}.png", [tr], seq.labels[0],
                                       title=f"simulated sequence 0, detector {name}, offline smoothing "
                                             "(dashed: truth)", truth=true)

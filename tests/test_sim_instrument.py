@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
 from tooltipnet.errors import InputError
 from tooltipnet.labels import Jaw, Part

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from tooltipnet.errors import TooltipnetError
-from tooltipnet.labels import Jaw, Part
+from tooltipnet.labels import Part
 from tooltipnet.sim import kinematics as kin
 from tooltipnet.sim.camera import CameraRange, PinholeCamera
 from tooltipnet.sim.instrument import Instrument, TipPoint, Visual, builtin_lnd

@@ -15,7 +15,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 
@@ -360,8 +360,3 @@ def write_contact_sheet(folder: str | Path, out: str | Path, n: int = 16) -> Pat
     except OSError as exc:
         raise InputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     return out
-
-
-def iter_records(folder: str | Path) -> Iterable[dict]:
-    for p in sorted((Path(folder) / "records").glob("*.json")):
-        yield json.loads(p.read_text())

@@ -97,3 +97,33 @@ def test_cli_triangulate_stereo_masks(tmp_path):
     assert np.isfinite(z).any()
     assert np.all(np.abs(z[np.isfinite(z)] - sample.tips_3d_mm[:, 2].mean()) < 0.2 * sample.tips_3d_mm[:, 2].mean())
     assert all(row["reprojection_left_px"] == "" for row, zz in zip(rows, z) if not np.isfinite(zz))
+
+
+def test_cli_simulate_stereo_then_triangulate_tips(tmp_path):
+    import csv
+
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["simulate-stereo", str(tmp_path / "st"), "--pairs", "2", "--size", "200x160",
+                            "--focal", "260", "--baseline-mm", "5"])
+    assert r.exit_code == 0, r.output
+    assert len(list((tmp_path / "st" / "left").glob("*.png"))) == 2
+    r = runner.invoke(app, ["triangulate", str(tmp_path / "st" / "StereoCalibrationDVRK.ini"), "--tips",
+                            str(tmp_path / "st" / "tips.csv"), "-o", str(tmp_path / "out.csv")])
+    assert r.exit_code == 0, r.output
+    got = [[float(row[c]) for c in ("x_mm", "y_mm", "z_mm")] for row in csv.DictReader((tmp_path / "out.csv").open())]
+    true = [[float(row[c]) for c in ("x_mm", "y_mm", "z_mm")]
+            for row in csv.DictReader((tmp_path / "st" / "tips_3d.csv").open())]
+    np.testing.assert_allclose(got, true, atol=2e-3)  # 4-decimal pixels in tips.csv
+
+
+def test_cli_simulate_sequence_bad_size():
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    r = CliRunner().invoke(app, ["simulate-sequence", "/tmp/never-written", "--size", "640by512"])
+    assert r.exit_code == 2 and "--size '640by512': write it as WxH" in r.output

@@ -187,3 +187,17 @@ def test_cli_track_bad_source_is_one_line_error(tmp_path):
     (tmp_path / "empty").mkdir()
     r = CliRunner().invoke(app, ["track", str(tmp_path / "empty"), "--method", "svd"])
     assert r.exit_code == 2 and "error:" in r.output and "no mask files" in r.output
+
+
+def test_two_instruments_are_tracked_apart():
+    frames, true = _truth(30)
+    other = true[:, ::-1] + np.array([-150.0, 90.0])
+
+    def detector(labels, k=iter(range(30))):
+        i = next(k)
+        return [TipPrediction(true[i], instance_id=1), TipPrediction(other[i][::-1], instance_id=2)]
+
+    trajectories, _ = track_masks(((f, np.zeros((4, 4), np.uint8)) for f in frames), detector)
+    assert [t.instance_id for t in trajectories] == [1, 2]
+    np.testing.assert_allclose(trajectories[0].tips, true, atol=0.5)
+    assert np.nanmean(frame_rmse(trajectories[1].tips, other)) < 0.5

@@ -235,8 +235,101 @@ def track_cmd(
         console.print(f"wrote {path}")
 
 
+def _size(text: str, option: str) -> tuple[int, int]:
+    from tooltipnet.errors import InputError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"{option} {text!r}: write it as WxH, e.g. 640x512") from None
+    if w < 16 or h < 16:
+        raise InputError(f"{option} {text!r}: images must be at least 16x16")
+    return w, h
+
+
+def simulate_sequence_cmd(
+    out: Path = typer.Argument(..., help="Folder to write masks/, ground_truth.csv and sequence.json into."),
+    frames: int = typer.Option(90, help="Number of frames."),
+    fps: float = typer.Option(30.0, help="Frame rate the motion is planned for."),
+    size: str = typer.Option("640x512", help="Image size WxH."),
+    focal: float = typer.Option(800.0, help="Focal length (px)."),
+    seed: int = typer.Option(0, help="Seed of the start pose and the motion."),
+    video: bool = typer.Option(False, "--video/--no-video", help="Also write sequence.avi of colour masks."),
+) -> None:
+    """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
+    try `tooltipnet track` on."""
+    import numpy as np
+
+    from tooltipnet.errors import InputError
+    from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence, write_sequence
+
+    if frames < 1:
+        raise InputError(f"--frames {frames}: need at least one frame")
+    w, h = _size(size, "--size")
+    seq = render_sequence(np.random.default_rng(seed), SequenceConfig(n_frames=frames, fps=fps),
+                          camera=default_camera(w, h, focal), progress=True)
+    write_sequence(out, seq)
+    if video:
+        import cv2
+
+        from tooltipnet.io.atomic import atomic_path
+        from tooltipnet.labels import colourize
+
+        with atomic_path(out / "sequence.avi") as tmp:
+            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h))
+            for labels in seq.labels:
+                writer.write(cv2.cvtColor(colourize(labels), cv2.COLOR_RGB2BGR))
+            writer.release()
+    typer.echo(f"wrote {len(seq)} frames to {out} (masks/, ground_truth.csv, sequence.json"
+               + (", sequence.avi)" if video else ")"))
+
+
+def simulate_stereo_cmd(
+    out: Path = typer.Argument(..., help="Folder for left/, right/, StereoCalibrationDVRK.ini, tips.csv, tips_3d.csv."),
+    pairs: int = typer.Option(10, help="Number of stereo pairs."),
+    baseline_mm: float = typer.Option(4.5, help="Distance between the two optical centres (mm)."),
+    toe_in_deg: float = typer.Option(0.0, help="Angle between the two optical axes (degrees)."),
+    size: str = typer.Option("640x512", help="Image size WxH."),
+    focal: float = typer.Option(800.0, help="Focal length (px), both cameras."),
+    seed: int = typer.Option(0, help="Seed of the poses."),
+) -> None:
+    """Render stereo pairs of the instrument with a known calibration and known 3D tips, to try
+    `tooltipnet triangulate` on."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from tooltipnet.downstream.calibration import write_stereo_calibration
+    from tooltipnet.downstream.stereo import STEREO_TIP_COLUMNS
+    from tooltipnet.errors import InputError
+    from tooltipnet.io.masks import write_mask
+    from tooltipnet.sim.sequences import default_camera
+    from tooltipnet.sim.stereo import endoscope_rig, sample_stereo
+
+    if pairs < 1:
+        raise InputError(f"--pairs {pairs}: need at least one pair")
+    w, h = _size(size, "--size")
+    rig = endoscope_rig(baseline_mm / 1000.0, toe_in_deg, default_camera(w, h, focal))
+    rng = np.random.default_rng(seed)
+    tips2d, tips3d = [], []
+    for k in tqdm(range(pairs), desc="render", unit="pair"):
+        sample = sample_stereo(rng, rig)
+        write_mask(out / "left" / f"{k:06d}.png", sample.left_labels)
+        write_mask(out / "right" / f"{k:06d}.png", sample.right_labels)
+        tips2d.append({"frame": f"{k:06d}", **dict(zip(STEREO_TIP_COLUMNS, (
+            f"{v:.4f}" for v in np.concatenate([sample.left_tips.ravel(), sample.right_tips.ravel()]))))})
+        for t in range(2):
+            tips3d.append({"frame": f"{k:06d}", "tip": t + 1,
+                           **{c: f"{v:.4f}" for c, v in zip(("x_mm", "y_mm", "z_mm"), sample.tips_3d_mm[t])}})
+    write_stereo_calibration(out / "StereoCalibrationDVRK.ini", rig.calibration())
+    _write_csv(out / "tips.csv", ("frame", *STEREO_TIP_COLUMNS), tips2d)
+    _write_csv(out / "tips_3d.csv", ("frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
+    typer.echo(f"wrote {pairs} pairs to {out} (left/, right/, StereoCalibrationDVRK.ini, tips.csv, tips_3d.csv)")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("register")(_one_line_errors(register_cmd))
     app.command("triangulate")(_one_line_errors(triangulate_cmd))
     app.command("track")(_one_line_errors(track_cmd))
+    app.command("simulate-sequence")(_one_line_errors(simulate_sequence_cmd))
+    app.command("simulate-stereo")(_one_line_errors(simulate_stereo_cmd))

@@ -140,7 +140,7 @@ def iter_mask_frames(source: str | Path, encoding: str = "auto") -> Iterable[tup
     Video frames are decoded with OpenCV, turned RGB and snapped to the colour palette (video codecs blend the
     colours at every edge).
     """
-    from tooltipnet.io.masks import read_mask
+    from tooltipnet.io.masks import read_mask, read_mask_detailed
 
     source = Path(source)
     if source.is_dir():
@@ -163,7 +163,9 @@ def iter_mask_frames(source: str | Path, encoding: str = "auto") -> Iterable[tup
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                 enc = "colour" if encoding == "auto" else encoding
                 try:
-                    labels = read_mask(rgb, enc, tolerance=VIDEO_COLOUR_TOLERANCE if enc == "colour" else None)
+                    # every frame of a video has smeared edges: snap them without a warning per frame
+                    labels = read_mask_detailed(rgb, enc, None, VIDEO_COLOUR_TOLERANCE if enc == "colour" else None,
+                                                ).labels
                 except InputError as exc:
                     raise InputError(f"{source}: frame {index}: {exc}") from None
                 yield index, labels

@@ -126,3 +126,16 @@ def test_cli_turns_library_errors_into_one_line():
     assert r.exit_code == 2 and r.output == "error: masks/000001.png: no gripper\n"
     r = runner.invoke(local, ["missing"])
     assert r.exit_code == 2 and "No such file or directory: /nonexistent/file.png" in r.output
+
+
+def test_atomic_write_has_ordinary_permissions(tmp_path):
+    import os
+
+    from tooltipnet.io.atomic import write_text_atomic
+
+    umask = os.umask(0o022)
+    try:
+        write_text_atomic(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644

@@ -104,7 +104,7 @@ def _mask_files(path: Path, what: str) -> list[Path]:
 
 
 def triangulate_cmd(
-    calibration: Path = typer.Argument(..., help="StereoCalibrationDVRK.ini (SurgPose) or OpenCV .yaml/.yml/.xml/.json."),
+    calibration: Path = typer.Argument(..., help="StereoCalibrationDVRK.ini (SurgPose) or OpenCV .yaml/.xml/.json."),
     tips: Optional[Path] = typer.Option(None, help="CSV of 2D tips: frame, left_tip1_x .. right_tip2_y."),
     left: Optional[Path] = typer.Option(None, help="Left mask, or folder of left masks (paired by sorted order)."),
     right: Optional[Path] = typer.Option(None, help="Right mask, or folder of right masks."),

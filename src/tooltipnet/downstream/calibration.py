@@ -286,7 +286,8 @@ def _ini_text(calib: StereoCalibration) -> str:
         lines.append(f"[{section}]")
         if calib.image_size is not None:
             lines += [f"res_x = {calib.image_size[0]}", f"res_y = {calib.image_size[1]}"]
-        lines += [f"fc_x = {float(k[0, 0])!r}", f"fc_y = {float(k[1, 1])!r}", f"cc_x = {float(k[0, 2])!r}", f"cc_y = {float(k[1, 2])!r}"]
+        lines += [f"fc_x = {float(k[0, 0])!r}", f"fc_y = {float(k[1, 1])!r}",
+                  f"cc_x = {float(k[0, 2])!r}", f"cc_y = {float(k[1, 2])!r}"]
         coeffs = list(np.asarray(d, dtype=float)) + [0.0] * max(0, 8 - len(d))
         lines += [f"kc_{i} = {float(c)!r}" for i, c in enumerate(coeffs[:8])]
         if section == "StereoRight":

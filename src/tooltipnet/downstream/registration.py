@@ -219,7 +219,8 @@ def flag_outliers_ransac(
         r = residuals(fit_transform(source[idx], target[idx], with_scale), source, target)
         inl = r < threshold
         score = rms(r[inl])
-        if best_inliers is None or inl.sum() > best_inliers.sum() or (inl.sum() == best_inliers.sum() and score < best_rms):
+        better = best_inliers is None or inl.sum() > best_inliers.sum()
+        if better or (inl.sum() == best_inliers.sum() and score < best_rms):
             best_inliers, best_rms = inl, score
     if best_inliers is None or best_inliers.sum() < 3 or is_collinear(source[best_inliers]):
         return np.zeros(n, bool)

@@ -318,7 +318,8 @@ def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, me
                 d2 = float(y @ np.linalg.solve(s, y))
                 # Every detection counts in the likelihood, a gated one at the gate: otherwise a model that
                 # rejects more would look more likely.
-                total_ll += -0.5 * (min(d2, gate if gate is not None else np.inf) + np.log(np.linalg.det(2 * np.pi * s)))
+                capped = min(d2, gate) if gate is not None else d2
+                total_ll += -0.5 * (capped + np.log(np.linalg.det(2 * np.pi * s)))
                 if gate is not None and d2 > gate and tr.rejections < MAX_REJECTIONS - 1:
                     tr.rejections += 1
                 else:

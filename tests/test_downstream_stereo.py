@@ -249,3 +249,14 @@ def test_cli_triangulate_missing_key_error(tmp_path):
     assert r.exit_code == 2
     assert "error:" in r.output and r"missing key cc_y in [StereoRight]" in r.output
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_transposed_rotation_option(tmp_path):
+    calib = _rig()
+    write_stereo_calibration(tmp_path / "c.ini", calib)
+    np.testing.assert_allclose(read_stereo_calibration(tmp_path / "c.ini", transpose_rotation=True).R, calib.R.T)
+    # Read the wrong way, the same pixels no longer meet: the reprojection error says so.
+    pts = _points(10)
+    left, right = project(calib, pts, "left"), project(calib, pts, "right")
+    wrong = read_stereo_calibration(tmp_path / "c.ini", transpose_rotation=True)
+    assert np.nanmedian(triangulate_points(wrong, left, right).reprojection_error) > 1.0

@@ -111,6 +111,8 @@ def triangulate_cmd(
     method: str = typer.Option("model", help="Tip detector for masks: model (ToolTipNet) or svd (baseline)."),
     checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model."),
     mask_encoding: str = typer.Option("auto", help="Mask encoding: auto, indexed, endovis, colour."),
+    transpose_rotation: bool = typer.Option(False, "--transpose-rotation",
+                                            help="The file's R is transposed (MATLAB row-vector convention)."),
     rectified: bool = typer.Option(False, "--rectified/--raw",
                                    help="Tips/masks are on rectified images (default: raw, with distortion)."),
     image_size: Optional[str] = typer.Option(None, help="WxH of the images the --tips were measured on, when they "
@@ -129,7 +131,7 @@ def triangulate_cmd(
     )
     from tooltipnet.errors import InputError
 
-    calib = read_stereo_calibration(calibration)
+    calib = read_stereo_calibration(calibration, transpose_rotation)
     if (tips is None) == (left is None and right is None):
         raise InputError("give either --tips CSV or both --left and --right masks")
     if tips is not None:

@@ -128,12 +128,23 @@ class StereoCalibration:
 # --------------------------------------------------------------------------------------------- reading
 
 
-def read_stereo_calibration(path: str | Path) -> StereoCalibration:
+def read_stereo_calibration(path: str | Path, transpose_rotation: bool = False) -> StereoCalibration:
     """Read a SurgPose ``.ini`` or an OpenCV ``.yaml/.yml/.xml/.json`` stereo calibration.
 
+    ``transpose_rotation``: the file's R is stored transposed (MATLAB's row-vector convention, ``p2 = p1 R + t``),
+    so it is transposed on reading. On a near-parallel endoscope the two readings differ by twice the small
+    angle between the cameras; a triangulation whose reprojection errors are all far above the detector's noise
+    is the sign of the wrong one.
     Raises :class:`InputError` naming the file and the missing or malformed key.
     """
-    path = Path(path)
+    calib = _read_any(Path(path))
+    if transpose_rotation:
+        return StereoCalibration(calib.K1, calib.D1, calib.K2, calib.D2, calib.R.T, calib.T, calib.image_size,
+                                 calib.source)
+    return calib
+
+
+def _read_any(path: Path) -> StereoCalibration:
     if not path.is_file():
         raise InputError(f"{path}: no such calibration file")
     suffix = path.suffix.lower()

@@ -148,7 +148,8 @@ def test_several_datasets_and_methods_in_one_table(tmp_path):
     truth_tips["frame9"] = truth_tips["frame0"]  # no mask for it: reported
     write_keypoints(tmp_path / "ev.yaml", Keypoints(list(truth_tips), np.array(list(truth_tips.values()))))
     preds = tmp_path / "preds.csv"
-    write_keypoints(preds, Keypoints([f"{i:06d}" for i in range(5)], np.array([instrument(2 * i)[1] for i in range(5)])))
+    pred_tips = np.array([instrument(2 * i)[1] for i in range(5)])
+    write_keypoints(preds, Keypoints([f"{i:06d}" for i in range(5)], pred_tips))
     out = tmp_path / "out"
     result = CliRunner().invoke(app, [
         "evaluate", "-d", f"sim={ds}", "--masks", f"endovis={tmp_path / 'ev'}", "--truth",
@@ -214,3 +215,24 @@ def test_baseline_command_writes_predictions(tmp_path):
     assert kps.status[kps.find("000006")] == "no_gripper"
     r = CliRunner().invoke(app, ["baseline", str(ds / "masks" / "000001.png")])
     assert r.exit_code == 0 and r.stdout.startswith("000001.png\t")
+
+
+def test_a_tooltipnet_checkpoint_plugs_in(tmp_path):
+    """An untrained tiny ToolTipNet, exported and named with --checkpoint, runs through the same evaluation."""
+    pytest.importorskip("torch")
+    from tooltipnet.models.detector import TipDetector
+    from tooltipnet.models.export import export_weights
+    from tooltipnet.models.network import ModelConfig, ToolTipNet
+
+    cfg = ModelConfig(backbone="resnet18", frame_size=(128, 128), neck_channels=16, head_channels=16, refine=False)
+    export_weights(TipDetector(ToolTipNet(cfg)), tmp_path / "tiny")
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["evaluate", "-d", f"sim={ds}", "--checkpoint", f"tiny={tmp_path / 'tiny'}",
+                                 "-m", "svd", "-o", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out / "report.json").read_text())
+    cell = doc["results"]["sim"]["tiny"]
+    assert cell["summary"]["n_frames"] == 5 and cell["ms_per_frame"] > 0
+    assert all(len(f["pred"]) == 2 for f in cell["frames"])
+    assert "| tiny |" in (out / "report.md").read_text()

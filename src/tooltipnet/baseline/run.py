@@ -37,20 +37,22 @@ def _mask_paths(inputs: Sequence[str | Path], split: str) -> list[tuple[str, Pat
 
 def run_baseline_on_paths(inputs: Sequence[str | Path], split: str = "all", mask_encoding: str = "auto",
                           palette: str | Path | Mapping | Palette | None = None, strict: bool = False,
-                          progress: bool = False) -> tuple[Keypoints, list[FrameIssue]]:
-    """Tips of every mask found; unreadable masks are skipped and returned as problems (raise when ``strict``)."""
+                          progress: bool = False) -> tuple[Keypoints, list[FrameIssue], int]:
+    """Tips of every mask found, the masks skipped as unreadable (raise instead when ``strict``), and the number of
+    pixels snapped to the nearest palette colour (lossy masks)."""
     from tqdm import tqdm
 
-    names, predictions, problems = [], [], []
+    names, predictions, problems, snapped = [], [], [], 0
     for name, path in tqdm(_mask_paths(inputs, split), desc="svd baseline", unit="mask", disable=not progress,
                            leave=False):
         try:
-            labels = read_mask_detailed(path, mask_encoding, palette).labels
+            decoded = read_mask_detailed(path, mask_encoding, palette)
         except InputError as exc:
             if strict:
                 raise
             problems.append(FrameIssue(str(path), name, str(exc).split(": ", 1)[-1]))
             continue
+        snapped += decoded.snapped_pixels
         names.append(name)
-        predictions.append(detect_tips_svd(labels))
-    return keypoints_from_predictions(names, predictions, "svd"), problems
+        predictions.append(detect_tips_svd(decoded.labels))
+    return keypoints_from_predictions(names, predictions, "svd"), problems, snapped

@@ -98,7 +98,7 @@ def register(app: typer.Typer) -> None:
         report, truths = run_evaluation(methods, truths, threshold_px=threshold, strict=strict, progress=progress,
                                         instrument=instrument)
         paths = report.write(out, truths, worst)
-        typer.echo("\n".join(report._table(identity=False)))
+        typer.echo("\n".join(report.table()))
         n_skipped = sum(len(v) for v in report.skipped.values())
         n_issues = sum(len(c.issues) for c in report.cells.values())
         if n_skipped or n_issues:
@@ -118,16 +118,20 @@ def register(app: typer.Typer) -> None:
         progress: bool = typer.Option(True, help="Show a progress bar."),
     ) -> None:
         """Find the jaw tips with the SVD baseline of Yang et al. 2025 (no answer without gripper or wrist)."""
+        import numpy as np
+
         from tooltipnet.baseline.run import run_baseline_on_paths
 
-        kps, problems = run_baseline_on_paths(inputs, split, mask_encoding, palette, strict, progress)
+        kps, problems, snapped = run_baseline_on_paths(inputs, split, mask_encoding, palette, strict, progress)
         for problem in problems:
             typer.echo(f"skipped {problem}", err=True)
+        if snapped:
+            typer.echo(f"{snapped} pixels snapped to the nearest palette colour (lossy masks)", err=True)
         if out is not None:
             from tooltipnet.io.keypoints import write_keypoints
 
             write_keypoints(out, kps)
-            answered = sum(1 for t in kps.tips if (t == t).all())
+            answered = int(np.isfinite(kps.tips).all(axis=(1, 2)).sum())
             typer.echo(f"{answered}/{len(kps)} masks answered; wrote {out}")
         else:
             for name, tips, status in zip(kps.frames, kps.tips, kps.status):

@@ -18,6 +18,7 @@ Which frames count (the metrics themselves are :mod:`tooltipnet.eval.metrics`):
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import math
@@ -30,7 +31,15 @@ from typing import Callable, Mapping, Sequence, Union
 import numpy as np
 
 from tooltipnet.errors import InputError, TooltipnetError
-from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, PCK_THRESHOLDS_PX, Summary, best_pairing, frame_rmse, pck, summarize
+from tooltipnet.eval.metrics import (
+    DEFAULT_THRESHOLD_PX,
+    PCK_THRESHOLDS_PX,
+    Summary,
+    best_pairing,
+    frame_rmse,
+    pck,
+    summarize,
+)
 from tooltipnet.eval.truth import GroundTruth, load_dataset_dir
 from tooltipnet.io.keypoints import FrameIssue, Keypoints, frame_key, read_keypoints
 from tooltipnet.labels import Part
@@ -157,7 +166,8 @@ class Report:
 
     # -------------------------------------------------------------------------------------------- Markdown
 
-    def _table(self, identity: bool) -> list[str]:
+    def table(self, identity: bool = False) -> list[str]:
+        """Table 1 as Markdown lines: a row per method, RMSE / accuracy / coverage per dataset."""
         datasets = [d for d in self.datasets if not identity or any(
             c.rmse_identity is not None for (dd, _), c in self.cells.items() if dd == d)]
         if not datasets:
@@ -171,7 +181,10 @@ class Report:
             for d in datasets:
                 c = self.cell(d, m)
                 s = None if c is None else (c.summary_identity if identity else c.summary)
-                row += ["—", "—", "—"] if s is None else [_f(s.rmse_mean, 2), _f(s.accuracy, 3), _f(s.coverage, 3)]
+                if s is None:
+                    row += ["—", "—", "—"]
+                else:
+                    row += [_f(s.rmse_mean, 2), _f(s.accuracy, 3), _f(s.coverage, 3)]
             lines.append("| " + " | ".join(row) + " |")
         return lines
 
@@ -181,8 +194,8 @@ class Report:
                f"Laid out like Table 1 of the ToolTipNet paper. RMSE: mean per-frame tip RMSE (px) over answered "
                f"frames, best pairing of predicted to true tips. Accuracy: share of *all* evaluated frames with "
                f"RMSE < {t:g} px (no answer = miss). Coverage: share of frames answered.", ""]
-        out += self._table(identity=False)
-        ident = self._table(identity=True)
+        out += self.table(identity=False)
+        ident = self.table(identity=True)
         if ident:
             out += ["", "Identity-aware (predicted tip k compared with true jaw k; a method that cannot tell the "
                     "jaws apart scores about chance here):", ""] + ident
@@ -266,7 +279,8 @@ class Report:
 
     # -------------------------------------------------------------------------------------------- files
 
-    def write(self, out_dir: str | Path, truths: Mapping[str, GroundTruth] | None = None, worst: int = 8) -> dict[str, Path]:
+    def write(self, out_dir: str | Path, truths: Mapping[str, GroundTruth] | None = None,
+              worst: int = 8) -> dict[str, Path]:
         """Write ``report.md``, ``report.json``, ``pck.png`` and, given the ground truth (for the masks),
         ``worst_<dataset>_<method>.png`` per cell. Returns the paths by label."""
         from tooltipnet.eval.figures import contact_sheet, overlay_tile, plot_pck
@@ -320,9 +334,7 @@ def _resolve_method(name: str, spec: MethodLike, strict: bool, instrument: str):
 
 def _as_truth(name: str, spec: GroundTruth | str | Path, split: str, strict: bool, limit: int | None) -> GroundTruth:
     if isinstance(spec, GroundTruth):
-        if limit is not None:
-            spec.frames = spec.frames[:limit]
-        return spec
+        return spec if limit is None else dataclasses.replace(spec, frames=spec.frames[:limit])
     return load_dataset_dir(spec, split, name, strict, limit)
 
 

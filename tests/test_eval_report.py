@@ -146,6 +146,7 @@ def test_several_datasets_and_methods_in_one_table(tmp_path):
         write_mask(tmp_path / "ev" / f"frame{i}.png", lab, "endovis")
         truth_tips[f"frame{i}"] = tips
     truth_tips["frame9"] = truth_tips["frame0"]  # no mask for it: reported
+    write_mask(tmp_path / "ev" / "frame5.png", instrument()[0], "endovis")  # no truth for it: reported
     write_keypoints(tmp_path / "ev.yaml", Keypoints(list(truth_tips), np.array(list(truth_tips.values()))))
     preds = tmp_path / "preds.csv"
     pred_tips = np.array([instrument(2 * i)[1] for i in range(5)])
@@ -161,7 +162,8 @@ def test_several_datasets_and_methods_in_one_table(tmp_path):
     assert doc["results"]["endovis"]["svd"]["summary"]["n_frames"] == 3
     assert "mine" not in doc["results"]["endovis"]  # its predictions were for sim only: a dash in the table
     assert doc["results"]["sim"]["mine"]["summary"]["rmse_mean"] == 0.0
-    assert [d["frame"] for d in doc["datasets"]["endovis"]["skipped"]] == ["frame9"]
+    skipped = {d["frame"]: d["message"] for d in doc["datasets"]["endovis"]["skipped"]}
+    assert skipped == {"frame5.png": "no ground truth for this mask", "frame9": "no mask file for this frame"}
     md = (out / "report.md").read_text()
     assert "| Method | sim RMSE (px) ↓ | sim Accuracy ↑ | sim Coverage | endovis RMSE (px) ↓ |" in md
     row = next(line for line in md.splitlines() if line.startswith("| mine |"))

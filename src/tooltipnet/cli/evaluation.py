@@ -75,8 +75,8 @@ def register(app: typer.Typer) -> None:
         method: List[str] = typer.Option([], "--method", "-m", help="Method to run: svd."),
         checkpoint: List[str] = typer.Option([], "--checkpoint", help="[NAME=]PATH of a ToolTipNet checkpoint "
                                              "to run."),
-        predictions: List[str] = typer.Option([], "--predictions", help="[METHOD[@DATASET]=]FILE of predicted "
-                                              "tips (any keypoint format)."),
+        predictions: List[str] = typer.Option([], "--predictions", help="Predicted tips (any keypoint format): "
+                                              "FILE, METHOD=FILE, or METHOD@DATASET=FILE for one dataset."),
         threshold: float = typer.Option(10.0, help="Accuracy threshold on the per-frame RMSE, px."),
         worst: int = typer.Option(8, help="Worst frames drawn per method and dataset (0: none)."),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first bad frame instead of skipping it."),

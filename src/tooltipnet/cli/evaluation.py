@@ -8,14 +8,15 @@ from typing import List, Optional
 import typer
 
 
-def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity, limit):
+def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity, limit,
+                  tips_inside=False):
     from tooltipnet.errors import InputError
     from tooltipnet.eval.report import parse_named
     from tooltipnet.eval.truth import load_dataset_dir, load_mask_folder
 
     truths = {}
     for name, path in parse_named(dataset, "--dataset").items():
-        truths[name] = load_dataset_dir(path, split, name, strict, limit)
+        truths[name] = load_dataset_dir(path, split, name, strict, limit, tips_inside)
     mask_dirs, truth_files = parse_named(masks, "--masks"), parse_named(truth, "--truth")
     if len(mask_dirs) == 1 and len(truth_files) == 1 and set(mask_dirs) != set(truth_files):
         truth_files = {next(iter(mask_dirs)): next(iter(truth_files.values()))}  # one pair needs no names
@@ -72,6 +73,8 @@ def register(app: typer.Typer) -> None:
         truth: List[str] = typer.Option([], "--truth", help="[NAME=]FILE true tips for --masks "
                                         "(COCO .json, SurgPose .yaml or .csv)."),
         split: str = typer.Option("test", help="Split of a dataset folder: test, train or all."),
+        tips_inside: bool = typer.Option(False, "--tips-inside", help="Keep only frames of a dataset folder whose "
+                                         "two true tips lie inside the image (the paper's protocol)."),
         method: List[str] = typer.Option([], "--method", "-m", help="Method to run: svd."),
         checkpoint: List[str] = typer.Option([], "--checkpoint", help="[NAME=]PATH of a ToolTipNet checkpoint "
                                              "to run."),
@@ -93,7 +96,11 @@ def register(app: typer.Typer) -> None:
         from tooltipnet.eval.report import evaluate as run_evaluation
 
         truths = _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity,
-                               limit)
+                               limit, tips_inside)
+        for name, t in truths.items():
+            if t.excluded_tips_outside:
+                typer.echo(f"{name}: left out {t.excluded_tips_outside} frame(s) with a true tip outside the image",
+                           err=True)
         methods = _methods(method, checkpoint, predictions, set(truths))
         report, truths = run_evaluation(methods, truths, threshold_px=threshold, strict=strict, progress=progress,
                                         instrument=instrument)

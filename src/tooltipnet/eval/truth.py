@@ -17,6 +17,7 @@ from typing import Mapping
 
 import numpy as np
 
+from tooltipnet.coords import inside_image
 from tooltipnet.errors import InputError
 from tooltipnet.io.coco import read_coco
 from tooltipnet.io.keypoints import FrameIssue, frame_key, read_keypoints
@@ -58,6 +59,8 @@ class GroundTruth:
     source: str = "<memory>"
     mask_encoding: str = "auto"
     palette: str | Path | Mapping | Palette | None = None
+    #: Frames left out because a true tip lies outside the image (``tips_inside=True``).
+    excluded_tips_outside: int = 0
 
     def read_labels(self, frame: TruthFrame) -> tuple[np.ndarray, int]:
         """Label map (H, W) uint8 and the number of pixels snapped while decoding it."""
@@ -74,8 +77,11 @@ def _note(issues: list[FrameIssue], issue: FrameIssue, strict: bool) -> None:
 
 
 def load_dataset_dir(path: str | Path, split: str = "test", name: str | None = None, strict: bool = False,
-                     limit: int | None = None) -> GroundTruth:
-    """A tooltipnet dataset folder; ``split`` is ``test``, ``train`` or ``all``; ``limit`` keeps the first frames."""
+                     limit: int | None = None, tips_inside: bool = False) -> GroundTruth:
+    """A tooltipnet dataset folder; ``split`` is ``test``, ``train`` or ``all``; ``limit`` keeps the first frames.
+
+    ``tips_inside`` keeps only frames whose two true tips lie inside the image (the paper's protocol: each frame
+    shows an instrument with two tips); how many were left out is in :attr:`GroundTruth.excluded_tips_outside`."""
     root = Path(path)
     if not root.is_dir():
         raise InputError(f"{root}: no such dataset folder")
@@ -96,6 +102,10 @@ def load_dataset_dir(path: str | Path, split: str = "test", name: str | None = N
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{split_path}: no usable {split!r} list ({exc})") from None
         images = [img for img in images if img.image_id in wanted]
+    n_before = len(images)
+    if tips_inside:
+        images = [img for img in images if _tips_inside(img)]
+    excluded = n_before - len(images)
     if limit is not None:
         images = images[:limit]
     frames, issues = [], []
@@ -109,7 +119,16 @@ def load_dataset_dir(path: str | Path, split: str = "test", name: str | None = N
             _note(issues, FrameIssue(str(ann_path), img.file_name, "no labelled tips"), strict)
             continue
         frames.append(TruthFrame(img.file_name, img.tips.copy(), root / img.file_name, size=(img.width, img.height)))
-    return GroundTruth(name or root.name, frames, identity=True, issues=issues, source=str(root))
+    return GroundTruth(name or root.name, frames, identity=True, issues=issues, source=str(root),
+                       excluded_tips_outside=excluded)
+
+
+def _tips_inside(img) -> bool:
+    """Both true tips on the image: the simulator's flags where present, else the coordinates themselves."""
+    flags = img.meta.get("tips_inside")
+    if flags is not None:
+        return bool(all(flags))
+    return bool(inside_image(img.tips, (img.width, img.height)).all())
 
 
 def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = None, strict: bool = False,

@@ -338,7 +338,8 @@ def _forward(frames: np.ndarray, detections: np.ndarray, weights: np.ndarray, me
                 filtered[k, t] = tr.xs[-1]
         if tracks[0].started and tracks[1].started:
             apart = filtered[k, 0, :2] - filtered[k, 1, :2]
-            if np.linalg.norm(apart) > CLOSE_FACTOR * meas_std:
+            # only a clearly open pair sets the reference: the difference of two noisy tips has sqrt(2) their noise
+            if np.linalg.norm(apart) > CLOSE_FACTOR * np.sqrt(2.0) * meas_std:
                 jaw_axis = apart
     smoothed = filtered.copy()
     if smooth:
@@ -516,7 +517,7 @@ def _continuous_opening(tips: np.ndarray, order: np.ndarray, min_opening: float 
 
     Only frames whose opening exceeds ``min_opening`` (px) take part: where the tips are closer than the noise
     the direction of ``d`` is noise, and a chain through those frames would let the identity flip for free. A
-    frame left out takes the flip of its neighbours in the chain when they agree, and keeps its order otherwise.
+    frame left out is oriented like the chain frame nearest in time.
     Of the two mirror-image answers the one that agrees with ``order`` on more frames is kept.
     """
     both = np.flatnonzero((order >= 0).all(axis=1))
@@ -547,13 +548,12 @@ def _continuous_opening(tips: np.ndarray, order: np.ndarray, min_opening: float 
         states = 1 - states
     flip = np.zeros(len(order), bool)
     flip[chain] = states == 1
-    # frames outside the chain: follow the chain when the chain frames on both sides agree
+    # A frame outside the chain keeps the opening direction of the nearest chain frame (in time).
+    oriented = d * np.where(states == 1, -1.0, 1.0)[:, None]
     pos = np.searchsorted(chain, both[~apart])
-    for k, p in zip(both[~apart], pos):
-        before = flip[chain[p - 1]] if p > 0 else None
-        after = flip[chain[p]] if p < m else None
-        sides = [v for v in (before, after) if v is not None]
-        flip[k] = bool(sides) and all(sides)
+    for k, d_k, p in zip(both[~apart], d_all[~apart], pos):
+        near = p - 1 if p == m or (p > 0 and k - chain[p - 1] <= chain[p] - k) else p
+        flip[k] = float(d_k @ oriented[near]) < 0
     out = order.copy()
     out[flip] = out[flip][:, ::-1]
     return out

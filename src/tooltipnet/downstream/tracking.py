@@ -58,7 +58,8 @@ ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
 
 
 def load_detector(method: str = "model", checkpoint: str | Path | None = None) -> Detector:
-    """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``, needs a checkpoint), ``"svd"`` (the
+    """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights),
+    ``"svd"`` (the
     principal-axis baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction). Imported only
     when asked for, so tracking works without torch."""
     if method == "svd":
@@ -66,16 +67,15 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None) -
 
         return detect_tips_svd
     if method == "model":
-        if checkpoint is None:
-            raise InputError("--method model needs --checkpoint (a ToolTipNet checkpoint); or use --method svd")
         try:
             from tooltipnet.models.detector import TipDetector
         except ImportError as exc:
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
+        if checkpoint is None:
+            return TipDetector.pretrained().predict  # the bundled weights; a one-line error where none ship
         if not Path(checkpoint).exists():
             raise InputError(f"{checkpoint}: no such checkpoint")
-        detector = TipDetector.from_checkpoint(checkpoint)
-        return detector.predict
+        return TipDetector.from_checkpoint(checkpoint).predict
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib

@@ -109,7 +109,8 @@ def triangulate_cmd(
     left: Optional[Path] = typer.Option(None, help="Left mask, or folder of left masks (paired by sorted order)."),
     right: Optional[Path] = typer.Option(None, help="Right mask, or folder of right masks."),
     method: str = typer.Option("model", help="Tip detector for masks: model (ToolTipNet) or svd (baseline)."),
-    checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model (default: the bundled weights)."),
+    checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
+                                                         "(default: the bundled weights)."),
     mask_encoding: str = typer.Option("auto", help="Mask encoding: auto, indexed, endovis, colour."),
     transpose_rotation: bool = typer.Option(False, "--transpose-rotation",
                                             help="The file's R is transposed (MATLAB row-vector convention)."),
@@ -185,7 +186,8 @@ def track_cmd(
     source: Path = typer.Argument(..., help="Folder of masks (in frame-number order) or a video of colour masks."),
     out_dir: Path = typer.Option(Path("track"), "--out-dir", "-o", help="Where the CSV, plot and overlay go."),
     method: str = typer.Option("model", help="Detector: model (ToolTipNet), svd (baseline) or module:function."),
-    checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model (default: the bundled weights)."),
+    checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
+                                                         "(default: the bundled weights)."),
     smoothing: str = typer.Option("offline", help="offline (Kalman + RTS smoother), online (causal Kalman) or none."),
     measurement_std: Optional[float] = typer.Option(None, help="Detection noise (px); default: estimated."),
     accel_std: Optional[float] = typer.Option(None, help="Motion's acceleration noise (px/frame^2); default: "

@@ -59,9 +59,8 @@ ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
 
 def load_detector(method: str = "model", checkpoint: str | Path | None = None) -> Detector:
     """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights),
-    ``"svd"`` (the
-    principal-axis baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction). Imported only
-    when asked for, so tracking works without torch."""
+    ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable mask ->
+    TipPrediction). Imported only when asked for, so tracking works without torch."""
     if method == "svd":
         from tooltipnet.baseline.svd import detect_tips_svd
 

@@ -135,6 +135,8 @@ def test_cli_register_end_to_end(tmp_path):
     data = json.loads(out.read_text())
     np.testing.assert_allclose(np.array(data["target_T_source"])[:3, :3], truth.rotation, atol=0.02)
     assert [p["outlier"] for p in data["pairs"]] == [i == 6 for i in range(8)]
+    np.testing.assert_allclose(np.array(data["source_T_target"]) @ np.array(data["target_T_source"]), np.eye(4),
+                               atol=1e-9)
 
 
 def test_cli_register_bad_input_is_one_line_error(tmp_path):

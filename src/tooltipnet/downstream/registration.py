@@ -260,6 +260,7 @@ class RegistrationResult:
         ids = self.ids or [str(i) for i in range(len(self.residuals))]
         return {
             "target_T_source": t.matrix.tolist(),
+            "source_T_target": t.inverse().matrix.tolist(),
             "rotation": t.rotation.tolist(),
             "translation": t.translation.tolist(),
             "scale": t.scale,

@@ -201,3 +201,17 @@ def test_two_instruments_are_tracked_apart():
     assert [t.instance_id for t in trajectories] == [1, 2]
     np.testing.assert_allclose(trajectories[0].tips, true, atol=0.5)
     assert np.nanmean(frame_rmse(trajectories[1].tips, other)) < 0.5
+
+
+def test_cli_track_files_out_of_order(tmp_path):
+    _write_sequence(tmp_path / "m", n=12)
+    files = sorted((tmp_path / "m").glob("*.png"))
+    r = CliRunner().invoke(app, ["track", str(files[0]), str(files[2]), str(files[1]), "--method", "svd",
+                                 "--out-dir", str(tmp_path / "out")])
+    assert r.exit_code == 2
+    assert "error: frames out of order: frame_0001.png (frame 1) comes after frame_0002.png (frame 2)" in r.output
+    assert not (tmp_path / "out").exists()
+    r = CliRunner().invoke(app, ["track", *map(str, files), "--method", "svd", "--out-dir", str(tmp_path / "out"),
+                                 "--overlay", "none"])
+    assert r.exit_code == 0, r.output
+    assert len((tmp_path / "out" / "trajectory.csv").read_text().splitlines()) == 1 + 2 * 12

@@ -183,7 +183,8 @@ def triangulate_cmd(
 
 
 def track_cmd(
-    source: Path = typer.Argument(..., help="Folder of masks (in frame-number order) or a video of colour masks."),
+    sources: list[Path] = typer.Argument(..., help="Folder of masks (read in frame-number order), a video of colour "
+                                                   "masks, or mask files listed in frame order."),
     out_dir: Path = typer.Option(Path("track"), "--out-dir", "-o", help="Where the CSV, plot and overlay go."),
     method: str = typer.Option("model", help="Detector: model (ToolTipNet), svd (baseline) or module:function."),
     checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
@@ -213,15 +214,21 @@ def track_cmd(
 
     if smoothing not in SMOOTHING_MODES:
         raise InputError(f"--smoothing {smoothing!r}: choose one of {', '.join(SMOOTHING_MODES)}")
+    from tooltipnet.downstream.tracking import check_file_order
+
+    if len(sources) > 1:
+        check_file_order(sources)  # before any detector is loaded
+    source = sources if len(sources) > 1 else sources[0]
     detector = load_detector(method, checkpoint)
-    total = len(list_mask_frames(source)) if source.is_dir() else None
-    fps = fps or video_fps(source)
+    total = len(sources) if len(sources) > 1 else (len(list_mask_frames(source)) if source.is_dir() else None)
+    fps = fps or (video_fps(source) if len(sources) == 1 else None)
     trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
                                       accel_std, DEFAULT_GATE if gate else None, progress=True, total=total)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,
-                      title=f"{source.name}: {smoothing} smoothing, detector {method}")
+                      title=f"{sources[0].name}{' ...' if len(sources) > 1 else ''}: {smoothing} smoothing, "
+                            f"detector {method}")
     console = Console()
     for tr in trajectories:
         seen = np.isfinite(tr.tips).all(axis=-1)

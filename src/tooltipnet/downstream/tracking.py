@@ -133,14 +133,39 @@ def frame_number(path: Path, default: int) -> int:
     return int(m.group(1)) if m else default
 
 
-def iter_mask_frames(source: str | Path, encoding: str = "auto") -> Iterable[tuple[int, np.ndarray]]:
-    """Yield ``(frame number, part labels (H, W))`` from a folder of masks or a video of colour-coded masks.
+def check_file_order(files: Sequence[str | Path]) -> list[int]:
+    """Frame numbers of mask files given in a chosen order (e.g. a shell glob); :class:`InputError` naming the two
+    files where the numbers do not increase (``frame_10`` listed before ``frame_2``)."""
+    paths = [Path(f) for f in files]
+    numbers = [frame_number(p, i) for i, p in enumerate(paths)]
+    for i in range(1, len(paths)):
+        if numbers[i] <= numbers[i - 1]:
+            what = "repeats" if numbers[i] == numbers[i - 1] else "comes after"
+            raise InputError(f"frames out of order: {paths[i].name} (frame {numbers[i]}) {what} {paths[i - 1].name} "
+                             f"(frame {numbers[i - 1]}); list the masks in frame order, or give their folder")
+    return numbers
+
+
+def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = "auto"
+                     ) -> Iterable[tuple[int, np.ndarray]]:
+    """Yield ``(frame number, part labels (H, W))`` from a folder of masks, a list of mask files (in frame order,
+    checked), or a video of colour-coded masks.
 
     Video frames are decoded with OpenCV, turned RGB and snapped to the colour palette (video codecs blend the
     colours at every edge).
     """
     from tooltipnet.io.masks import read_mask, read_mask_detailed
 
+    if isinstance(source, (list, tuple)):
+        if len(source) == 1:
+            source = source[0]
+        else:
+            numbers = check_file_order(source)
+            for path, number in zip(source, numbers):
+                if not Path(path).is_file():
+                    raise InputError(f"{path}: no such mask file")
+                yield number, read_mask(Path(path), encoding)
+            return
     source = Path(source)
     if source.is_dir():
         files = list_mask_frames(source)

@@ -794,6 +794,9 @@ def draw_overlay(labels: np.ndarray, trajectories: list[Trajectory], k: int, tra
                 cv2.circle(img, pt(tr.associated[k, t]), 5 << shift, colour, 1, cv2.LINE_AA, shift)
             if np.isfinite(tr.tips[k, t]).all():
                 cv2.circle(img, pt(tr.tips[k, t]), 3 << shift, colour, -1, cv2.LINE_AA, shift)
+    if trajectories and img.shape[1] >= 240:
+        caption = f"frame {int(trajectories[0].frames[k])}  ring: detection  dot: output ({trajectories[0].mode})"
+        cv2.putText(img, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (230, 230, 230), 1, cv2.LINE_AA)
     return img
 
 

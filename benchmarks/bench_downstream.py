@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tooltipnet.downstream.registration import RigidTransform, register_points
-from tooltipnet.downstream.stereo import triangulate_tips
+from tooltipnet.downstream.stereo import triangulate_points, triangulate_tips
 from tooltipnet.downstream.tracking import count_swaps, plot_trajectories, track_detections
 from tooltipnet.eval.metrics import frame_rmse
 from tooltipnet.prediction import TipPrediction
@@ -235,6 +235,45 @@ def bench_registration(args) -> None:
                   f"| {flagged / 200:.2f} |")
 
 
+def bench_pipeline(args) -> None:
+    """Camera-to-ultrasound registration from stereo-triangulated tips: each touch's camera-frame point is jaw 1's tip
+    triangulated from noisy 2D tips in both views; the 'ultrasound' point is the true tip moved by a known rigid
+    transform plus 0.5 mm of isotropic noise."""
+    rng = np.random.default_rng(args.seed + 4)
+    rig = endoscope_rig(baseline=0.0045, camera=default_camera(640, 512, 800.0))
+    calib = rig.calibration()
+    samples = [sample_stereo(rng, rig) for _ in range(args.pairs)]
+    us_sigma = 0.5
+    print(f"\nultrasound-side noise {us_sigma} mm; 100 registrations per row")
+    print("| 2D tip noise sigma (px) | touches | camera-frame 3D error median (mm) | FRE (mm) | "
+          "true TRE 10 mm beside the touches' centroid (mm) |")
+    print("|---|---|---|---|---|")
+    for sigma in (0.5, 1.0, 2.0):
+        for n in (8, 16):
+            err3d, fre, tre = [], [], []
+            for _ in range(100):
+                pick = rng.choice(len(samples), size=n, replace=False)
+                true = np.array([samples[i].tips_3d_mm[0] for i in pick])
+                cam = []
+                for i in pick:
+                    s = samples[i]
+                    lt = s.left_tips[:1] + rng.normal(0, sigma, (1, 2))
+                    rt = s.right_tips[:1] + rng.normal(0, sigma, (1, 2))
+                    cam.append(triangulate_points(calib, lt, rt).points[0])
+                cam = np.array(cam)
+                ok = np.isfinite(cam).all(axis=1)
+                q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+                truth = RigidTransform(q * np.sign(np.linalg.det(q)), rng.uniform(-100, 100, 3))
+                us = truth.apply(true) + rng.normal(0, us_sigma, true.shape)
+                res = register_points(cam[ok], us[ok], outlier_method="none")
+                probe = true.mean(axis=0) + np.array([10.0, 0.0, 0.0])
+                err3d.append(np.linalg.norm(cam[ok] - true[ok], axis=1))
+                fre.append(res.fre)
+                tre.append(np.linalg.norm(res.transform.apply(probe) - truth.apply(probe)))
+            print(f"| {sigma:g} | {n} | {np.median(np.concatenate(err3d)):.2f} | {np.mean(fre):.2f} | "
+                  f"{np.sqrt(np.mean(np.square(tre))):.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sequences", type=int, default=4)
@@ -248,7 +287,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint to add as a detector")
     parser.add_argument("--figures", type=Path, default=None, help="folder for the PNG figures")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "stereo", "registration"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "stereo", "registration", "pipeline"])
     args = parser.parse_args()
     if args.figures is not None:
         args.figures.mkdir(parents=True, exist_ok=True)
@@ -260,6 +299,8 @@ def main() -> None:
         bench_stereo_detectors(args)
     if "registration" not in args.skip:
         bench_registration(args)
+    if "pipeline" not in args.skip:
+        bench_pipeline(args)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 

@@ -284,6 +284,7 @@ class _ShaftEnd:
 
     axis: _Axis
     free: tuple[str, ...]
+    enters: bool = True  # the shaft reaches the image border
 
 
 def _shaft_ends(group_pieces: list[_Piece], shape: tuple[int, int]) -> _ShaftEnd:
@@ -294,7 +295,7 @@ def _shaft_ends(group_pieces: list[_Piece], shape: tuple[int, int]) -> _ShaftEnd
     h, w = shape
     on_border = (points[:, 0] == 0) | (points[:, 1] == 0) | (points[:, 0] == w - 1) | (points[:, 1] == h - 1)
     if not on_border.any():
-        return _ShaftEnd(ax, ("min", "max"))
+        return _ShaftEnd(ax, ("min", "max"), enters=False)
     t_border = float(np.median((points[on_border] - ax.centre) @ ax.direction))
     return _ShaftEnd(ax, ("max",) if t_border - ax.t_min < ax.t_max - t_border else ("min",))
 
@@ -443,6 +444,16 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
     return out
 
 
+def _thickness(piece: _Piece, shape: tuple[int, int]) -> float:
+    """Twice the largest distance from a pixel of the piece to its outside (the border of the image counts as
+    outside): the width of a band-like piece, in pixels."""
+    r0, r1 = int(piece.rows.min()), int(piece.rows.max()) + 1
+    c0, c1 = int(piece.cols.min()), int(piece.cols.max()) + 1
+    crop = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
+    crop[piece.rows - r0 + 1, piece.cols - c0 + 1] = 1
+    return 2.0 * float(cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).max())
+
+
 def _piece_on_border(piece: _Piece, shape: tuple[int, int]) -> bool:
     h, w = shape
     return bool((piece.rows == 0).any() or (piece.rows == h - 1).any() or (piece.cols == 0).any()
@@ -495,15 +506,27 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                         f"mask too fragmented to split ({len(pieces)} pieces)")
         return InstanceSplit([inst], FRAME_INSEPARABLE)
 
-    # Fragments (tiny pieces, e.g. a sliver left by a part-border error) join the big piece they touch most.
-    big = [p for p in pieces if p.area >= min_piece]
+    # Fragments (small pieces beside a much thicker one, e.g. a sliver left by a part-border error) join the larger
+    # piece they touch most. "Small" is measured against the neighbour's own thickness, not the frame's widest
+    # instrument, so the wrist of a far instrument beside a near one is not taken for a sliver.
+    thickness = {p.index: _thickness(p, labels.shape) for p in pieces}
     fragment_of: dict[int, int] = {}
     for p in pieces:
-        if p.area >= min_piece:
+        larger = {b: n for b, n in touching(p.index).items() if pieces[b].area > p.area}
+        if not larger:
             continue
-        neighbours = {b: n for b, n in touching(p.index).items() if pieces[b].area >= min_piece}
-        if neighbours:
-            fragment_of[p.index] = max(neighbours, key=neighbours.get)
+        scale = max(thickness[b] for b in larger)
+        if p.area < config.min_piece_area * scale * scale:
+            fragment_of[p.index] = max(larger, key=larger.get)
+    # A fragment of a fragment follows the piece its chain ends at.
+    for i in list(fragment_of):
+        j, seen = fragment_of[i], {i}
+        while j in fragment_of and j not in seen:
+            seen.add(j)
+            j = fragment_of[j]
+        fragment_of[i] = j
+    big = [p for p in pieces if p.index not in fragment_of]
+    min_piece = 0.0  # from here on every piece that is not a fragment counts
 
     # Shafts: collinear shaft pieces joined across what lies over them.
     shafts = sorted([p for p in big if p.part == Part.SHAFT], key=lambda p: -p.area)
@@ -535,8 +558,16 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             unowned_wrists.append(wp)
             continue
         ranked = sorted(scores.items(), key=lambda kv: -kv[1])
-        if len(ranked) > 1 and ranked[1][1] >= config.shared_contact_share * ranked[0][1] \
-                and ranked[1][1] >= 0.1 * w:
+        contested = len(ranked) > 1 and ranked[1][1] >= config.shared_contact_share * ranked[0][1] \
+            and ranked[1][1] >= 0.1 * w
+        if contested:
+            # A shaft that enters from the border beats one that does not: the latter is a piece of a shaft seen
+            # past something lying over it, and the end by which it meets this wrist is where it goes under.
+            entering = [g for g, _ in ranked[:2] if ends[g].enters]
+            if len(entering) == 1:
+                ranked = [(entering[0], 1.0)]
+                contested = False
+        if contested:
             for part_piece, g in _split_by_nearest_shaft(wp, [g for g, _ in ranked], pieces, labels.shape):
                 part_piece.index = len(pieces)
                 part_piece.owner = g
@@ -586,7 +617,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                 wp.owner = owner
         resplit = True
     if resplit:
-        big = [p for p in pieces if p.area >= min_piece and p.owner != -2]
+        big = [p for p in pieces if p.index not in fragment_of and p.owner != -2]
         contacts = _contacts(piece_map)
         neighbour_index = _neighbours(contacts)
 
@@ -612,6 +643,17 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                 if other.part == Part.WRIST:
                     wrist_scores[other.owner] = wrist_scores.get(other.owner, 0) + n
                 scores[other.owner] = scores.get(other.owner, 0) + n
+            # A wrist piece with no shaft of its own that this gripper also touches is the rest of a wrist the
+            # gripper cuts in two: it joins the instrument whose shaft it belongs with.
+            with_shaft = {g: n for g, n in wrist_scores.items() if g < n_shaft_groups}
+            if with_shaft:
+                target = max(with_shaft, key=with_shaft.get)
+                for g in [g for g in wrist_scores if g >= n_shaft_groups]:
+                    for q in pieces:
+                        if q.owner == g:
+                            q.owner = target
+                    wrist_scores[target] += wrist_scores.pop(g)
+                    scores.pop(g, None)
             use = wrist_scores or scores
             if not use:
                 continue
@@ -636,7 +678,9 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             d = _piece_distance(gp, other)
             if d < best_d:
                 best, best_d = other.owner, d
-        if best >= 0 and best_d <= config.orphan_reach * w:
+        # Within reach of the gripper's own size: a far instrument's gripper is not pulled into a near one.
+        reach = min(config.orphan_reach * w, 3.0 * thickness.get(gp.index, w))
+        if best >= 0 and best_d <= reach:
             gp.owner = best
         else:
             gp.owner = n_groups

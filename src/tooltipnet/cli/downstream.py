@@ -146,7 +146,7 @@ def triangulate_cmd(
     else:
         if left is None or right is None:
             raise InputError("--left and --right must both be given")
-        from tooltipnet.downstream.tracking import load_detector
+        from tooltipnet.downstream.tracking import as_predictions, load_detector
         from tooltipnet.io.masks import read_mask
 
         left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
@@ -163,8 +163,9 @@ def triangulate_cmd(
             if calib.image_size is not None and calib.image_size != size:
                 calib = calib.resized(size)
             frames.append(lf.stem)
-            lt.append(detector(lm).tips)
-            rt.append(detector(rm).tips)
+            # a detector of several instruments answers a list: the first instrument is triangulated
+            lt.append(as_predictions(detector(lm))[0].tips)
+            rt.append(as_predictions(detector(rm))[0].tips)
         left_tips, right_tips = np.array(lt).reshape(-1, 2, 2), np.array(rt).reshape(-1, 2, 2)
     rect = rectification(calib) if rectified else None
     results = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(left_tips, right_tips)]

@@ -90,7 +90,7 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None) -
     raise InputError(f"unknown detector method {method!r}; use model, svd or package.module:function")
 
 
-def _as_predictions(answer) -> list[TipPrediction]:
+def as_predictions(answer) -> list[TipPrediction]:
     if isinstance(answer, TipPrediction):
         return [answer]
     if isinstance(answer, (list, tuple)) and all(isinstance(a, TipPrediction) for a in answer):
@@ -638,7 +638,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         if first_mask is None:
             first_mask = labels
         frames.append(int(frame))
-        for pred in _as_predictions(detector(labels)):
+        for pred in as_predictions(detector(labels)):
             entry = per_instance.setdefault(pred.instance_id, {
                 "tips": [np.full((2, 2), np.nan)] * k, "confidence": [np.full(2, np.nan)] * k,
                 "status": ["not_seen"] * k})

@@ -91,6 +91,7 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None) -
 
 
 def as_predictions(answer) -> list[TipPrediction]:
+    """A detector's answer as a list of predictions (one per instrument)."""
     if isinstance(answer, TipPrediction):
         return [answer]
     if isinstance(answer, (list, tuple)) and all(isinstance(a, TipPrediction) for a in answer):

@@ -181,42 +181,62 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
 
 
 def _calibration(args, folders: dict, results: dict) -> None:
-    """The SVD baseline's consistency confidence, calibrated on even ids and measured on odd ids."""
-    pred, true, conf, ids = _run_detector(detect_tips_svd, folders["large-realistic"], "svd confidence",
-                                          with_consistency=args.perturbations)
+    """Raw confidences for the SVD baseline (jaw shape; consistency under mild flaws), each calibrated on the even
+    ids of the 1,000 realistic masks and measured on the odd ids; the shape confidence is stored and plotted."""
+    from tooltipnet.eval.calibration import auroc, consistency_confidence, svd_shape_confidence
+
+    truth = load_dataset_dir(folders["large-realistic"], split="all")
+    preds, trues, ids, raws = [], [], [], {"shape": [], "consistency": []}
+    for frame in tqdm(truth.frames, desc="svd confidence", unit="mask", leave=False):
+        labels, _ = truth.read_labels(frame)
+        index = int(Path(frame.name).stem)
+        p = detect_tips_svd(labels)
+        raws["shape"].append(svd_shape_confidence(labels, p).confidence)
+        raws["consistency"].append(consistency_confidence(detect_tips_svd, labels, p, args.perturbations,
+                                                          seed=index).confidence)
+        preds.append(p.tips)
+        trues.append(frame.tips)
+        ids.append(index)
+    pred, true, ids = np.array(preds), np.array(trues), np.array(ids)
     fit, held = ids % 2 == 0, ids % 2 == 1
-    calib = fit_tip_calibration(conf[fit], pred[fit], true[fit], source={"detector": "svd+consistency",
-                                                                        "dataset": str(folders["large-realistic"])})
-    calib.save(args.out / "svd.calibration.json")
     answered = np.isfinite(pred[held]).all(axis=(1, 2))
-    raw_t, hit_t = conf[held][answered].ravel(), tip_hits(pred[held], true[held])[answered].ravel()
-    raw_f = frame_raw_confidence(conf[held][answered])
+    hit_t = tip_hits(pred[held], true[held])[answered].ravel()
     hit_f = frame_hits(pred[held], true[held])[answered]
-    cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
-    plot_reliability(args.out / "reliability_svd.png", {"raw (tip)": (raw_t, hit_t), "calibrated (tip)":
-                                                        (cal_t, hit_t), "calibrated (frame)": (cal_f, hit_f)},
-                     title="SVD baseline, realistic masks (held-out half)")
-    rmse_held = frame_rmse(pred[held], true[held])
-    frame_conf_held = np.full(held.sum(), np.nan)
-    frame_conf_held[answered] = cal_f
-    curve = selective_curve(frame_conf_held, rmse_held, thresholds=np.array([0.0, 0.3, 0.5, 0.7, 0.9]))
-    results["calibration_svd"] = {
-        "n_fit_frames": int(fit.sum()), "n_held_frames": int(held.sum()),
-        "tip_ece_raw": expected_calibration_error(raw_t, hit_t), "tip_ece_calibrated":
-            expected_calibration_error(cal_t, hit_t),
-        "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
-        "mean_raw_conf_hit": float(raw_t[hit_t].mean()) if hit_t.any() else float("nan"),
-        "mean_raw_conf_miss": float(raw_t[~hit_t].mean()) if (~hit_t).any() else float("nan"),
-        "selective": {f"{t:.1f}": {"coverage": float(c), "accuracy_answered": float(a)}
-                      for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
-    }
-    c = results["calibration_svd"]
-    print(f"svd confidence: tip ECE raw {c['tip_ece_raw']:.3f} -> calibrated {c['tip_ece_calibrated']:.3f}, "
-          f"frame ECE {c['frame_ece_calibrated']:.3f}; raw conf hits {c['mean_raw_conf_hit']:.3f} vs misses "
-          f"{c['mean_raw_conf_miss']:.3f}")
-    for t, row in c["selective"].items():
-        print(f"  answer if frame conf >= {t}: coverage {row['coverage']:.3f} accuracy(answered) "
-              f"{row['accuracy_answered']:.3f}")
+    results["calibration_svd"] = {"n_fit_frames": int(fit.sum()), "n_held_frames": int(held.sum()),
+                                  "held_answered": int(answered.sum())}
+    for name, raw in raws.items():
+        raw = np.array(raw)
+        calib = fit_tip_calibration(raw[fit], pred[fit], true[fit], source={
+            "detector": f"svd+{name}", "dataset": str(folders["large-realistic"]), "fitted_on": "even ids"})
+        raw_t, raw_f = raw[held][answered].ravel(), frame_raw_confidence(raw[held][answered])
+        cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
+        frame_conf_held = np.full(held.sum(), np.nan)
+        frame_conf_held[answered] = cal_f
+        curve = selective_curve(frame_conf_held, frame_rmse(pred[held], true[held]),
+                                thresholds=np.array([0.0, 0.2, 0.3, 0.4, 0.5, 0.6]))
+        row = {
+            "tip_auroc": auroc(raw_t, hit_t), "frame_auroc": auroc(raw_f, hit_f),
+            "tip_ece_raw": expected_calibration_error(raw_t, hit_t),
+            "tip_ece_calibrated": expected_calibration_error(cal_t, hit_t),
+            "frame_ece_raw": expected_calibration_error(raw_f, hit_f),
+            "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
+            "selective": {f"{t:.1f}": {"coverage": float(c), "accuracy_answered": float(a)}
+                          for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
+        }
+        results["calibration_svd"][name] = row
+        print(f"svd {name} confidence (held-out {int(answered.sum())} answered frames): AUROC tip "
+              f"{row['tip_auroc']:.3f} frame {row['frame_auroc']:.3f}; tip ECE raw {row['tip_ece_raw']:.3f} -> "
+              f"calibrated {row['tip_ece_calibrated']:.3f}; frame ECE raw {row['frame_ece_raw']:.3f} -> "
+              f"{row['frame_ece_calibrated']:.3f}")
+        for t, sel in row["selective"].items():
+            print(f"  answer if calibrated frame conf >= {t}: coverage {sel['coverage']:.3f} "
+                  f"accuracy(answered) {sel['accuracy_answered']:.3f}")
+        if name == "shape":
+            calib.save(args.out / "svd.calibration.json")
+            plot_reliability(args.out / "reliability_svd.png",
+                             {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t),
+                              "calibrated (frame)": (cal_f, hit_f)},
+                             title="SVD jaw-shape confidence, realistic masks (held-out half)")
 
 
 def main(argv: list[str] | None = None) -> int:

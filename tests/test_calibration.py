@@ -15,6 +15,7 @@ from tooltipnet.eval.calibration import (
     brier_score,
     calibrate_prediction,
     calibration_path,
+    auroc,
     consistency_confidence,
     expected_calibration_error,
     fit_calibrator,
@@ -24,6 +25,7 @@ from tooltipnet.eval.calibration import (
     plot_reliability,
     reliability_bins,
     selective_curve,
+    svd_shape_confidence,
     tip_hits,
 )
 from tooltipnet.prediction import LOW_CONFIDENCE, NO_GRIPPER, TipPrediction
@@ -151,16 +153,43 @@ def test_bad_fits_are_clear_errors():
         fit_calibrator(np.zeros(3), np.zeros(3, bool), "magic")
 
 
-def test_consistency_confidence_is_higher_on_clean_masks_than_on_heavily_flawed_ones():
+def _clean_and_flawed(n: int = 10):
     rng = np.random.default_rng(4)
-    clean_conf, flawed_conf = [], []
-    for i in range(10):
+    for i in range(n):
         inst = drawn_instrument((320, 256), pivot=(rng.uniform(120, 200), rng.uniform(100, 160)),
                                 shaft_angle=rng.uniform(0, 2 * np.pi), shaft_width=rng.uniform(30, 45),
                                 yaw=rng.uniform(-0.6, 0.6), opening=rng.uniform(0.2, 1.0))
-        flawed = make_realistic(inst.labels, np.random.default_rng(100 + i), strength=3.0)
-        for labels, out in ((inst.labels, clean_conf), (flawed, flawed_conf)):
-            p = consistency_confidence(detect_tips_svd, labels, n_perturbations=3, seed=i)
-            out.append(np.mean(p.confidence) if p.answered else 0.0)
+        yield i, inst.labels, make_realistic(inst.labels, np.random.default_rng(100 + i), strength=3.0)
+
+
+def _mean_confidence(p: TipPrediction) -> float:
+    return float(np.mean(p.confidence)) if p.answered else 0.0
+
+
+def test_consistency_confidence_is_higher_on_clean_masks_than_on_heavily_flawed_ones():
+    clean_conf, flawed_conf = [], []
+    for i, clean, flawed in _clean_and_flawed():
+        clean_conf.append(_mean_confidence(consistency_confidence(detect_tips_svd, clean, n_perturbations=3, seed=i)))
+        flawed_conf.append(_mean_confidence(consistency_confidence(detect_tips_svd, flawed, n_perturbations=3,
+                                                                   seed=i)))
     assert np.mean(clean_conf) > np.mean(flawed_conf) + 0.1
     assert all(0.0 <= c <= 1.0 for c in clean_conf + flawed_conf)
+
+
+def test_svd_shape_confidence_is_higher_on_clean_masks_than_on_heavily_flawed_ones():
+    clean_conf, flawed_conf = [], []
+    for _, clean, flawed in _clean_and_flawed():
+        p = svd_shape_confidence(clean)
+        assert np.allclose(p.tips, detect_tips_svd(clean).tips)  # the answer is the baseline's own
+        clean_conf.append(_mean_confidence(p))
+        flawed_conf.append(_mean_confidence(svd_shape_confidence(flawed)))
+    assert np.mean(clean_conf) > np.mean(flawed_conf) + 0.1
+    assert all(0.0 <= c <= 1.0 for c in clean_conf + flawed_conf)
+
+
+def test_auroc():
+    hit = np.array([False, False, True, True])
+    assert auroc(np.array([0.1, 0.2, 0.8, 0.9]), hit) == pytest.approx(1.0)
+    assert auroc(np.array([0.9, 0.8, 0.2, 0.1]), hit) == pytest.approx(0.0)
+    assert auroc(np.full(4, 0.5), hit) == pytest.approx(0.5)
+    assert np.isnan(auroc(np.ones(3), np.ones(3, bool)))

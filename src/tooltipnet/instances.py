@@ -658,9 +658,10 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             if not use:
                 continue
             best = max(use, key=use.get)
-            ranked = sorted(use.values(), reverse=True)
-            if wrist_scores and len(ranked) > 1 and ranked[1] >= config.shared_contact_share * ranked[0]:
-                for g in use:
+            # Two shaftless wrist groups on one gripper are one instrument (they are merged below by touch).
+            contest = sorted((n for g, n in wrist_scores.items() if g < n_shaft_groups), reverse=True)
+            if len(contest) > 1 and contest[1] >= config.shared_contact_share * contest[0]:
+                for g in [g for g in wrist_scores if g < n_shaft_groups]:
                     shared.add(g)
                     notes.setdefault(g, []).append("a gripper piece meets two instruments' wrists")
             gp.owner = best

@@ -142,34 +142,43 @@ def calibrate(
                                        "or DATASET/svd.calibration.json)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Reliability plot PNG (default: beside --out)."),
     method: str = typer.Option("isotonic", "--method", help="isotonic or platt."),
+    confidence: str = typer.Option("shape", "--confidence", help="Raw confidence of the SVD baseline: shape "
+                                   "(its jaws' elongation and balance) or consistency (stability under mild "
+                                   "flaws, slower). A checkpoint brings its own."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Use the first N frames only."),
 ) -> None:
     """Fit the confidence calibration (P(tip within 10 px)) on held-out masks; write it and its reliability plot."""
+    # Imports of heavy modules stay inside the command so `tooltipnet --help` is fast.
     import numpy as np
     from tqdm import tqdm
 
+    from tooltipnet.errors import InputError
     from tooltipnet.eval.calibration import (
         calibration_path,
         consistency_confidence,
         expected_calibration_error,
         fit_tip_calibration,
         plot_reliability,
+        svd_shape_confidence,
         tip_hits,
     )
     from tooltipnet.eval.truth import load_dataset_dir
 
+    if confidence not in ("shape", "consistency"):
+        raise InputError(f"--confidence {confidence!r}: choose shape or consistency")
     detector, name = _detector(checkpoint)
+    if checkpoint is None:
+        name = f"svd+{confidence}"
     truth = load_dataset_dir(dataset, split, limit=limit)
     if not truth.frames:
-        from tooltipnet.errors import InputError
-
         raise InputError(f"--dataset {dataset}: no frames in split {split!r}")
     preds, trues, confs = [], [], []
     for k, frame in enumerate(tqdm(truth.frames, desc="calibrate", unit="mask")):
         labels, _ = truth.read_labels(frame)
         p = detector(labels)
         if checkpoint is None and p.answered:
-            p = consistency_confidence(detector, labels, p, seed=k)
+            p = svd_shape_confidence(labels, p) if confidence == "shape" else \
+                consistency_confidence(detector, labels, p, seed=k)
         preds.append(p.tips)
         trues.append(frame.tips)
         confs.append(p.confidence)

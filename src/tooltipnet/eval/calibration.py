@@ -419,3 +419,45 @@ def consistency_confidence(detector: Callable[[np.ndarray], TipPrediction], labe
     d = np.sqrt(np.mean(moves**2, axis=0))
     conf = 1.0 / (1.0 + (d / scale_px) ** 2)
     return TipPrediction(base.tips.copy(), conf, base.status if base.status else OK, base.instance_id)
+
+
+def svd_shape_confidence(labels: np.ndarray, prediction: TipPrediction | None = None) -> TipPrediction:
+    """The SVD baseline's answer on ``labels`` (H, W) with a raw confidence per tip from the shape of the jaw it
+    came from. The method fails when it cannot split the gripper into two jaws (the paper's observation), and
+    then its "jaws" are stubby or lopsided halves; so tip k gets ``(1 - exp(-(e_k - 1) / 1.5)) * sqrt(b)``, with
+    ``e_k`` the elongation of jaw k (square root of the ratio of its principal variances) and ``b`` the smaller
+    jaw's pixel count over the larger's. On 600 realistic masks the frame hit rate ran from 0.06 in the stubbiest
+    quarter of jaws to 0.59 in the most elongated, and from 0.11 to 0.50 from the most lopsided quarter to the
+    most even."""
+    from tooltipnet.baseline.svd import detect_tips_svd, split_jaws
+    from tooltipnet.labels import Part
+
+    base = prediction if prediction is not None else detect_tips_svd(labels)
+    if not base.answered:
+        return base
+    split = split_jaws(np.asarray(labels) == Part.GRIPPER)
+    sizes = np.array([len(j) for j in split.jaws], float)
+    balance = float(sizes.min() / sizes.max()) if sizes.max() > 0 else 0.0
+    conf = []
+    for jaw in split.jaws:
+        centred = jaw - jaw.mean(axis=0)
+        values = np.linalg.eigvalsh(centred.T @ centred / max(len(jaw), 1))
+        elongation = float(np.sqrt(max(values[1], 1e-9) / max(values[0], 1e-9)))
+        conf.append((1.0 - np.exp(-(elongation - 1.0) / 1.5)) * np.sqrt(balance))
+    return TipPrediction(base.tips.copy(), np.array(conf), base.status, base.instance_id)
+
+
+def auroc(score: np.ndarray, hit: np.ndarray) -> float:
+    """Area under the ROC curve of ``score`` for telling hits from misses (0.5 = no better than chance), by the
+    rank-sum formula with ties shared; NaN scores are left out."""
+    from scipy.stats import rankdata
+
+    score = np.asarray(score, float).ravel()
+    hit = np.asarray(hit, bool).ravel()
+    keep = np.isfinite(score)
+    score, hit = score[keep], hit[keep]
+    n_pos, n_neg = int(hit.sum()), int((~hit).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(score)
+    return float((ranks[hit].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))

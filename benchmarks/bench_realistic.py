@@ -91,23 +91,26 @@ def _per_flaw(pred, true, ids, seed: int) -> dict:
 
 
 def _find_checkpoint(explicit: str | None) -> Path | None:
+    """The given checkpoint, else the newest exported model or .ckpt under runs/."""
     if explicit:
         return Path(explicit)
+    found = []
     for root in (Path("runs/cpu"), Path("runs")):
-        found = sorted(root.glob("**/*.ckpt"), key=lambda p: p.stat().st_mtime) if root.is_dir() else []
+        if root.is_dir():
+            found += list(root.glob("**/model.safetensors")) + list(root.glob("**/*.ckpt"))
         if found:
-            return found[-1]
-    return None
+            break
+    if not found:
+        return None
+    newest = max(found, key=lambda p: p.stat().st_mtime)
+    return newest.parent if newest.name == "model.safetensors" else newest
 
 
 def _tooltipnet_detector(checkpoint: Path):
+    from tooltipnet.models.detector import TipDetector
+
     try:
-        from tooltipnet.models.detector import TipDetector
-    except ImportError as exc:
-        print(f"ToolTipNet skipped: {exc}")
-        return None
-    try:
-        model = TipDetector.load(checkpoint) if hasattr(TipDetector, "load") else TipDetector(checkpoint)
+        model = TipDetector.from_checkpoint(checkpoint)
     except Exception as exc:  # noqa: BLE001 - a benchmark reports what it could not run
         print(f"ToolTipNet skipped: cannot load {checkpoint}: {exc}")
         return None

@@ -38,13 +38,11 @@ def _detector(checkpoint: Optional[Path]):
         return detect_tips_svd, "svd"
     from tooltipnet.errors import InputError
 
-    if not checkpoint.is_file():
-        raise InputError(f"--checkpoint {checkpoint}: no such file")
-    try:
-        from tooltipnet.models.detector import TipDetector
-    except ImportError as exc:
-        raise InputError(f"--checkpoint needs tooltipnet.models.detector ({exc})") from None
-    model = TipDetector.load(checkpoint) if hasattr(TipDetector, "load") else TipDetector(checkpoint)
+    if not checkpoint.exists():
+        raise InputError(f"--checkpoint {checkpoint}: no such file or folder")
+    from tooltipnet.models.detector import TipDetector
+
+    model = TipDetector.from_checkpoint(checkpoint)
     return model.predict, f"tooltipnet:{checkpoint.name}"
 
 
@@ -95,8 +93,8 @@ def flaws_sheet(
 @_one_line_errors
 def instruments(
     masks: List[Path] = typer.Argument(..., help="Mask files (any encoding tooltipnet reads)."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint (default: the "
-                                              "SVD baseline)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint: a .ckpt or an "
+                                              "exported folder (default: the SVD baseline)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the answers as JSON here."),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""

@@ -22,10 +22,11 @@ data:
   scale_p: 0.7
   scale_range: [0.8, 1.25]
   translate_frac: 0.05
-  flaw_p: 0.0
+  flaw_p: 0.0  # realistic flaws come from a pre-simulated folder (--data DIR --data REALISTIC_DIR): on the fly they cost ~0.1-0.7 s a mask
   num_workers: 1
 train:
-  epochs: 24
+  epochs: 20
+  time_budget_min: 85  # on a busy shared machine the schedule follows wall time and ends annealed at the budget
   batch_size: 32
   lr: 1.0e-3
   min_lr: 1.0e-6

@@ -1,0 +1,166 @@
+"""Inference and export: checkpoint -> safetensors + JSON -> TipDetector; ONNX agrees with PyTorch; bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from tooltipnet.coords import resize_points
+from tooltipnet.errors import InputError, TooltipnetError
+from tooltipnet.models.detector import ASSET_DIR, TipDetector
+from tooltipnet.models.export import OnnxTipModel, export_onnx, export_weights
+from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY
+from tooltipnet.training.synthetic import synthetic_instrument, write_synthetic_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny model trained for a few steps through the real training entry point (a Lightning .ckpt)."""
+    from tooltipnet.training.run import train
+
+    base = tmp_path_factory.mktemp("export")
+    data = write_synthetic_dataset(base / "data", 24, seed=4, size=(128, 128))
+    best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], base / "run", ["train.epochs=1"], progress=False)
+    return base, data, best
+
+
+@pytest.fixture(scope="module")
+def masks():
+    rng = np.random.default_rng(11)
+    return [synthetic_instrument(rng, (128, 128))[0] for _ in range(6)]
+
+
+def test_checkpoint_and_exported_weights_predict_the_same(trained, masks):
+    base, _, ckpt = trained
+    from_ckpt = TipDetector.from_checkpoint(ckpt)
+    weights = export_weights(from_ckpt, base / "exported")
+    assert weights.suffix == ".safetensors" and (base / "exported" / "model.json").is_file()
+    doc = json.loads((base / "exported" / "model.json").read_text())
+    assert doc["model"]["backbone"] == "resnet10t"
+    from_st = TipDetector.from_checkpoint(base / "exported")
+    a = from_ckpt.predict_batch(masks)
+    b = from_st.predict_batch(masks)
+    for p, q in zip(a, b):
+        assert p.status == OK and np.allclose(p.tips, q.tips) and np.allclose(p.confidence, q.confidence)
+        assert np.all((p.confidence >= 0) & (p.confidence <= 1))
+
+
+def test_predict_maps_back_to_the_pixels_of_any_input_size(trained, masks):
+    detector = TipDetector.from_checkpoint(trained[2])
+    small = detector.predict(masks[0])
+    # A 3x nearest upscale averages back (by area) to the same frame: the same network answer, mapped out.
+    big = cv2.resize(masks[0], (384, 384), interpolation=cv2.INTER_NEAREST)
+    large = detector.predict(big)
+    assert np.allclose(large.tips, resize_points(small.tips, (128, 128), (384, 384)), atol=1e-3)
+    batch = detector.predict_batch([masks[0], big, masks[1]], batch_size=2)
+    assert np.allclose(batch[1].tips, large.tips, atol=1e-4) and np.allclose(batch[0].tips, small.tips, atol=1e-4)
+
+
+def test_onnx_pipeline_agrees_with_pytorch(trained, masks):
+    base, _, ckpt = trained
+    detector = TipDetector.from_checkpoint(ckpt)
+    path = export_onnx(detector, base / "onnx" / "model.onnx")
+    onnx_model = OnnxTipModel(path)
+    parts = torch.stack([detector.parts_tensor(m) for m in masks])
+    ours = detector.run(parts)
+    theirs = onnx_model(parts.numpy())
+    assert np.abs(theirs["tips"] - ours["tips"]).max() < 1e-3
+    assert np.abs(theirs["coarse"] - ours["coarse"]).max() < 1e-3
+    assert np.abs(theirs["confidence"] - ours["confidence"]).max() < 1e-4
+    one = onnx_model(parts[:1].numpy())  # dynamic batch axis
+    assert np.abs(one["tips"] - ours["tips"][:1]).max() < 1e-3
+
+
+def test_masks_of_the_wrong_kind(trained):
+    detector = TipDetector.from_checkpoint(trained[2])
+    photo = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    with pytest.raises(InputError, match="colour image, not a part label map"):
+        detector.predict(photo, "photo.jpg")
+    with pytest.raises(InputError, match="not part labels"):
+        detector.predict(np.full((128, 128), 7, np.uint8))
+    assert detector.predict(np.zeros((128, 128), np.uint8)).status == NO_GRIPPER
+    shaft = np.zeros((128, 128), np.uint8)
+    shaft[:, 40:60] = 1
+    only = detector.predict(shaft)
+    assert only.status == SHAFT_ONLY and not only.answered
+
+
+def test_bad_checkpoints(trained, tmp_path):
+    base, _, ckpt = trained
+    export_weights(TipDetector.from_checkpoint(ckpt), tmp_path / "good")
+    # truncated weights
+    raw = (tmp_path / "good" / "model.safetensors").read_bytes()
+    (tmp_path / "trunc").mkdir()
+    (tmp_path / "trunc" / "model.safetensors").write_bytes(raw[: len(raw) // 2])
+    (tmp_path / "trunc" / "model.json").write_text((tmp_path / "good" / "model.json").read_text())
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        TipDetector.from_checkpoint(tmp_path / "trunc")
+    # a truncated Lightning checkpoint
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(Path(ckpt).read_bytes()[:5000])
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        TipDetector.from_checkpoint(cut)
+    # weights of another shape than the config says
+    doc = json.loads((tmp_path / "good" / "model.json").read_text())
+    doc["model"]["neck_channels"] = 24
+    (tmp_path / "good" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="do not fit"):
+        TipDetector.from_checkpoint(tmp_path / "good")
+    doc["model"]["nek_channels"] = 24
+    (tmp_path / "good" / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="unknown model config key"):
+        TipDetector.from_checkpoint(tmp_path / "good")
+
+
+def test_pretrained_says_when_no_weights_are_bundled():
+    if (ASSET_DIR / "model.safetensors").is_file():
+        assert TipDetector.pretrained().config.frame_size == (640, 512)
+    else:
+        with pytest.raises(TooltipnetError, match="no bundled model weights"):
+            TipDetector.pretrained()
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-c", "from tooltipnet.cli import main; main()", *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+def test_predict_and_export_commands(trained, tmp_path):
+    base, data, ckpt = trained
+    out = tmp_path / "pred"
+    masks = sorted((data / "masks").glob("*.png"))[:5]
+    (tmp_path / "m").mkdir()
+    for m in masks:
+        (tmp_path / "m" / m.name).write_bytes(m.read_bytes())
+    cv2.imwrite(str(tmp_path / "m" / "zz_empty.png"), np.zeros((128, 128), np.uint8))
+    r = _cli("predict", str(tmp_path / "m"), "--checkpoint", str(ckpt), "--out", str(out), "--overlay",
+             "--no-progress", "--batch-size", "2")
+    assert r.returncode == 0, r.stderr[-800:]
+    assert "no_gripper" in r.stderr and "5 of 6 masks answered" in r.stdout
+    rows = (out / "predictions.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("frame,tip,x,y,confidence") and len(rows) == 1 + 2 * 6
+    from tooltipnet.io.keypoints import read_keypoints
+
+    kp = read_keypoints(out / "predictions.json")
+    assert len(kp) == 6 and np.isfinite(kp.tips[:5]).all() and np.isnan(kp.tips[5]).all()
+    img = cv2.imread(str(out / "overlays" / f"{masks[0].stem}.png"))
+    assert img is not None and img.shape == (128, 128, 3)
+    # export, then predict from the exported folder
+    e = _cli("export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "exp"), "--onnx")
+    assert e.returncode == 0, e.stderr[-800:]
+    assert (tmp_path / "exp" / "model.onnx").is_file()
+    # bad input: a truncated checkpoint and a colour photo, each a one-line error with exit code 2
+    (tmp_path / "bad.ckpt").write_bytes(b"\x80\x02garbage")
+    bad = _cli("predict", str(masks[0]), "--checkpoint", str(tmp_path / "bad.ckpt"), "--out", str(tmp_path / "o2"))
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+    photo = tmp_path / "photo.png"
+    cv2.imwrite(str(photo), np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    bad = _cli("predict", str(photo), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o3"))
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "photo.png" in bad.stderr

@@ -1,0 +1,84 @@
+"""ToolTipNet's structure: a neck built from timm's feature_info, exact refiner crops, the best-pairing loss."""
+
+import numpy as np
+import pytest
+import torch
+
+from tooltipnet.errors import InputError
+from tooltipnet.models.network import FUSED_STRIDES, ModelConfig, ToolTipNet
+from tooltipnet.training.config import load_config
+from tooltipnet.training.module import coarse_loss
+
+TINY = dict(backbone="resnet10t", frame_size=(128, 128), coarse_downsample=2, neck_channels=16, head_channels=16,
+            refine_crop=32, refine_channels=(8, 16, 32), hint_sigma_px=2.0)
+
+
+def _parts(b=2, size=128, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    labels = torch.randint(0, 4, (b, size // 8, size // 8), generator=g).repeat_interleave(8, 1).repeat_interleave(8, 2)
+    return torch.stack([(labels == p) for p in (1, 2, 3)], 1).float()
+
+
+@pytest.mark.parametrize("backbone", ["resnet10t", "mobilenetv3_small_050"])
+def test_neck_is_built_from_feature_info(backbone):
+    torch.manual_seed(0)
+    net = ToolTipNet(ModelConfig(**{**TINY, "backbone": backbone})).eval()
+    info = net.backbone.feature_info
+    assert info.reduction() == list(FUSED_STRIDES)
+    for branch, channels in zip(net.neck.branches, info.channels()):
+        assert branch[0].in_channels == channels
+    with torch.no_grad():
+        out = net(_parts())
+    assert out["heatmaps"].shape == (2, 2, 16, 16)  # 128 / 2 (area) / 4 (fused stride)
+    assert out["tips"].shape == (2, 2, 2) and out["coarse"].shape == (2, 2, 2)
+    assert out["refine_heatmaps"].shape == (2, 2, 16, 16)  # 32-pixel crop at stride 2
+    assert torch.isfinite(out["tips"]).all()
+    assert ((out["confidence"] >= 0) & (out["confidence"] <= 1)).all()
+
+
+def test_refiner_crop_copies_frame_pixels_exactly():
+    net = ToolTipNet(ModelConfig(**TINY)).eval()
+    parts = _parts(b=1)
+    centres = torch.tensor([[[40.3, 70.6], [3.2, 120.9]]])  # the second crop hangs past the frame
+    crops = net.refiner.extract(parts, centres, centres.flip(1))
+    c = net.refiner.crop
+    padded = torch.nn.functional.pad(parts, (c, c, c, c))
+    for k in range(2):
+        x0, y0 = (torch.round(centres[0, k]) - c // 2).long().tolist()
+        expect = padded[0, :, y0 + c:y0 + 2 * c, x0 + c:x0 + 2 * c]
+        assert torch.equal(crops[k, :3], expect)
+    # The hint channel peaks at the other tip, in crop pixels.
+    hint = crops[0, 3]
+    iy, ix = np.unravel_index(int(hint.argmax()), hint.shape)
+    origin = torch.round(centres[0, 0]) - c // 2
+    assert abs(ix - (3.2 - origin[0].item())) <= 0.5 or not (0 <= 3.2 - origin[0].item() < c)
+
+
+def test_loss_does_not_depend_on_the_order_of_the_true_tips():
+    torch.manual_seed(1)
+    net = ToolTipNet(ModelConfig(**TINY))
+    out = net(_parts())
+    tips = torch.tensor([[[30.0, 40.5], [90.2, 60.0]], [[64.0, 64.0], [70.0, 20.0]]])
+    valid = torch.ones(2, 2, dtype=torch.bool)
+    a, _ = coarse_loss(out, tips, valid, net, 0.1, 100.0)
+    b, swapped = coarse_loss(out, tips.flip(1), valid, net, 0.1, 100.0)
+    assert torch.allclose(a, b)
+    # ... and it is a real choice: a fixed pairing would differ for at least one order.
+    t = tips.flip(1)
+    fixed = 0.1 * (out["coarse"] - t).abs().mean((1, 2))
+    assert not torch.allclose(fixed, 0.1 * (out["coarse"] - tips).abs().mean((1, 2)))
+
+
+def test_configs_build(tmp_path):
+    for name in ("tiny", "cpu"):
+        cfg = load_config(f"configs/{name}.yaml")
+        assert cfg.model.frame_size == ((128, 128) if name == "tiny" else (640, 512))
+
+
+def test_bad_model_configs_are_one_line_errors():
+    with pytest.raises(InputError, match="model.backbone 'no_such_net'"):
+        ToolTipNet(ModelConfig(**{**TINY, "backbone": "no_such_net"}))
+    with pytest.raises(InputError, match="frame_size"):
+        ModelConfig(**{**TINY, "frame_size": (130, 128)})
+    with pytest.raises(InputError, match="unknown model config key"):
+        ModelConfig.from_dict({"backbone": "resnet18", "widht": 3})

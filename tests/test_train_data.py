@@ -1,0 +1,137 @@
+"""Training data: coordinates survive resize and augmentation exactly; sim, real and mixed folders; the flaw hook."""
+
+import json
+
+import albumentations as A
+import cv2
+import numpy as np
+import pytest
+
+from tooltipnet.coords import flip_points_horizontal, resize_points
+from tooltipnet.errors import InputError
+from tooltipnet.io.keypoints import keypoints_from_mapping, write_keypoints
+from tooltipnet.labels import Part
+from tooltipnet.training.config import DataConfig, load_config
+from tooltipnet.training.data import (TipDataModule, TipDataset, build_augmentation, load_samples, to_frame)
+from tooltipnet.training.synthetic import write_synthetic_dataset
+
+
+def _blob(size, centre, sigma=3.0):
+    w, h = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    return np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * sigma**2)).astype(np.float32)
+
+
+def _centroid(img):
+    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    return np.array([(img * xx).sum() / img.sum(), (img * yy).sum() / img.sum()])
+
+
+def test_resize_to_frame_moves_tips_with_the_pixels():
+    labels = np.zeros((64, 80), np.uint8)
+    labels[17, 33] = Part.GRIPPER
+    tips = np.array([[33.0, 17.0], [33.0, 17.0]])
+    big, big_tips = to_frame(labels, tips, (160, 128))  # 2x, nearest: the pixel becomes a 2x2 block
+    ys, xs = np.nonzero(big == Part.GRIPPER)
+    assert np.allclose(big_tips[0], [xs.mean(), ys.mean()], atol=1e-12)
+    assert np.allclose(big_tips, resize_points(tips, (80, 64), (160, 128)))
+
+
+def test_flip_moves_tips_exactly_with_the_pixels():
+    labels = np.zeros((50, 70), np.uint8)
+    labels[12, 9] = Part.GRIPPER
+    t = A.Compose([A.HorizontalFlip(p=1.0)], keypoint_params=A.KeypointParams(format="xy", remove_invisible=False))
+    out = t(image=labels, keypoints=np.array([[9.0, 12.0], [9.25, 12.5]], np.float32))
+    ys, xs = np.nonzero(out["image"] == Part.GRIPPER)
+    assert (xs[0], ys[0]) == (70 - 1 - 9, 12)
+    assert np.allclose(out["keypoints"], flip_points_horizontal(np.array([[9.0, 12.0], [9.25, 12.5]]), 70))
+
+
+@pytest.mark.parametrize("scale,shift", [(1.3, (0.0, 0.0)), (0.8, (0.05, -0.04)), (1.17, (-0.03, 0.02))])
+def test_scale_and_shift_move_tips_exactly_with_the_pixels(scale, shift):
+    size, centre = (96, 80), (37.3, 45.8)
+    t = A.Compose([A.Affine(scale=scale, translate_percent={"x": shift[0], "y": shift[1]}, p=1.0,
+                            interpolation=cv2.INTER_LINEAR, border_mode=cv2.BORDER_CONSTANT)],
+                  keypoint_params=A.KeypointParams(format="xy", remove_invisible=False))
+    out = t(image=_blob(size, centre), keypoints=np.array([centre], np.float32))
+    assert np.abs(_centroid(out["image"]) - out["keypoints"][0]).max() < 0.01
+
+
+def test_albumentations_resize_is_not_in_the_project_convention():
+    """Why the pipeline resizes with coords.resize_points instead: albumentations scales keypoints as x * s."""
+    t = A.Compose([A.Resize(64, 80)], keypoint_params=A.KeypointParams(format="xy"))
+    out = t(image=np.zeros((32, 40), np.uint8), keypoints=np.array([[0.0, 0.0]], np.float32))
+    assert np.allclose(out["keypoints"][0], [0.0, 0.0])
+    assert np.allclose(resize_points(np.array([0.0, 0.0]), (40, 32), (80, 64)), [0.5, 0.5])
+
+
+def test_augmented_samples_keep_the_tip_on_its_pixels(tmp_path):
+    """End to end through TipDataset (flip + scale + shift, nearest): a gripper square stays centred on its tip."""
+    (tmp_path / "masks").mkdir()
+    labels = np.zeros((128, 128), np.uint8)
+    labels[58:67, 38:47] = Part.GRIPPER  # centre (42, 62)
+    labels[60:65, 47:80] = Part.WRIST
+    cv2.imwrite(str(tmp_path / "masks" / "0.png"), labels)
+    from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
+
+    write_coco(tmp_path / "annotations.json",
+               [AnnotatedImage("masks/0.png", 128, 128, [TipInstance(np.array([[42.0, 62.0], [42.0, 62.0]]))])])
+    samples = load_samples(tmp_path)
+    ds = TipDataset(samples * 30, (128, 128), DataConfig(flip_p=0.5, scale_p=1.0), augment=True, seed=3)
+    for i in range(30):
+        item = ds[i]
+        ys, xs = np.nonzero(item["labels"].numpy() == Part.GRIPPER)
+        assert np.abs(np.array([xs.mean(), ys.mean()]) - item["tips"][0].numpy()).max() < 0.6
+
+
+def test_flaw_hook(tmp_path, monkeypatch):
+    folder = write_synthetic_dataset(tmp_path / "d", 4, size=(128, 128))
+    samples = load_samples(folder)
+    plain = TipDataset(samples, (128, 128), DataConfig(flaw_p=0.0), augment=True)
+    labels = cv2.imread(str(samples[0].path), cv2.IMREAD_UNCHANGED)
+    assert plain.augment_flaws(labels) is labels
+    calls = []
+    import tooltipnet.sim.flaws as flaws
+
+    def fake(lab, rng, strength=1.0):
+        calls.append(strength)
+        return np.zeros_like(lab)
+
+    monkeypatch.setattr(flaws, "make_realistic", fake)
+    flawed = TipDataset(samples, (128, 128), DataConfig(flaw_p=1.0, flaw_strength=0.5), augment=True)
+    assert not flawed.augment_flaws(labels).any() and calls == [0.5]
+
+
+def test_real_folder_and_mixture(tmp_path):
+    sim = write_synthetic_dataset(tmp_path / "sim", 20, size=(128, 128))
+    real = tmp_path / "real"
+    (real / "masks").mkdir(parents=True)
+    tips = {}
+    rng = np.random.default_rng(5)
+    from tooltipnet.training.synthetic import synthetic_instrument
+
+    for i in range(6):
+        labels, t = synthetic_instrument(rng, (256, 200))  # another size: resized to the frame
+        cv2.imwrite(str(real / "masks" / f"{i:04d}.png"), labels)
+        tips[f"{i:04d}.png"] = t
+    write_keypoints(real / "keypoints.csv", keypoints_from_mapping(tips))
+    real_samples = load_samples(real)
+    assert len(real_samples) == 6 and {s.source for s in real_samples} == {"real"}
+    cfg = load_config("configs/tiny.yaml", ["data.real_repeat=2", "data.val_fraction=0.0"])
+    dm = TipDataModule(cfg, [sim, real])
+    dm.setup("fit")
+    assert len(dm.train_set) == 16 + 12  # sim train split (80 %) + real twice
+    item = dm.train_set[20]
+    assert item["labels"].shape == (128, 128)
+
+
+def test_bad_folders(tmp_path):
+    with pytest.raises(InputError, match="no such dataset folder"):
+        load_samples(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="keypoint file"):
+        load_samples(tmp_path / "empty")
+    folder = write_synthetic_dataset(tmp_path / "d", 3, size=(64, 64))
+    (folder / "split.json").write_text(json.dumps({"train": [0]}))
+    with pytest.raises(InputError, match="no 'test' split"):
+        load_samples(folder, "test")

@@ -1,0 +1,125 @@
+"""Training: a tiny model overfits 16 masks; a run survives a kill and resumes; NaN and bad configs stop cleanly."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tooltipnet.errors import InputError, TooltipnetError
+from tooltipnet.eval.metrics import frame_rmse
+from tooltipnet.training.config import load_config
+from tooltipnet.training.data import TipDataset, load_samples
+from tooltipnet.training.module import TipNetModule
+from tooltipnet.training.synthetic import write_synthetic_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "configs" / "tiny.yaml")
+
+
+def _module(cfg):
+    m = TipNetModule(cfg.to_dict())
+    m.log = m.log_dict = lambda *a, **k: None  # no trainer attached: logging is a no-op here
+    return m
+
+
+def test_tiny_model_overfits_16_masks_below_2px(tmp_path):
+    torch.manual_seed(0)
+    folder = write_synthetic_dataset(tmp_path / "d", 16, seed=2, size=(128, 128), test_fraction=0.0)
+    cfg = load_config(TINY)
+    ds = TipDataset(load_samples(folder), cfg.model.frame_size, cfg.data, augment=False)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(16)])
+    module = _module(cfg)
+    opt = torch.optim.Adam(module.parameters(), 3e-3)
+    rmse = np.inf
+    for step in range(1, 201):  # reaches < 2 px near step 75 on 2 cores (a few seconds)
+        module.train()
+        loss = module.training_step(batch, 0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 25 == 0:
+            module.eval()
+            with torch.no_grad():
+                out = module.net(module._parts(batch["labels"]))  # inference path: crops at the coarse tips
+            rmse = float(frame_rmse(out["tips"].numpy(), batch["tips"].numpy()).mean())
+            if rmse < 2.0:
+                break
+    assert rmse < 2.0, f"RMSE {rmse:.2f} px after {step} steps"
+
+
+def test_nan_loss_stops_with_a_clear_message():
+    cfg = load_config(TINY)
+    module = _module(cfg)
+    batch = {"labels": torch.zeros(2, 128, 128, dtype=torch.uint8),
+             "tips": torch.full((2, 2, 2), float("nan")), "valid": torch.ones(2, 2, dtype=torch.bool)}
+    batch["labels"][:, 60:70, 60:70] = 3
+    with pytest.raises(TooltipnetError, match="loss became nan"):
+        module.training_step(batch, 0)
+
+
+def test_config_errors_name_the_key(tmp_path):
+    with pytest.raises(InputError, match="unknown config key 'train.lrr'"):
+        load_config(TINY, ["train.lrr=1"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  backbon: resnet18\n")
+    with pytest.raises(InputError, match="model.backbon"):
+        load_config(bad)
+    with pytest.raises(InputError, match="must be a int"):
+        load_config(TINY, ["train.epochs=many"])
+    cfg = load_config(TINY, ["train.lr=1e-4", "model.refine=false", "seed=3"])
+    assert cfg.train.lr == 1e-4 and cfg.model.refine is False and cfg.seed == 3
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-c", "from tooltipnet.cli import main; main()", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, **kw)
+
+
+def test_unknown_key_on_the_command_line_is_one_line(tmp_path):
+    folder = write_synthetic_dataset(tmp_path / "d", 4, size=(128, 128))
+    p = _cli("train", "--config", TINY, "--data", str(folder), "--out", str(tmp_path / "r"), "--set", "train.nope=1")
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 2
+    assert out.strip().splitlines()[-1].startswith("error: ") and "train.nope" in out
+    assert "Traceback" not in out
+
+
+def test_train_kill_and_resume(tmp_path):
+    folder = write_synthetic_dataset(tmp_path / "d", 40, size=(128, 128))
+    run = tmp_path / "run"
+    args = ["train", "--config", TINY, "--data", str(folder), "--out", str(run), "--no-progress",
+            "--set", "train.epochs=4"]
+    p = _cli(*args, start_new_session=True)
+    last = run / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 240
+    while time.time() < deadline and p.poll() is None:
+        if last.is_file():
+            ckpt = torch.load(last, map_location="cpu", weights_only=True)
+            if ckpt["epoch"] >= 1:
+                break
+        time.sleep(0.2)
+    assert p.poll() is None, "the run ended before it could be killed: " + p.communicate()[0][-500:]
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    killed_at = torch.load(last, map_location="cpu", weights_only=True)
+    assert 1 <= killed_at["epoch"] < 4
+    # A second start without --resume refuses to overwrite the run.
+    q = _cli(*args)
+    out, _ = q.communicate(timeout=120)
+    assert q.returncode == 2 and "--resume" in out
+    r = _cli(*args, "--resume")
+    out, _ = r.communicate(timeout=300)
+    assert r.returncode == 0, out[-800:]
+    final = torch.load(last, map_location="cpu", weights_only=True)
+    assert final["epoch"] == 3  # the 4th epoch (0-based) finished: the run went on from where it was killed
+    assert final["global_step"] == 4 * 4  # 32 training masks / batch 8 per epoch, no step repeated or lost
+    assert final["train_seconds"] >= killed_at["train_seconds"]
+    assert list((run / "checkpoints").glob("best-*.ckpt"))
+    metrics = (run / "logs" / "csv" / "version_0" / "metrics.csv").read_text()
+    assert "val/rmse" in metrics

@@ -425,6 +425,24 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
                 break
         else:
             clusters.append([k])
+    if len(clusters) > 1:
+        # Each shaft enters the image: its line must leave the image where this shaft group meets the border,
+        # and two shafts must leave it apart (a single foreshortened shaft can fit two lines, not two exits).
+        h, w = shape
+        on_border = (points[:, 0] == 0) | (points[:, 1] == 0) | (points[:, 0] == w - 1) | (points[:, 1] == h - 1)
+        border_points = points[on_border]
+        exits = []
+        for cluster in clusters:
+            contact, d, hw = lines[cluster[0]]
+            exit_point = contact + d * _half_line_length(contact, d, shape)
+            if border_points.size == 0 or \
+                    np.min(np.linalg.norm(border_points - exit_point, axis=1)) > hw + 2.0:
+                return None
+            exits.append((exit_point, hw))
+        for i, (a, hw_a) in enumerate(exits):
+            for b, hw_b in exits[i + 1:]:
+                if np.linalg.norm(a - b) < 0.5 * (hw_a + hw_b):
+                    return None
     distances = []
     for cluster in clusters:
         contact, d, _ = lines[cluster[0]]
@@ -452,6 +470,21 @@ def _thickness(piece: _Piece, shape: tuple[int, int]) -> float:
     crop = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
     crop[piece.rows - r0 + 1, piece.cols - c0 + 1] = 1
     return 2.0 * float(cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).max())
+
+
+def _gripper_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> int:
+    """How many instruments a set of wrist pieces on one shaft shows, judged by their grippers: wrist pieces that
+    touch a common gripper piece are one wrist; a wrist piece touching no gripper belongs with the others. Two or
+    more families of wrists, each with a gripper of its own, are two or more instruments."""
+    families: list[set[int]] = []
+    for wp in wrists:
+        grippers = {b for b in touching(wp.index) if pieces[b].part == Part.GRIPPER}
+        if not grippers:
+            continue
+        joined = [f for f in families if f & grippers]
+        merged = set(grippers).union(*joined) if joined else set(grippers)
+        families = [f for f in families if not (f & grippers)] + [merged]
+    return len(families)
 
 
 def _piece_on_border(piece: _Piece, shape: tuple[int, int]) -> bool:
@@ -509,11 +542,19 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     # Fragments (small pieces beside a much thicker one, e.g. a sliver left by a part-border error) join the larger
     # piece they touch most. "Small" is measured against the neighbour's own thickness, not the frame's widest
     # instrument, so the wrist of a far instrument beside a near one is not taken for a sliver.
+    # Only a piece whose label has a much larger piece in the same blob can be a sliver: the one wrist of an
+    # instrument seen end-on beside a shaft ten times its width is not one.
     thickness = {p.index: _thickness(p, labels.shape) for p in pieces}
+    _, blob = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
+    blob_of = {p.index: int(blob[p.rows[0], p.cols[0]]) for p in pieces}
+    largest_of_label: dict[tuple[int, int], int] = {}
+    for p in pieces:
+        key = (blob_of[p.index], p.part)
+        largest_of_label[key] = max(largest_of_label.get(key, 0), p.area)
     fragment_of: dict[int, int] = {}
     for p in pieces:
         larger = {b: n for b, n in touching(p.index).items() if pieces[b].area > p.area}
-        if not larger:
+        if not larger or largest_of_label[(blob_of[p.index], p.part)] < 4 * p.area:
             continue
         scale = max(thickness[b] for b in larger)
         if p.area < config.min_piece_area * scale * scale:
@@ -564,8 +605,14 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             # A shaft that enters from the border beats one that does not: the latter is a piece of a shaft seen
             # past something lying over it, and the end by which it meets this wrist is where it goes under.
             entering = [g for g, _ in ranked[:2] if ends[g].enters]
+            sizes = {g: sum(p.area for p in groups[group_ids[g]]) for g, _ in ranked[:2]}
             if len(entering) == 1:
                 ranked = [(entering[0], 1.0)]
+                contested = False
+            elif min(sizes.values()) < 0.3 * max(sizes.values()):
+                # A shaft piece a fraction of the other's size beside the wrist is the clevis seen past the
+                # wrist, not a second instrument.
+                ranked = [(max(sizes, key=sizes.get), 1.0)]
                 contested = False
         if contested:
             for part_piece, g in _split_by_nearest_shaft(wp, [g for g, _ in ranked], pieces, labels.shape):
@@ -592,6 +639,9 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         # Two wrist pieces on one shaft are one wrist broken by something lying over it when instrument fills the
         # gap between them; with background between them they are two instruments whose shafts run together
         # (crossing shafts share the shaft label, so they form one piece): try to cut it into straight strips.
+        if len(ws) < 2 or _gripper_families(ws, pieces, touching) < 2:
+            # One instrument's wrist, broken by its own gripper or clevis lying over it: nothing to cut.
+            continue
         shaft_pieces = [p for p in pieces if p.part == Part.SHAFT and p.owner == g]
         strips = _split_shaft_by_wrists(shaft_pieces, ws, contacts, labels.shape, config)
         if strips is None:
@@ -711,10 +761,13 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             mask[p.rows, p.cols] = True
         parts = {p.part for p in members}
         has_shaft = Part.SHAFT in parts
-        speck = not _touches_border(mask) and (
-            (not has_shaft and mask.sum() < config.min_instance_area * w * w)
+        small = mask.sum() < config.min_instance_area * w * w
+        speck = (not _touches_border(mask) and (
+            (not has_shaft and small)
             # A shaft enters from the border; a lone shaft-labelled blob inside the image is a speck.
             or (parts == {int(Part.SHAFT)} and mask.sum() < config.lone_shaft_area * w * w))
+            # At the border too, a small blob with no gripper is nothing to answer for.
+        ) or (small and Part.GRIPPER not in parts)
         if speck:
             dropped += int(mask.sum())
             continue

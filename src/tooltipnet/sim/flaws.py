@@ -27,7 +27,6 @@ from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from tooltipnet.errors import InputError
 from tooltipnet.labels import Part
@@ -147,12 +146,30 @@ def _smooth_noise(shape: tuple[int, int], correlation_px: float, rng: np.random.
     return field_ / peak if peak > 0 else field_
 
 
+def _distance_to(target: np.ndarray) -> np.ndarray:
+    """Distance (H, W) float32 from every pixel centre to the nearest pixel of ``target`` (exact Euclidean; OpenCV
+    is several times faster than SciPy here). Pixels beyond the image edge are not part of ``target``."""
+    if not target.any():
+        return np.full(target.shape, np.float32(1e9))
+    return cv2.distanceTransform((~target).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def _nearest_pixel(target: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every pixel, the distance to and the (row, col) of a nearest pixel of ``target`` (non-empty), three
+    (H, W) arrays. OpenCV's 5x5 mask: the pixel found is within a few per cent of the nearest, enough to copy a
+    label from."""
+    src = (~target).astype(np.uint8)
+    distance, index = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    rows, cols = np.nonzero(src == 0)  # OpenCV numbers the target pixels 1..N in raster order
+    return distance, rows[index - 1], cols[index - 1]
+
+
 def _signed_distance(fg: np.ndarray) -> np.ndarray:
     """Signed distance ``(H, W)`` to the boundary of ``fg``, positive inside, in pixels; the boundary lies half a
     pixel outside the outermost pixel centres. Pixels beyond the image edge are not background."""
     fg = fg.astype(bool)
-    inside = ndimage.distance_transform_edt(fg)
-    outside = ndimage.distance_transform_edt(~fg)
+    inside = _distance_to(~fg)
+    outside = _distance_to(fg)
     return np.where(fg, inside - 0.5, 0.5 - outside)
 
 
@@ -161,7 +178,7 @@ def _nearest_label_fill(labels: np.ndarray, new_fg: np.ndarray) -> np.ndarray:
     fg = labels > 0
     if not fg.any():
         return np.zeros_like(labels)
-    _, (iy, ix) = ndimage.distance_transform_edt(~fg, return_indices=True)
+    _, iy, ix = _nearest_pixel(fg)
     nearest = labels[iy, ix]
     out = np.where(new_fg, np.where(fg, labels, nearest), 0)
     return out.astype(np.uint8)
@@ -304,7 +321,7 @@ def _specks(labels, w, amount, rng, config):
         return out
     radius = max(1.0, amount * w)
     count = int(rng.integers(config.specks_count[0], config.specks_count[1] + 1))
-    gap, (iy, ix) = ndimage.distance_transform_edt(~fg, return_indices=True)
+    gap, iy, ix = _nearest_pixel(fg)
     allowed = (gap > 1.3 * radius + 2.0) & (gap < 1.3 * radius + 2.0 + config.specks_reach * w)
     # Keep the whole speck on the image, so its area is what its radius says.
     border = int(np.ceil(1.3 * radius)) + 1
@@ -377,7 +394,7 @@ def _part_swap(labels, w, amount, rng, config):
     a, b = pairs[int(rng.choice(len(pairs), p=weights / weights.sum()))]
     winner, loser = (a, b) if rng.random() < 0.5 else (b, a)
     depth_field = amount * w * (0.75 + 0.25 * _smooth_noise(labels.shape, 0.5 * w, rng))
-    distance_to_winner = ndimage.distance_transform_edt(labels != winner)
+    distance_to_winner = _distance_to(labels == winner)
     out = labels.copy()
     out[(labels == loser) & (distance_to_winner <= depth_field)] = winner
     return out
@@ -411,7 +428,7 @@ def _missing_part(labels, w, amount, rng, config):
     if not anchor.any():
         anchor = (labels > 0) & (labels != part)
     if anchor.any():
-        distance = ndimage.distance_transform_edt(~anchor)[ys, xs]
+        distance = _distance_to(anchor)[ys, xs]
     else:
         theta = rng.uniform(0, 2 * np.pi)
         distance = xs * np.cos(theta) + ys * np.sin(theta)
@@ -422,7 +439,7 @@ def _missing_part(labels, w, amount, rng, config):
     if rng.random() < 0.5 or not others.any():
         out[ys[lost], xs[lost]] = Part.BACKGROUND
     else:
-        _, (iy, ix) = ndimage.distance_transform_edt(~others, return_indices=True)
+        _, iy, ix = _nearest_pixel(others)
         out[ys[lost], xs[lost]] = labels[iy[ys[lost], xs[lost]], ix[ys[lost], xs[lost]]]
     return out
 

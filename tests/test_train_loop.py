@@ -118,7 +118,9 @@ def test_train_kill_and_resume(tmp_path):
     assert r.returncode == 0, out[-800:]
     final = torch.load(last, map_location="cpu", weights_only=True)
     assert final["epoch"] == 3  # the 4th epoch (0-based) finished: the run went on from where it was killed
-    assert final["global_step"] == 4 * 4  # 32 training masks / batch 8 per epoch, no step repeated or lost
+    per_epoch = killed_at["global_step"] / (killed_at["epoch"] + 1)  # last.ckpt was written at an epoch's end
+    assert per_epoch == 3  # 32 masks of the train split less 7 for validation, batch 8, last partial batch dropped
+    assert final["global_step"] == 4 * per_epoch  # no step repeated or lost across the kill
     assert final["train_seconds"] >= killed_at["train_seconds"]
     assert list((run / "checkpoints").glob("best-*.ckpt"))
     metrics = (run / "logs" / "csv" / "version_0" / "metrics.csv").read_text()

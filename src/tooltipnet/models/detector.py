@@ -78,13 +78,33 @@ def _read_json(path: Path) -> dict:
 class TipDetector:
     """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads)."""
 
-    def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2):
+    def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True):
         self.net = net.eval()
         self.config: ModelConfig = net.cfg
         self.meta = dict(meta or {})
         if threads:
             torch.set_num_threads(int(threads))
+        if fuse:
+            self._fuse()
         self.net = self.net.to(memory_format=torch.channels_last)
+
+    def _fuse(self) -> None:
+        """Fold BatchNorm into the convolutions (fewer ops at batch 1), kept only if the answer is unchanged."""
+        import copy
+
+        from tooltipnet.models.network import fuse_batchnorm
+
+        w, h = self.config.frame_size
+        probe = torch.zeros(2, 3, h, w)
+        probe[:, 2, h // 3: h // 3 + 20, w // 3: w // 3 + 40] = 1.0
+        probe[:, 1, h // 3 + 5: h // 3 + 15, : w // 3] = 1.0
+        fused = copy.deepcopy(self.net)
+        if not fuse_batchnorm(fused):
+            return
+        with torch.inference_mode():
+            a, b = self.net(probe)["tips"], fused.eval()(probe)["tips"]
+        if torch.allclose(a, b, atol=1e-3):
+            self.net = fused
 
     # -- loading --------------------------------------------------------------------------------------------------
     @classmethod

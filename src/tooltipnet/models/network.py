@@ -309,3 +309,29 @@ class ToolTipNet(nn.Module):
 
 def build_model(cfg: ModelConfig) -> ToolTipNet:
     return ToolTipNet(cfg)
+
+
+def fuse_batchnorm(module: nn.Module) -> int:
+    """Fold every BatchNorm2d into the Conv2d that feeds it, in place, for inference (eval mode): within
+    ``nn.Sequential`` (this file's blocks) and in timm ResNet blocks and stems (``conv{i}`` -> ``bn{i}``). Returns
+    the number of pairs folded. Inference only: the folded model no longer trains its BN statistics."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    folded = 0
+    for parent in list(module.modules()):
+        if isinstance(parent, nn.Sequential):
+            items = list(parent._modules.items())
+            for (name_a, a), (name_b, b) in zip(items, items[1:]):
+                if isinstance(a, nn.Conv2d) and isinstance(b, nn.BatchNorm2d):
+                    parent._modules[name_a] = fuse_conv_bn_eval(a, b)
+                    parent._modules[name_b] = nn.Identity()
+                    folded += 1
+        kind = type(parent).__name__
+        if kind in ("BasicBlock", "Bottleneck", "FeatureListNet", "ResNet"):
+            for i in ("1", "2", "3"):
+                conv, bn = parent._modules.get(f"conv{i}"), parent._modules.get(f"bn{i}")
+                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                    parent._modules[f"conv{i}"] = fuse_conv_bn_eval(conv, bn)
+                    parent._modules[f"bn{i}"] = nn.Identity()
+                    folded += 1
+    return folded

@@ -62,13 +62,13 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
     from tooltipnet.io.coco import read_coco
 
     images = read_coco(folder / "annotations.json")
-    ids = _read_split(folder)
+    ids = _read_split(folder) if split != "all" else None
     if ids is not None:
         if split not in ids:
             raise InputError(f"{folder / 'split.json'}: has no {split!r} split")
         wanted = set(ids[split])
         images = [im for im in images if im.image_id in wanted]
-    elif split != "train":
+    elif split not in ("train", "all"):
         images = []
     out = []
     for im in images:
@@ -110,7 +110,8 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
 
 
 def load_samples(folder: str | Path, split: str = "train") -> list[Sample]:
-    """The samples of one dataset folder (simulated if it has ``annotations.json``, else real)."""
+    """The samples of one dataset folder (simulated if it has ``annotations.json``, else real); ``split`` is a key
+    of its ``split.json`` or ``"all"``."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: no such dataset folder")

@@ -287,7 +287,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint to add as a detector")
     parser.add_argument("--figures", type=Path, default=None, help="folder for the PNG figures")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "stereo", "registration", "pipeline"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "stereo", "stereo-noise", "registration", "pipeline"])
     args = parser.parse_args()
     if args.figures is not None:
         args.figures.mkdir(parents=True, exist_ok=True)
@@ -295,7 +295,8 @@ def main() -> None:
     if "tracking" not in args.skip:
         bench_tracking(args, args.figures)
     if "stereo" not in args.skip:
-        bench_stereo(args, args.figures)
+        if "stereo-noise" not in args.skip:
+            bench_stereo(args, args.figures)
         bench_stereo_detectors(args)
     if "registration" not in args.skip:
         bench_registration(args)

@@ -90,6 +90,21 @@ def _per_flaw(pred, true, ids, seed: int) -> dict:
     return out
 
 
+def _through_splitter(detector):
+    """A one-instrument detector run through the splitter: the answer of the largest instrument found (specks
+    and stray pieces dropped), or the splitter's "no tip" when it found nothing to answer for."""
+    from tooltipnet.prediction import TipPrediction
+
+    def detect(labels: np.ndarray):
+        _, results = detect_instances(labels, detector)
+        if not results:
+            return TipPrediction.no_answer("no_instrument")
+        largest = max(results, key=lambda r: r.instance.area)
+        return largest.prediction
+
+    return detect
+
+
 def _find_checkpoint(explicit: str | None) -> Path | None:
     """The given checkpoint, else the newest exported model or .ckpt under runs/."""
     if explicit:
@@ -242,6 +257,50 @@ def _calibration(args, folders: dict, results: dict) -> None:
                              title="SVD jaw-shape confidence, realistic masks (held-out half)")
 
 
+def _calibration_model(args, folders: dict, results: dict, detector) -> None:
+    """ToolTipNet's own raw confidence (its heatmap), calibrated on even ids and measured on odd ids of the
+    1,000 realistic masks; stored beside the checkpoint's benchmark copy and plotted."""
+    from tooltipnet.eval.calibration import auroc
+
+    pred, true, conf, ids = _run_detector(detector, folders["large-realistic"], "tooltipnet confidence")
+    fit, held = ids % 2 == 0, ids % 2 == 1
+    answered = np.isfinite(pred[held]).all(axis=(1, 2)) & np.isfinite(conf[held]).all(axis=1)
+    calib = fit_tip_calibration(conf[fit], pred[fit], true[fit], source={
+        "detector": f"tooltipnet:{results.get('checkpoint')}", "dataset": str(folders["large-realistic"]),
+        "fitted_on": "even ids"})
+    calib.save(args.out / "tooltipnet.calibration.json")
+    hit_t = tip_hits(pred[held], true[held])[answered].ravel()
+    hit_f = frame_hits(pred[held], true[held])[answered]
+    raw_t, raw_f = conf[held][answered].ravel(), frame_raw_confidence(conf[held][answered])
+    cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
+    frame_conf_held = np.full(held.sum(), np.nan)
+    frame_conf_held[answered] = cal_f
+    curve = selective_curve(frame_conf_held, frame_rmse(pred[held], true[held]),
+                            thresholds=np.array([0.0, 0.5, 0.7, 0.8, 0.9, 0.95]))
+    row = {
+        "n_held_answered": int(answered.sum()),
+        "tip_auroc": auroc(raw_t, hit_t), "frame_auroc": auroc(raw_f, hit_f),
+        "tip_ece_raw": expected_calibration_error(raw_t, hit_t),
+        "tip_ece_calibrated": expected_calibration_error(cal_t, hit_t),
+        "frame_ece_raw": expected_calibration_error(raw_f, hit_f),
+        "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
+        "selective": {f"{t:.2f}": {"coverage": float(c), "accuracy_answered": float(a)}
+                      for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
+    }
+    results["calibration_tooltipnet"] = row
+    print(f"tooltipnet confidence (held-out {row['n_held_answered']} answered frames): AUROC tip "
+          f"{row['tip_auroc']:.3f} frame {row['frame_auroc']:.3f}; tip ECE raw {row['tip_ece_raw']:.3f} -> "
+          f"{row['tip_ece_calibrated']:.3f}; frame ECE raw {row['frame_ece_raw']:.3f} -> "
+          f"{row['frame_ece_calibrated']:.3f}")
+    for t, sel in row["selective"].items():
+        print(f"  answer if calibrated frame conf >= {t}: coverage {sel['coverage']:.3f} "
+              f"accuracy(answered) {sel['accuracy_answered']:.3f}")
+    plot_reliability(args.out / "reliability_tooltipnet.png",
+                     {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t),
+                      "calibrated (frame)": (cal_f, hit_f)},
+                     title="ToolTipNet heatmap confidence, realistic masks (held-out half)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_realistic"))
@@ -260,9 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     results["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t0 = time.time()
 
-    folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
-    results["datasets"] = {k: str(v) for k, v in folders.items()}
-
+    # The model is loaded first: importing torch after the simulator's libraries are loaded crashed (triton's
+    # import segfaulted) on the 2-core CPU machine.
     detectors = {"svd": detect_tips_svd}
     checkpoint = _find_checkpoint(args.checkpoint)
     if checkpoint is not None:
@@ -270,13 +328,22 @@ def main(argv: list[str] | None = None) -> int:
         if model is not None:
             detectors["tooltipnet"] = model
             results["checkpoint"] = str(checkpoint)
+
+    folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
+    results["datasets"] = {k: str(v) for k, v in folders.items()}
     if args.only in ("all", "datasets"):
         results["methods"] = {}
-    for method, det in (detectors.items() if args.only in ("all", "datasets") else []):
+    with_split = dict(detectors)
+    for method, det in detectors.items():
+        with_split[f"{method}+split"] = _through_splitter(det)
+    for method, det in (with_split.items() if args.only in ("all", "datasets") else []):
         table = {}
         for key, folder in folders.items():
             pred, true, conf, ids = _run_detector(det, folder, f"{method} {key}")
             table[key] = _summary(pred, true)
+            answered = np.isfinite(pred).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1)
+            if answered.any():
+                table[key]["mean_raw_confidence"] = float(conf[answered].mean())
             if key.endswith("realistic"):
                 table[key]["per_flaw"] = _per_flaw(pred, true, ids, args.num_large if key.startswith("large")
                                                    else args.num_small)
@@ -287,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.only in ("all", "calibration"):
         _calibration(args, folders, results)
+        if "tooltipnet" in detectors:
+            _calibration_model(args, folders, results, detectors["tooltipnet"])
     if args.only in ("all", "pairs"):
         results["two_instruments"] = {}
         for method, det in detectors.items():

@@ -3,6 +3,10 @@
     .venv/bin/python benchmarks/bench_model.py                       # CPU preset (random weights), PyTorch + ONNX
     .venv/bin/python benchmarks/bench_model.py --paper               # ... and the paper preset in the same run
     .venv/bin/python benchmarks/bench_model.py --checkpoint runs/cpu/export --batch 1 32
+    .venv/bin/python benchmarks/bench_model.py --train --backbone resnet18 hrnet_w18_small --no-onnx --batch 1
+
+``--train`` also times a training step (forward, loss, backward, Adam; batch 32, bf16 autocast, channels_last, the
+median of steps 3-6) for the CPU preset with each ``--backbone`` and with the refiner switched off.
 
 Latency does not depend on the weights' values, so without --checkpoint the presets are built from their configs.
 Timed: ``TipDetector.predict_batch`` on label maps (one-hot, network, refiner, mapping back), median over repeats
@@ -55,6 +59,36 @@ def _detector(preset: str, checkpoint: str | None, threads: int):
     return TipDetector(ToolTipNet(cfg.model), {"preset": preset}, threads)
 
 
+def train_step_ms(backbone: str, refine: bool, batch: int = 32, steps: int = 6) -> float:
+    import torch
+
+    from tooltipnet.training.config import load_config
+    from tooltipnet.training.module import TipNetModule
+
+    torch.manual_seed(0)
+    cfg = load_config(ROOT / "configs" / "cpu.yaml", [f"model.backbone={backbone}", f"model.refine={refine}"])
+    module = TipNetModule(cfg.to_dict())
+    module.log = module.log_dict = lambda *a, **k: None
+    rng = np.random.default_rng(0)
+    from tooltipnet.training.synthetic import synthetic_instrument
+
+    pairs = [synthetic_instrument(rng) for _ in range(batch)]
+    data = {"labels": torch.from_numpy(np.stack([p[0] for p in pairs])),
+            "tips": torch.from_numpy(np.stack([p[1] for p in pairs]).astype(np.float32)),
+            "valid": torch.ones(batch, 2, dtype=torch.bool)}
+    opt = torch.optim.Adam(module.parameters(), 1e-4)
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            loss = module.training_step(data, 0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append((time.perf_counter() - t) * 1000 / batch)
+    return statistics.median(times[2:])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", help="trained CPU-preset weights (exported folder or .ckpt)")
@@ -63,6 +97,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--train", action="store_true", help="also time training steps")
+    ap.add_argument("--backbone", nargs="+", default=["resnet18"], help="backbones for --train")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import torch
@@ -93,6 +129,11 @@ def main() -> None:
                     rows.append((preset, "onnxruntime", b, ms))
                     print(f"{preset:6s} onnxruntime  batch {b:3d}: {ms:8.2f} ms/mask (network on the one-hot input)",
                           flush=True)
+    if args.train:
+        for backbone in args.backbone:
+            for refine in (True, False):
+                ms = train_step_ms(backbone, refine)
+                print(f"train  {backbone:22s} refiner {str(refine):5s}: {ms:8.2f} ms/mask (batch 32)", flush=True)
     print()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.threads} threads; "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")

@@ -50,6 +50,12 @@ def test_checkpoint_and_exported_weights_predict_the_same(trained, masks):
     for p, q in zip(a, b):
         assert p.status == OK and np.allclose(p.tips, q.tips) and np.allclose(p.confidence, q.confidence)
         assert np.all((p.confidence >= 0) & (p.confidence <= 1))
+    # BatchNorm folded into the convolutions (the default for inference) changes nothing but speed.
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in from_ckpt.net.modules())
+    unfused = TipDetector.from_checkpoint(ckpt, fuse=False)
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in unfused.net.modules())
+    for p, q in zip(a, unfused.predict_batch(masks)):
+        assert np.abs(p.tips - q.tips).max() < 1e-3
 
 
 def test_predict_maps_back_to_the_pixels_of_any_input_size(trained, masks):
@@ -158,9 +164,10 @@ def test_predict_and_export_commands(trained, tmp_path):
     assert (tmp_path / "exp" / "model.onnx").is_file()
     # bad input: a truncated checkpoint and a colour photo, each a one-line error with exit code 2
     (tmp_path / "bad.ckpt").write_bytes(b"\x80\x02garbage")
-    bad = _cli("predict", str(masks[0]), "--checkpoint", str(tmp_path / "bad.ckpt"), "--out", str(tmp_path / "o2"))
+    bad = _cli("predict", str(masks[0]), "--checkpoint", str(tmp_path / "bad.ckpt"), "--out", str(tmp_path / "o2"),
+               "--no-progress")
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
     photo = tmp_path / "photo.png"
     cv2.imwrite(str(photo), np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8))
-    bad = _cli("predict", str(photo), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o3"))
+    bad = _cli("predict", str(photo), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o3"), "--no-progress")
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "photo.png" in bad.stderr

@@ -80,6 +80,7 @@ class TipDetector:
 
     def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True):
         self.net = net.eval()
+        self.original_net = self.net  # unfused: what export writes, so the weights load into a fresh ToolTipNet
         self.config: ModelConfig = net.cfg
         self.meta = dict(meta or {})
         if threads:
@@ -104,12 +105,12 @@ class TipDetector:
         with torch.inference_mode():
             a, b = self.net(probe)["tips"], fused.eval()(probe)["tips"]
         if torch.allclose(a, b, atol=1e-3):
-            self.net = fused
+            self.net = fused.to(memory_format=torch.channels_last)
 
     # -- loading --------------------------------------------------------------------------------------------------
     @classmethod
     def from_state(cls, model_config: dict, state: dict[str, torch.Tensor], source: str, meta: dict | None = None,
-                   threads: int | None = 2) -> "TipDetector":
+                   threads: int | None = 2, fuse: bool = True) -> "TipDetector":
         try:
             cfg = ModelConfig.from_dict(dict(model_config))
         except TypeError as exc:
@@ -125,10 +126,10 @@ class TipDetector:
                     f"{wrong[0]} is {tuple(state[wrong[0]].shape)}, the model wants {tuple(own[wrong[0]].shape)}")
             raise InputError(f"{source}: weights do not fit a {cfg.backbone} ToolTipNet: {what}")
         net.load_state_dict(state)
-        return cls(net, meta, threads)
+        return cls(net, meta, threads, fuse)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, threads: int | None = 2) -> "TipDetector":
+    def from_checkpoint(cls, path: str | Path, threads: int | None = 2, fuse: bool = True) -> "TipDetector":
         """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
         ``.json`` beside it, or a Lightning ``.ckpt`` of a training run."""
         from tooltipnet.models.weights import read_state_dict
@@ -150,13 +151,13 @@ class TipDetector:
             except (KeyError, TypeError):
                 raise InputError(f"{path}: not a tooltipnet training checkpoint (no model config inside)") from None
             meta = {"source": str(path), "epoch": ckpt.get("epoch"), "global_step": ckpt.get("global_step")}
-            return cls.from_state(model_cfg, state, str(path), meta, threads)
+            return cls.from_state(model_cfg, state, str(path), meta, threads, fuse)
         if path.suffix != ".safetensors":
             raise InputError(f"{path}: expected a .safetensors, a .ckpt or an exported folder")
         doc = _read_json(path.with_suffix(".json"))
         if "model" not in doc:
             raise InputError(f"{path.with_suffix('.json')}: no 'model' section")
-        return cls.from_state(doc["model"], read_state_dict(path), str(path), doc.get("meta", {}), threads)
+        return cls.from_state(doc["model"], read_state_dict(path), str(path), doc.get("meta", {}), threads, fuse)
 
     #: Alias of :meth:`from_checkpoint`.
     load = from_checkpoint

@@ -28,7 +28,7 @@ def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().clone() for k, v in detector.net.state_dict().items()}
+    state = {k: v.detach().contiguous().clone() for k, v in detector.original_net.state_dict().items()}
     weights = out_dir / WEIGHTS_NAME
     with atomic_path(weights) as tmp:
         save_file(state, str(tmp))

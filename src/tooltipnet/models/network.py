@@ -330,8 +330,14 @@ def fuse_batchnorm(module: nn.Module) -> int:
         if kind in ("BasicBlock", "Bottleneck", "FeatureListNet", "ResNet"):
             for i in ("1", "2", "3"):
                 conv, bn = parent._modules.get(f"conv{i}"), parent._modules.get(f"bn{i}")
-                if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                if not isinstance(bn, nn.BatchNorm2d):
+                    continue
+                if isinstance(conv, nn.Conv2d):
                     parent._modules[f"conv{i}"] = fuse_conv_bn_eval(conv, bn)
-                    parent._modules[f"bn{i}"] = nn.Identity()
-                    folded += 1
+                elif isinstance(conv, nn.Sequential) and isinstance(conv[-1], nn.Conv2d):  # timm's deep stems
+                    conv[-1] = fuse_conv_bn_eval(conv[-1], bn)
+                else:
+                    continue
+                parent._modules[f"bn{i}"] = nn.Identity()
+                folded += 1
     return folded

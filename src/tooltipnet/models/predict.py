@@ -53,10 +53,8 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     Returns a one-line summary."""
     from tqdm import tqdm
 
-    from tooltipnet.io.atomic import atomic_path
     from tooltipnet.io.keypoints import keypoints_from_predictions, write_keypoints
-    from tooltipnet.io.masks import read_mask
-    from tooltipnet.models.detector import TipDetector, check_labels, no_answer_status
+    from tooltipnet.models.detector import TipDetector
 
     files = collect_mask_files(inputs)
     detector = TipDetector.pretrained(threads) if checkpoint is None else TipDetector.from_checkpoint(checkpoint,
@@ -66,7 +64,29 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     predictions: list[TipPrediction] = []
     sizes: list[tuple[int, int]] = []
     warnings: list[str] = []
-    bar = tqdm(total=len(files), unit="mask", disable=not progress)
+    bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
+    try:
+        _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings,
+                     bar)
+    finally:
+        bar.close()  # leave=False: an error below the bar is the only line left on screen
+    frames = [str(f) for f in files]
+    kps = keypoints_from_predictions(frames, predictions, sizes=sizes)
+    write_keypoints(out / "predictions.csv", kps)
+    write_keypoints(out / "predictions.json", kps)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    answered = sum(p.answered for p in predictions)
+    return (f"{answered} of {len(predictions)} masks answered; wrote {out / 'predictions.csv'} and "
+            f"{out / 'predictions.json'}" + (f" and {len(predictions)} overlays in {out / 'overlays'}" if overlay
+                                             else ""))
+
+
+def _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings, bar):
+    from tooltipnet.io.atomic import atomic_path
+    from tooltipnet.io.masks import read_mask
+    from tooltipnet.models.detector import check_labels, no_answer_status
+
     for start in range(0, len(files), batch_size):
         chunk = files[start:start + batch_size]
         masks = []
@@ -87,14 +107,3 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                 with atomic_path(path) as tmp:
                     cv2.imwrite(str(tmp), cv2.cvtColor(draw_overlay(labels, pred), cv2.COLOR_RGB2BGR))
         bar.update(len(chunk))
-    bar.close()
-    frames = [str(f) for f in files]
-    kps = keypoints_from_predictions(frames, predictions, sizes=sizes)
-    write_keypoints(out / "predictions.csv", kps)
-    write_keypoints(out / "predictions.json", kps)
-    for w in warnings:
-        print(f"warning: {w}", file=sys.stderr)
-    answered = sum(p.answered for p in predictions)
-    return (f"{answered} of {len(predictions)} masks answered; wrote {out / 'predictions.csv'} and "
-            f"{out / 'predictions.json'}" + (f" and {len(predictions)} overlays in {out / 'overlays'}" if overlay
-                                             else ""))

@@ -55,10 +55,10 @@ def _datasets(out: Path, sizes: dict[str, int], workers: int) -> dict[str, Path]
     return folders
 
 
-def _run_detector(detector, folder: Path, desc: str, with_consistency: int = 0):
+def _run_detector(detector, folder: Path, desc: str, with_consistency: int = 0, limit: int | None = None):
     from tooltipnet.eval.calibration import consistency_confidence
 
-    truth = load_dataset_dir(folder, split="all")
+    truth = load_dataset_dir(folder, split="all", limit=limit)
     preds, trues, confs, ids = [], [], [], []
     for frame in tqdm(truth.frames, desc=desc, unit="mask", leave=False):
         labels, _ = truth.read_labels(frame)
@@ -125,7 +125,8 @@ def _tooltipnet_detector(checkpoint: Path):
     from tooltipnet.models.detector import TipDetector
 
     try:
-        model = TipDetector.from_checkpoint(checkpoint)
+        # One thread: on a shared 2-core machine two threads beside a training run made it ~50x slower.
+        model = TipDetector.from_checkpoint(checkpoint, threads=1)
     except Exception as exc:  # noqa: BLE001 - a benchmark reports what it could not run
         print(f"ToolTipNet skipped: cannot load {checkpoint}: {exc}")
         return None
@@ -262,7 +263,8 @@ def _calibration_model(args, folders: dict, results: dict, detector) -> None:
     1,000 realistic masks; stored beside the checkpoint's benchmark copy and plotted."""
     from tooltipnet.eval.calibration import auroc
 
-    pred, true, conf, ids = _run_detector(detector, folders["large-realistic"], "tooltipnet confidence")
+    pred, true, conf, ids = _run_detector(detector, folders["large-realistic"], "tooltipnet confidence",
+                                          limit=args.model_frames)
     fit, held = ids % 2 == 0, ids % 2 == 1
     answered = np.isfinite(pred[held]).all(axis=(1, 2)) & np.isfinite(conf[held]).all(axis=1)
     calib = fit_tip_calibration(conf[fit], pred[fit], true[fit], source={
@@ -298,7 +300,7 @@ def _calibration_model(args, folders: dict, results: dict, detector) -> None:
     plot_reliability(args.out / "reliability_tooltipnet.png",
                      {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t),
                       "calibrated (frame)": (cal_f, hit_f)},
-                     title="ToolTipNet heatmap confidence, realistic masks (held-out half)")
+                     title="ToolTipNet confidence, realistic masks (held-out half)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -309,6 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=150)
     ap.add_argument("--perturbations", type=int, default=3, help="consistency-confidence perturbations per mask")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--model-frames", type=int, default=None, help="ToolTipNet: only the first N masks of each set")
+    ap.add_argument("--model-pairs", type=int, default=150, help="ToolTipNet: two-instrument frames")
+    ap.add_argument("--no-split-rows", action="store_true", help="skip the '+split' rows")
     ap.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint (default: newest under runs/)")
     ap.add_argument("--only", choices=("all", "datasets", "calibration", "pairs"), default="all",
                     help="run one part (its figures replace that part in an existing bench_realistic.json)")
@@ -334,12 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in ("all", "datasets"):
         results["methods"] = {}
     with_split = dict(detectors)
-    for method, det in detectors.items():
+    for method, det in ([] if args.no_split_rows else detectors.items()):
         with_split[f"{method}+split"] = _through_splitter(det)
     for method, det in (with_split.items() if args.only in ("all", "datasets") else []):
         table = {}
         for key, folder in folders.items():
-            pred, true, conf, ids = _run_detector(det, folder, f"{method} {key}")
+            limit = args.model_frames if method.startswith("tooltipnet") else None
+            pred, true, conf, ids = _run_detector(det, folder, f"{method} {key}", limit=limit)
             table[key] = _summary(pred, true)
             answered = np.isfinite(pred).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1)
             if answered.any():
@@ -361,7 +367,8 @@ def main(argv: list[str] | None = None) -> int:
         for method, det in detectors.items():
             for realistic in (False, True):
                 key = f"{method}-{'realistic' if realistic else 'clean'}"
-                r = _pairs(args.pairs, 7, det, realistic, f"pairs {key}")
+                n_pairs = args.pairs if method == "svd" else min(args.pairs, args.model_pairs)
+                r = _pairs(n_pairs, 7, det, realistic, f"pairs {key}")
                 results["two_instruments"][key] = r
                 print(f"two instruments {key:18s} alone {r['accuracy_alone']:.3f} (through the splitter "
                       f"{r['accuracy_alone_pipeline']:.3f}) in pair {r['accuracy_in_pair']:.3f}; visible, "

@@ -255,7 +255,7 @@ def plot_reliability(path: str | Path, curves: dict[str, tuple[np.ndarray, np.nd
     ax.set_ylabel("share within the threshold")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.02)
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     ax_n.set_xlabel("confidence")

@@ -24,7 +24,7 @@ from the top-left corner, so the same scene gives the same ids. Shapes: label ma
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import cv2

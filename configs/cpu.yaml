@@ -17,6 +17,7 @@ model:
   refine_stride: 2
   refine_sigma: 1.5
   hint_sigma_px: 4.0
+  decode_radius: 3.0  # inference: coarse soft-argmax within 3 cells of the peak (sim test median 3.8 -> 3.3 px at epoch 2)
 data:
   flip_p: 0.5
   scale_p: 0.7

@@ -12,6 +12,7 @@ model:
   attention: true
   sigma: 2.0
   refine: false
+  decode_radius: 0.0  # the paper decodes by a global soft-argmax
 data:
   flip_p: 0.5
   scale_p: 0.5

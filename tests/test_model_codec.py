@@ -80,3 +80,16 @@ def test_off_image_and_missing_keypoints_have_zero_weight(codec):
 def test_input_size_must_divide_by_stride():
     with pytest.raises(ValueError):
         HeatmapCodec((161, 128), 4)
+
+
+def test_local_soft_argmax_keeps_the_stronger_of_two_modes(codec):
+    """Two peaks (both jaw tips in one map): the global expectation lands between them, the window on one."""
+    a, b = (30.3, 40.2), (120.6, 90.1)
+    ha, _ = codec.encode(np.array([[a, a]]))
+    hb, _ = codec.encode(np.array([[b, b]]))
+    logits = torch.from_numpy(np.log(0.6 * ha + 0.4 * hb + 1e-8))
+    between, _ = codec.soft_argmax(logits)
+    assert np.abs(between.numpy()[0, 0] - a).max() > 20
+    local, heat = codec.local_soft_argmax(logits, radius=4)
+    assert np.abs(local.numpy()[0, 0] - np.array(a)).max() < 0.05
+    assert torch.allclose(heat, codec.soft_argmax(logits)[1])  # the confidence map stays the global one

@@ -126,6 +126,25 @@ class HeatmapCodec:
         y = (prob.sum(3) * ys).sum(-1)
         return torch.stack([x, y], dim=-1), prob * self.peak_scale
 
+    def local_soft_argmax(self, logits: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`soft_argmax` restricted to the cells within ``radius`` cells (Chebyshev) of each map's argmax.
+
+        A map that hesitates between two places (both jaw tips, early in training) has its expectation between
+        them, on neither; the window keeps the stronger mode. The heatmap returned is the global one (its peak is
+        the confidence). ``radius <= 0``: the plain global soft-argmax."""
+        if radius <= 0:
+            return self.soft_argmax(logits)
+        n, k, h, w = logits.shape
+        idx = logits.flatten(2).argmax(-1)  # (N, K)
+        iy = torch.div(idx, w, rounding_mode="floor")
+        ix = idx - iy * w
+        rows = torch.arange(h, device=logits.device)[None, None, :, None]
+        cols = torch.arange(w, device=logits.device)[None, None, None, :]
+        valid = ((rows - iy[..., None, None]).abs() <= radius) & ((cols - ix[..., None, None]).abs() <= radius)
+        points, _ = self.soft_argmax(logits, valid)
+        _, heat = self.soft_argmax(logits)
+        return points, heat
+
     def decode(self, heatmaps: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps ``(N, K, h, w)`` -> keypoints ``(N, K, 2)`` in input pixels and confidence ``(N, K)`` in [0, 1].
 

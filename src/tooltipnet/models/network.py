@@ -54,6 +54,7 @@ class ModelConfig:
     refine_stride: int = 2
     refine_sigma: float = 1.5  # cells of the refiner's heatmap
     hint_sigma_px: float = 4.0  # the other tip's coarse position, drawn into the crop as a Gaussian
+    decode_radius: float = 3.0  # > 0: at inference the coarse soft-argmax looks only this many cells round the peak
 
     def __post_init__(self) -> None:
         self.frame_size = tuple(int(v) for v in self.frame_size)
@@ -292,7 +293,8 @@ class ToolTipNet(nn.Module):
         if self.attention is not None:
             gripper = F.avg_pool2d(x[:, GRIPPER_CHANNEL:GRIPPER_CHANNEL + 1], FUSION_STRIDE)
             fused = fused * self.attention(gripper)
-        coarse_in, heatmaps = self.codec.soft_argmax(self.head(fused).float())
+        radius = 0.0 if self.training else self.cfg.decode_radius
+        coarse_in, heatmaps = self.codec.local_soft_argmax(self.head(fused).float(), radius)
         coarse = self.to_frame(coarse_in)
         confidence = heatmaps.flatten(2).amax(-1).clamp(0.0, 1.0)
         out = {"heatmaps": heatmaps, "coarse": coarse, "confidence": confidence}

@@ -33,6 +33,10 @@ class _Group(TyperGroup):
             return super().invoke(ctx)
         except TooltipnetError as exc:
             raise fail(str(exc) or type(exc).__name__) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted: finished work is kept; commands that resume (simulate, train --resume) "
+                       "pick up from there", err=True)
+            raise typer.Exit(code=130) from None
         except OSError as exc:
             if exc.errno in (errno.ENOENT, errno.EACCES, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.ENOSPC):
                 where = f": {exc.filename}" if exc.filename else ""

@@ -2,36 +2,11 @@
 
 from __future__ import annotations
 
-import functools
 import json
 from pathlib import Path
 from typing import Optional
 
 import typer
-
-
-def _one_line_errors(command):
-    """Print a TooltipnetError (or a file error) as one ``error: ...`` line and exit 2.
-
-    The app-wide handler in cli/__init__.py raises a ``click.ClickException`` that typer >= 0.29 (which vendors its
-    own click) does not catch, so without this a traceback would show.
-    """
-
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        from tooltipnet.errors import TooltipnetError
-
-        try:
-            return command(*args, **kwargs)
-        except TooltipnetError as exc:
-            typer.echo(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", err=True)
-            raise typer.Exit(2) from None
-        except OSError as exc:
-            where = f": {exc.filename}" if exc.filename else ""
-            typer.echo(f"error: {exc.strerror or exc}{where}", err=True)
-            raise typer.Exit(2) from None
-
-    return wrapper
 
 
 def register_cmd(
@@ -340,8 +315,8 @@ def simulate_stereo_cmd(
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
-    app.command("register")(_one_line_errors(register_cmd))
-    app.command("triangulate")(_one_line_errors(triangulate_cmd))
-    app.command("track")(_one_line_errors(track_cmd))
-    app.command("simulate-sequence")(_one_line_errors(simulate_sequence_cmd))
-    app.command("simulate-stereo")(_one_line_errors(simulate_stereo_cmd))
+    app.command("register")(register_cmd)
+    app.command("triangulate")(triangulate_cmd)
+    app.command("track")(track_cmd)
+    app.command("simulate-sequence")(simulate_sequence_cmd)
+    app.command("simulate-stereo")(simulate_stereo_cmd)

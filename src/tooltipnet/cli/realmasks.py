@@ -3,31 +3,10 @@ instruments and find each one's tips) and ``calibrate`` (fit a confidence calibr
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 from typing import List, Optional
 
 import typer
-
-
-def _one_line_errors(command):
-    """Print a TooltipnetError (or an OS error on a named file) as one ``error: ...`` line and exit 2."""
-
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        from tooltipnet.errors import TooltipnetError
-
-        try:
-            return command(*args, **kwargs)
-        except TooltipnetError as exc:
-            typer.echo(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", err=True)
-            raise typer.Exit(2) from None
-        except OSError as exc:
-            where = f": {exc.filename}" if exc.filename else ""
-            typer.echo(f"error: {exc.strerror or exc}{where}", err=True)
-            raise typer.Exit(2) from None
-
-    return wrapper
 
 
 def _detector(checkpoint: Optional[Path]):
@@ -46,7 +25,6 @@ def _detector(checkpoint: Optional[Path]):
     return model.predict, f"tooltipnet:{checkpoint.name}"
 
 
-@_one_line_errors
 def flaws_sheet(
     out: Path = typer.Option(..., "--out", help="PNG to write."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A clean dataset folder to take masks from "
@@ -90,7 +68,6 @@ def flaws_sheet(
     typer.echo(f"wrote {out} ({len(masks)} masks, strength {strength})")
 
 
-@_one_line_errors
 def instruments(
     masks: List[Path] = typer.Argument(..., help="Mask files (any encoding tooltipnet reads)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint: a .ckpt or an "
@@ -130,7 +107,6 @@ def instruments(
         typer.echo(f"wrote {json_out}")
 
 
-@_one_line_errors
 def calibrate(
     dataset: Path = typer.Option(..., "--dataset", help="Held-out dataset folder (tooltipnet simulate)."),
     split: str = typer.Option("test", "--split", help="test, train or all."),

@@ -2,41 +2,12 @@
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 
-def _one_line_errors(command):
-    """Print a TooltipnetError as one ``error: ...`` line, exit 2.
-
-    The app's own handler (cli/__init__.py) raises a ``click.ClickException``, which typer >= 0.29 (it vendors its
-    own click) no longer catches, so a traceback would show; this keeps these commands clean until that is fixed.
-    """
-
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        from tooltipnet.errors import TooltipnetError
-
-        try:
-            return command(*args, **kwargs)
-        except TooltipnetError as exc:
-            typer.echo(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", err=True)
-            raise typer.Exit(2) from None
-        except OSError as exc:
-            where = f": {exc.filename}" if exc.filename else ""
-            typer.echo(f"error: {exc.strerror or exc}{where}", err=True)
-            raise typer.Exit(2) from None
-        except KeyboardInterrupt:
-            typer.echo("interrupted: finished samples are kept; rerun the same command to resume", err=True)
-            raise typer.Exit(130) from None
-
-    return wrapper
-
-
-@_one_line_errors
 def simulate(
     out: Path = typer.Option(..., "--out", help="Folder to write the dataset into (created)."),
     num: int = typer.Option(9915, "--num", help="Number of masks (the paper: 9,915)."),
@@ -63,7 +34,6 @@ def simulate(
     typer.echo(f"wrote {num} masks ({n_train} train / {n_test} test) to {out}; annotations: {path}")
 
 
-@_one_line_errors
 def show(
     folder: Path = typer.Argument(..., help="A dataset folder written by `tooltipnet simulate`."),
     out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: FOLDER/contact_sheet.png)."),

@@ -67,8 +67,8 @@ def main() -> None:
         tooltipnet(*train)
     train_min = (time.time() - t0) / 60
 
-    checkpoint = next((p for p in (args.run / "model.safetensors", args.run / "best.ckpt",
-                                   args.run / "checkpoints" / "best.ckpt") if p.exists()), None)
+    best = sorted((args.run / "checkpoints").glob("best-*.ckpt"))
+    checkpoint = best[-1] if best else None
     if checkpoint is None:
         sys.exit(f"no checkpoint in {args.run}")
     tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
@@ -83,11 +83,10 @@ def main() -> None:
 
 
 def _cell(report: dict, dataset: str, method: str) -> tuple[float, float] | None:
-    for cell in report["cells"]:
-        if cell["dataset"] == dataset and cell["method"] == method:
-            s = cell["summary"]
-            return s["rmse_mean"], s["accuracy"]
-    return None
+    result = report["results"].get(dataset, {}).get(method)
+    if result is None:
+        return None
+    return result["summary"]["rmse_mean"], result["summary"]["accuracy"]
 
 
 def print_table(sim: dict, real: dict, train_min: float | None) -> None:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -39,7 +40,8 @@ def register(app: typer.Typer) -> None:
                 ms = f"{cell.ms_per_frame:.1f}" if cell.ms_per_frame is not None else "-"
                 table.add_row(dataset, method, str(s.n_frames), f"{s.rmse_mean:.2f}", f"{s.rmse_median:.2f}",
                               f"{s.accuracy:.3f}", f"{s.coverage:.3f}", ms)
-        console = Console()
+        # Piped output gets rich's 80 columns, which wraps every cell of this table; give it room instead.
+        console = Console(width=None if sys.stdout.isatty() else 132)
         console.print(table)
         for what, path in result.files.items():
             console.print(f"{what}: {path}")

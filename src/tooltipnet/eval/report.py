@@ -142,7 +142,7 @@ def _num(x):
 
 
 def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-") or "x"
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.") or "x"
 
 
 def _f(x: float | None, digits: int) -> str:

@@ -139,3 +139,11 @@ def test_atomic_write_has_ordinary_permissions(tmp_path):
     finally:
         os.umask(umask)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+
+
+def test_ray_exit_distance_reaches_the_pixel_edges():
+    from tooltipnet.coords import ray_exit_distance
+
+    assert ray_exit_distance(np.array([5.0, 2.0]), np.array([1.0, 0.0]), (10, 5)) == pytest.approx(4.5)
+    assert ray_exit_distance(np.array([5.0, 2.0]), np.array([0.0, -1.0]), (10, 5)) == pytest.approx(2.5)
+    assert ray_exit_distance(np.array([5.0, 2.0]), np.array([0.0, 0.0]), (10, 5)) == np.inf

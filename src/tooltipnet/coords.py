@@ -43,3 +43,18 @@ def pixel_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Coordinates of every pixel centre of an image of ``size = (W, H)``: two (H, W) arrays ``x, y``."""
     w, h = size
     return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+
+
+def ray_exit_distance(start: np.ndarray, direction: np.ndarray, size: tuple[int, int]) -> float:
+    """How far along ``direction`` (2,) the ray from ``start`` (2,) leaves the image ``[-0.5, W - 0.5] x
+    [-0.5, H - 0.5]`` of ``size = (W, H)``, in units of ``direction``; ``inf`` where it never does."""
+    w, h = size
+    best = np.inf
+    for d, lo, hi, s in ((direction[0], -0.5, w - 0.5, start[0]), (direction[1], -0.5, h - 0.5, start[1])):
+        if abs(d) < 1e-12:
+            continue
+        for bound in (lo, hi):
+            t = (bound - s) / d
+            if t > 0:
+                best = min(best, t)
+    return float(best)

@@ -30,7 +30,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from tooltipnet.coords import inside_image
+from tooltipnet.coords import inside_image, ray_exit_distance
 from tooltipnet.errors import InputError
 from tooltipnet.labels import Part
 from tooltipnet.prediction import (
@@ -355,16 +355,8 @@ def _ridge_half_width(shape: tuple[int, int], pieces: list[_Piece]) -> float:
 
 
 def _half_line_length(start: np.ndarray, direction: np.ndarray, shape: tuple[int, int]) -> float:
-    h, w = shape
-    best = np.inf
-    for d, lo, hi, s in ((direction[0], -0.5, w - 0.5, start[0]), (direction[1], -0.5, h - 0.5, start[1])):
-        if abs(d) < 1e-9:
-            continue
-        for bound in (lo, hi):
-            t = (bound - s) / d
-            if t > 0:
-                best = min(best, t)
-    return float(best) if np.isfinite(best) else 0.0
+    t = ray_exit_distance(start, direction, (shape[1], shape[0]))
+    return t if np.isfinite(t) else 0.0
 
 
 def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], contacts, shape: tuple[int, int],

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from tooltipnet.coords import ray_exit_distance
 from tooltipnet.labels import Part
 
 # Part proportions relative to the shaft diameter (8.36 mm), from the LND reference sheet.
@@ -111,18 +112,8 @@ def drawn_instrument(
 
 def _border_entry(start: np.ndarray, direction: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Where the ray from ``start`` along ``direction`` leaves the image ``[-0.5, W-0.5] x [-0.5, H-0.5]``."""
-    width, height = size
-    best = np.inf
-    for d, lo, hi, s in ((direction[0], -0.5, width - 0.5, start[0]), (direction[1], -0.5, height - 0.5, start[1])):
-        if abs(d) < 1e-12:
-            continue
-        for bound in (lo, hi):
-            t = (bound - s) / d
-            if t > 0:
-                best = min(best, t)
-    if not np.isfinite(best):
-        return start.copy()
-    return start + direction * best
+    t = ray_exit_distance(start, direction, size)
+    return start.copy() if not np.isfinite(t) else start + direction * t
 
 
 def compose_instruments(label_maps: list[np.ndarray], depth_order: list[int] | None = None) -> np.ndarray:

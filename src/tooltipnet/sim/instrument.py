@@ -43,6 +43,7 @@ from typing import Sequence
 import numpy as np
 
 from tooltipnet.errors import InputError
+from tooltipnet.io.yamlfile import read_yaml_file
 from tooltipnet.labels import Jaw, Part
 from tooltipnet.sim import kinematics as kin
 from tooltipnet.sim.kinematics import JOINT_NAMES, Joint, JointChain, JointLimits
@@ -331,18 +332,10 @@ def _origin(value) -> np.ndarray:
 def load_instrument(yaml_path: str | Path) -> Instrument:
     """Load an instrument from its YAML description and the URDF it names. Raises :class:`InputError`."""
     import trimesh
-    import yaml
 
     yaml_path = Path(yaml_path)
     where = str(yaml_path)
-    try:
-        spec = yaml.safe_load(yaml_path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{where}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{where}: cannot read ({exc})") from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"{where}: malformed YAML ({' '.join(str(exc).split())})") from None
+    spec = read_yaml_file(yaml_path)
     if not isinstance(spec, dict):
         raise InputError(f"{where}: expected a mapping with urdf, joints, parts, jaws, tips")
     for key in ("urdf", "joints", "parts", "tips"):

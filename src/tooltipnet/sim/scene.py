@@ -124,17 +124,10 @@ class SceneConfig:
         """Read a YAML or JSON file of SceneConfig fields (any subset; the rest keep their defaults)."""
         from pathlib import Path
 
-        import yaml
+        from tooltipnet.io.yamlfile import read_yaml_file
 
         path = Path(path)
-        try:
-            values = yaml.safe_load(path.read_text()) or {}
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: cannot read ({exc})") from None
-        except yaml.YAMLError as exc:
-            raise InputError(f"{path}: malformed YAML ({' '.join(str(exc).split())})") from None
+        values = read_yaml_file(path) or {}
         return cls.from_dict(values, str(path))
 
 

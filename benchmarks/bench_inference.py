@@ -83,6 +83,12 @@ def main() -> None:
     results: dict[str, dict[int, float]] = {}
     results["bundled, PyTorch"] = {b: ms_per_mask(lambda c: detector.predict_batch(c, batch_size=b), masks, b,
                                                   args.reps) for b in (1, 32)}
+    fp32 = np.stack([p.tips for p in detector.predict_batch(masks, batch_size=32)])
+    detector.precision = "bf16"
+    results["bundled, PyTorch, bf16 autocast"] = {
+        b: ms_per_mask(lambda c: detector.predict_batch(c, batch_size=b), masks, b, args.reps) for b in (1, 32)}
+    bf16 = np.stack([p.tips for p in detector.predict_batch(masks, batch_size=32)])
+    detector.precision = "32"
     with tempfile.TemporaryDirectory() as tmp:
         run = onnx_runner(detector, Path(tmp) / "model.onnx", args.threads)
         results["bundled, onnxruntime"] = {b: ms_per_mask(run, masks, b, args.reps) for b in (1, 32)}
@@ -99,7 +105,10 @@ def main() -> None:
     for name, r in results.items():
         print(f"| {name} | {r[1]:.1f} | {r[32]:.1f} |")
     ref = results["paper preset (HRNet-w32, 512x640), PyTorch"]
-    for name in ("bundled, PyTorch", "bundled, onnxruntime"):
+    shift = np.linalg.norm(bf16 - fp32, axis=-1)
+    print(f"bf16 autocast moves the tips by {np.median(shift):.3f} px median, {shift.max():.3f} px max "
+          f"(against float32, {len(masks)} masks)")
+    for name in ("bundled, PyTorch", "bundled, PyTorch, bf16 autocast", "bundled, onnxruntime"):
         r = results[name]
         print(f"paper / {name}: {ref[1] / r[1]:.0f}x at batch 1, {ref[32] / r[32]:.0f}x at batch 32")
 

@@ -126,7 +126,7 @@ def _tooltipnet_detector(checkpoint: Path):
 
     try:
         # One thread: on a shared 2-core machine two threads beside a training run made it ~50x slower.
-        model = TipDetector.from_checkpoint(checkpoint, threads=1)
+        model = TipDetector.from_checkpoint(checkpoint, threads=1, calibrated=False)  # it fits its own map
     except Exception as exc:  # noqa: BLE001 - a benchmark reports what it could not run
         print(f"ToolTipNet skipped: cannot load {checkpoint}: {exc}")
         return None

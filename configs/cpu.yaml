@@ -1,4 +1,4 @@
-# The CPU preset: trains in about an hour on 2 cores and is more accurate than the paper's preset.
+# The CPU preset: trains within 2 hours on 2 cores (wall-time schedule below).
 # Two stages: a resnet18 heatmap network on the 640x512 mask averaged down 4x to 160x128 (area averaging keeps
 # every edge's position as a coverage fraction), then a small CNN on a 64x64 full-resolution crop around each
 # coarse tip that places it to sub-pixel precision. See docs/bench-model.md for the comparison behind it.
@@ -27,7 +27,7 @@ data:
   num_workers: 1
 train:
   epochs: 20
-  time_budget_min: 85  # on a busy shared machine the schedule follows wall time and ends annealed at the budget
+  time_budget_min: 110  # the schedule follows wall time and ends annealed at the budget (machine speed drifts 2x)
   batch_size: 32
   lr: 1.0e-3
   min_lr: 1.0e-6
@@ -35,6 +35,8 @@ train:
   precision: bf16-mixed
   channels_last: true
   threads: 2
+  tip_order: axis  # map 0 = the tip right of the wrist->gripper axis (training/module.py); 'best' let open jaws collapse
+  order_margin_px: 4.0
   coord_weight: 0.1
   heatmap_weight: 100.0
   refine_coord_weight: 0.1

@@ -171,3 +171,36 @@ def test_predict_and_export_commands(trained, tmp_path):
     cv2.imwrite(str(photo), np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8))
     bad = _cli("predict", str(photo), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o3"), "--no-progress")
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "photo.png" in bad.stderr
+
+
+def test_a_calibration_beside_the_weights_is_applied_and_travels_with_export(trained, masks, tmp_path):
+    from tooltipnet.eval.calibration import Calibrator, TipCalibration, calibration_path
+    from tooltipnet.prediction import LOW_CONFIDENCE
+
+    base, data, ckpt = trained
+    export_weights(TipDetector.from_checkpoint(ckpt), tmp_path / "m")
+    raw = TipDetector.from_checkpoint(tmp_path / "m").predict_batch(masks)
+    assert (tmp_path / "m" / "model.calibration.json").is_file() is False
+    # A map that squares the raw confidence (monotone, easy to check); frame map: a constant 0.2.
+    knots = np.linspace(0, 1, 21)
+    calib = TipCalibration(Calibrator("isotonic", knots.tolist(), (knots**2).tolist()),
+                           Calibrator("isotonic", [0.0, 1.0], [0.2, 0.2]))
+    calib.save(calibration_path(tmp_path / "m"))
+    detector = TipDetector.from_checkpoint(tmp_path / "m")
+    assert detector.calibration is not None
+    for p, q in zip(raw, detector.predict_batch(masks)):
+        assert np.allclose(q.tips, p.tips) and np.allclose(q.confidence, p.confidence**2, atol=2e-3)
+    uncal = TipDetector.from_checkpoint(tmp_path / "m", calibrated=False)
+    assert np.allclose(uncal.predict(masks[0]).confidence, raw[0].confidence)
+    # Exported again, the calibration goes along.
+    export_weights(detector, tmp_path / "again")
+    assert TipCalibration.load(tmp_path / "again" / "model.calibration.json").to_dict() == calib.to_dict()
+    # A frame threshold above the calibrated frame confidence turns every answer into "no tip".
+    detector.min_frame_confidence = 0.5
+    assert all(p.status == LOW_CONFIDENCE and not p.answered for p in detector.predict_batch(masks))
+    # The command line refuses a threshold without a calibration, in one line.
+    one = sorted((data / "masks").glob("*.png"))[0]
+    bad = _cli("predict", str(one), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o"), "--no-progress",
+               "--min-confidence", "0.5")
+    assert bad.returncode == 2 and "needs a calibrated model" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1

@@ -60,3 +60,20 @@ def test_flaws_sheet_from_a_dataset_folder(tmp_path):
     assert sheet is not None and sheet.shape[1] == 2 * (2 * 320 + 2 + 6)
     bad = runner.invoke(app, ["flaws-sheet", "--out", str(out), "--dataset", str(tmp_path)])
     assert bad.exit_code == 2 and "no masks" in bad.output
+
+
+def test_calibrate_confidence_on_a_folder_of_masks_with_their_truth(tmp_path):
+    from tooltipnet.eval.calibration import TipCalibration
+    from tooltipnet.training.synthetic import write_synthetic_dataset
+
+    data = write_synthetic_dataset(tmp_path / "d", 12, seed=5, size=(128, 128))
+    out = tmp_path / "svd.calibration.json"
+    r = runner.invoke(app, ["calibrate-confidence", "--masks", str(data / "masks"), "--truth",
+                            str(data / "annotations.json"), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    calib = TipCalibration.load(out)
+    assert calib.tip.n > 0 and (tmp_path / "svd.calibration.png").is_file()
+    p = calib.tip(np.linspace(0, 1, 11))
+    assert np.all(np.diff(p) >= -1e-12) and np.all((p >= 0) & (p <= 1))  # a probability, monotone in the raw score
+    both = runner.invoke(app, ["calibrate-confidence", "--masks", str(data / "masks"), "--dataset", str(data)])
+    assert both.exit_code == 2 and "give --dataset DIR, or --masks DIR with --truth FILE" in both.output

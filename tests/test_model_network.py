@@ -7,7 +7,7 @@ import torch
 from tooltipnet.errors import InputError
 from tooltipnet.models.network import FUSED_STRIDES, ModelConfig, ToolTipNet
 from tooltipnet.training.config import load_config
-from tooltipnet.training.module import coarse_loss
+from tooltipnet.training.module import axis_order, coarse_loss
 
 TINY = dict(backbone="resnet10t", frame_size=(128, 128), coarse_downsample=2, neck_channels=16, head_channels=16,
             refine_crop=32, refine_channels=(8, 16, 32), hint_sigma_px=2.0)
@@ -67,6 +67,57 @@ def test_loss_does_not_depend_on_the_order_of_the_true_tips():
     t = tips.flip(1)
     fixed = 0.1 * (out["coarse"] - t).abs().mean((1, 2))
     assert not torch.allclose(fixed, 0.1 * (out["coarse"] - tips).abs().mean((1, 2)))
+
+
+def _instrument(size=128, mirror=False):
+    """One parts image ``(1, 3, S, S)``: shaft from the left edge, wrist, then an open gripper whose two jaws end
+    at known tips, upper jaw at (100, 40), lower jaw at (100, 88) (y points down)."""
+    import cv2
+
+    labels = np.zeros((size, size), np.uint8)
+    labels[58:70, 0:50] = 1
+    labels[58:70, 50:64] = 2
+    cv2.fillConvexPoly(labels, np.array([[64, 58], [64, 64], [100, 40], [100, 36]], np.int32), 3)
+    cv2.fillConvexPoly(labels, np.array([[64, 64], [64, 70], [100, 92], [100, 88]], np.int32), 3)
+    tips = np.array([[100.0, 40.0], [100.0, 88.0]])
+    if mirror:  # a vertical mirror turns left of the axis into right of it
+        labels = labels[::-1].copy()
+        tips[:, 1] = size - 1 - tips[:, 1]
+    parts = torch.stack([torch.from_numpy(labels == p) for p in (1, 2, 3)])[None].float()
+    return parts, torch.from_numpy(tips)[None].float()
+
+
+def test_axis_order_names_the_tip_left_of_the_instrument_axis():
+    parts, tips = _instrument()
+    # The axis points +x (wrist to gripper); with y down, right of it on screen is down: the lower jaw's tip
+    # (index 1), so the rule swaps.
+    swap, decided = axis_order(parts, tips, margin_px=4.0)
+    assert decided.item() and swap.item()
+    swap_r, decided_r = axis_order(parts, tips.flip(1), margin_px=4.0)
+    assert decided_r.item() and not swap_r.item()  # the same tip is chosen whatever the order of the truth
+    m_parts, m_tips = _instrument(mirror=True)
+    swap_m, _ = axis_order(m_parts, m_tips, margin_px=4.0)
+    assert not swap_m.item()  # mirrored, tip 0 lies below the axis, on its right: no swap
+    # Closed jaws (both tips within the margin across the axis) and a frame without a gripper decide nothing.
+    closed = torch.tensor([[[100.0, 63.0], [101.0, 65.0]]])
+    assert not axis_order(parts, closed, margin_px=4.0)[1].item()
+    no_gripper = parts.clone()
+    no_gripper[:, 2] = 0
+    assert not axis_order(no_gripper, tips, margin_px=4.0)[1].item()
+
+
+def test_axis_order_fixes_the_pairing_the_loss_uses():
+    torch.manual_seed(2)
+    net = ToolTipNet(ModelConfig(**TINY))
+    parts, tips = _instrument()
+    out = net(parts)
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    order = axis_order(parts, tips, 4.0)
+    fixed, which = coarse_loss(out, tips, valid, net, 0.1, 100.0, order)
+    flipped, which_f = coarse_loss(out, tips.flip(1), valid, net, 0.1, 100.0, axis_order(parts, tips.flip(1), 4.0))
+    assert torch.allclose(fixed, flipped) and which.item() and not which_f.item()
+    best, _ = coarse_loss(out, tips, valid, net, 0.1, 100.0)
+    assert (fixed >= best - 1e-6).all()  # the rule may choose the worse pairing; "best" never does
 
 
 def test_configs_build(tmp_path):

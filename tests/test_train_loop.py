@@ -125,3 +125,24 @@ def test_train_kill_and_resume(tmp_path):
     assert list((run / "checkpoints").glob("best-*.ckpt"))
     metrics = (run / "logs" / "csv" / "version_0" / "metrics.csv").read_text()
     assert "val/rmse" in metrics
+
+
+def test_init_from_starts_every_weight_from_a_trained_model(tmp_path):
+    from tooltipnet.models.detector import TipDetector
+    from tooltipnet.models.export import export_weights
+    from tooltipnet.training.run import init_from_model
+
+    cfg = load_config(TINY)
+    torch.manual_seed(3)
+    trained = _module(cfg)
+    export_weights(TipDetector(trained.net, threads=None, fuse=False), tmp_path / "model")
+    torch.manual_seed(4)
+    fresh = _module(cfg)
+    key = "head.1.weight"
+    assert not torch.equal(fresh.net.state_dict()[key], trained.net.state_dict()[key])
+    init_from_model(fresh.net, str(tmp_path / "model"))
+    for name, tensor in trained.net.state_dict().items():
+        assert torch.equal(fresh.net.state_dict()[name], tensor), name
+    other = load_config(TINY, ["model.neck_channels=8"])
+    with pytest.raises(InputError, match="does not fit this model"):
+        init_from_model(_module(other).net, str(tmp_path / "model"))

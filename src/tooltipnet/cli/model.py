@@ -42,12 +42,16 @@ def register(app: typer.Typer) -> None:
                                     "writing a no-answer row."),
         threads: int = typer.Option(2, "--threads", min=1, help="CPU threads."),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+        min_confidence: Optional[float] = typer.Option(None, "--min-confidence", min=0.0, max=1.0,
+                                                       help="Answer 'no tip' where the calibrated chance of both "
+                                                       "tips within 10 px is lower (e.g. 0.5)."),
     ) -> None:
-        """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask."""
+        """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a
+        calibrated confidence per tip when the model carries a calibration (the bundled one does)."""
         from tooltipnet.models.predict import predict_files
 
         summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
-                                progress)
+                                progress, min_confidence)
         typer.echo(summary)
 
     @app.command()

@@ -9,8 +9,8 @@ from typing import List, Optional
 import typer
 
 
-def _detector(checkpoint: Optional[Path]):
-    """The SVD baseline, or ToolTipNet from a checkpoint."""
+def _detector(checkpoint: Optional[Path], calibrated: bool = True):
+    """The SVD baseline, or ToolTipNet from a checkpoint (``calibrated=False``: its raw confidence)."""
     if checkpoint is None:
         from tooltipnet.baseline.svd import detect_tips_svd
 
@@ -21,7 +21,7 @@ def _detector(checkpoint: Optional[Path]):
         raise InputError(f"--checkpoint {checkpoint}: no such file or folder")
     from tooltipnet.models.detector import TipDetector
 
-    model = TipDetector.from_checkpoint(checkpoint)
+    model = TipDetector.from_checkpoint(checkpoint, calibrated=calibrated)
     return model.predict, f"tooltipnet:{checkpoint.name}"
 
 
@@ -108,7 +108,11 @@ def instruments(
 
 
 def calibrate(
-    dataset: Path = typer.Option(..., "--dataset", help="Held-out dataset folder (tooltipnet simulate)."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="Held-out dataset folder (tooltipnet simulate)."),
+    masks: Optional[Path] = typer.Option(None, "--masks", help="Or: a folder of your own held-out masks (any "
+                                         "encoding), with --truth."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="True tips of --masks (COCO .json, SurgPose .yaml "
+                                         "or .csv)."),
     split: str = typer.Option("test", "--split", help="test, train or all."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint to calibrate "
                                               "(default: the SVD baseline with its consistency confidence)."),
@@ -136,19 +140,27 @@ def calibrate(
         svd_shape_confidence,
         tip_hits,
     )
-    from tooltipnet.eval.truth import load_dataset_dir
+    from tooltipnet.eval.truth import load_dataset_dir, load_mask_folder
 
     if confidence not in ("shape", "consistency"):
         raise InputError(f"--confidence {confidence!r}: choose shape or consistency")
-    detector, name = _detector(checkpoint)
+    detector, name = _detector(checkpoint, calibrated=False)  # the map is fitted to the raw confidence
     if checkpoint is None:
         name = f"svd+{confidence}"
-    truth = load_dataset_dir(dataset, split, limit=limit)
-    if not truth.frames:
-        raise InputError(f"--dataset {dataset}: no frames in split {split!r}")
+    if (dataset is None) == (masks is None) or (masks is None) != (truth is None):
+        raise InputError("give --dataset DIR, or --masks DIR with --truth FILE")
+    if dataset is not None:
+        held_out = load_dataset_dir(dataset, split, limit=limit)
+        where = f"--dataset {dataset}: no frames in split {split!r}"
+    else:
+        held_out = load_mask_folder(masks, truth, limit=limit)
+        where = f"--masks {masks}: no mask with true tips in {truth}"
+        dataset = masks
+    if not held_out.frames:
+        raise InputError(where)
     preds, trues, confs = [], [], []
-    for k, frame in enumerate(tqdm(truth.frames, desc="calibrate", unit="mask")):
-        labels, _ = truth.read_labels(frame)
+    for k, frame in enumerate(tqdm(held_out.frames, desc="calibrate", unit="mask")):
+        labels, _ = held_out.read_labels(frame)
         p = detector(labels)
         if checkpoint is None and p.answered:
             p = svd_shape_confidence(labels, p) if confidence == "shape" else \

@@ -317,8 +317,11 @@ class TipCalibration:
 
 
 def calibration_path(checkpoint: str | Path) -> Path:
-    """Where the calibration of a checkpoint lives: ``model.ckpt`` -> ``model.calibration.json`` beside it."""
+    """Where the calibration of a checkpoint lives: ``best.ckpt`` -> ``best.calibration.json`` beside it; an
+    exported folder keeps it beside its weights (``DIR/model.calibration.json``)."""
     checkpoint = Path(checkpoint)
+    if checkpoint.is_dir():
+        checkpoint = checkpoint / "model.safetensors"
     return checkpoint.with_name(checkpoint.stem + ".calibration.json")
 
 

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from tooltipnet.coords import resize_points
+from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
 from tooltipnet.models.network import ModelConfig, ToolTipNet
@@ -34,6 +35,7 @@ from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
 #: Where the bundled CPU-preset weights live inside the package.
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
 WEIGHTS_NAME = "model.safetensors"
+PRECISIONS = ("32", "bf16")
 CONFIG_NAME = "model.json"
 
 
@@ -78,8 +80,19 @@ def _read_json(path: Path) -> dict:
 class TipDetector:
     """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads)."""
 
-    def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True):
+    def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True,
+                 calibration: "TipCalibration | None" = None, min_frame_confidence: float | None = None,
+                 precision: str = "32"):
+        if precision not in PRECISIONS:
+            raise InputError(f"precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
         self.net = net.eval()
+        #: "bf16": the convolutions run under bfloat16 autocast (AMX/AVX512-BF16 CPUs), decoding stays float32.
+        self.precision = precision
+        #: Maps the raw confidence (heatmap peaks) to P(tip within 10 px), fitted on held-out masks by
+        #: ``tooltipnet calibrate-confidence``; None: predictions carry the raw confidence.
+        self.calibration = calibration
+        #: With a calibration: frames whose calibrated frame confidence falls below this answer "no tip".
+        self.min_frame_confidence = min_frame_confidence
         self.original_net = self.net  # unfused: what export writes, so the weights load into a fresh ToolTipNet
         self.config: ModelConfig = net.cfg
         self.meta = dict(meta or {})
@@ -129,12 +142,24 @@ class TipDetector:
         return cls(net, meta, threads, fuse)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, threads: int | None = 2, fuse: bool = True) -> "TipDetector":
+    def from_checkpoint(cls, path: str | Path, threads: int | None = 2, fuse: bool = True,
+                        calibrated: bool = True) -> "TipDetector":
         """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
-        ``.json`` beside it, or a Lightning ``.ckpt`` of a training run."""
+        ``.json`` beside it, or a Lightning ``.ckpt`` of a training run. A confidence calibration beside the
+        weights (``<name>.calibration.json``) is applied unless ``calibrated=False``."""
+        from tooltipnet.eval.calibration import TipCalibration, calibration_path
+
+        detector = cls._load(Path(path), threads, fuse)
+        calib = calibration_path(path)
+        if calibrated and calib.is_file():
+            detector.calibration = TipCalibration.load(calib)
+            detector.meta["calibration"] = str(calib)
+        return detector
+
+    @classmethod
+    def _load(cls, path: Path, threads: int | None, fuse: bool) -> "TipDetector":
         from tooltipnet.models.weights import read_state_dict
 
-        path = Path(path)
         if path.is_dir():
             path = path / WEIGHTS_NAME
         if not path.exists():
@@ -163,13 +188,13 @@ class TipDetector:
     load = from_checkpoint
 
     @classmethod
-    def pretrained(cls, threads: int | None = 2) -> "TipDetector":
+    def pretrained(cls, threads: int | None = 2, calibrated: bool = True) -> "TipDetector":
         """The CPU-preset weights bundled with the package (``tooltipnet/assets/model/``)."""
         weights = ASSET_DIR / WEIGHTS_NAME
         if not weights.is_file():
             raise TooltipnetError(f"no bundled model weights in {ASSET_DIR} (this build ships none yet); train one "
                                   f"with 'tooltipnet train --config configs/cpu.yaml' and pass --checkpoint")
-        return cls.from_checkpoint(weights, threads)
+        return cls.from_checkpoint(weights, threads, calibrated=calibrated)
 
     # -- inference ------------------------------------------------------------------------------------------------
     def parts_tensor(self, labels: np.ndarray) -> torch.Tensor:
@@ -184,7 +209,8 @@ class TipDetector:
     def run(self, parts: torch.Tensor) -> dict[str, np.ndarray]:
         """The raw network on a batch ``(B, 3, H, W)`` at frame size -> numpy ``tips``, ``coarse`` ``(B, 2, 2)``
         and ``confidence`` ``(B, 2)``, frame pixels."""
-        out = self.net(parts.contiguous(memory_format=torch.channels_last))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = self.net(parts.contiguous(memory_format=torch.channels_last))
         conf = out["confidence"]
         if "refine_heatmaps" in out:
             refine_peak = out["refine_heatmaps"].flatten(2).amax(-1).clamp(0, 1)
@@ -210,7 +236,10 @@ class TipDetector:
             out = self.run(torch.stack(tensors))
             for j, (i, size) in enumerate(todo):
                 tips = resize_points(out["tips"][j], self.config.frame_size, size)
-                results[i] = TipPrediction(tips, np.clip(out["confidence"][j], 0.0, 1.0), OK)
+                pred = TipPrediction(tips, np.clip(out["confidence"][j], 0.0, 1.0), OK)
+                if self.calibration is not None:
+                    pred = calibrate_prediction(pred, self.calibration, self.min_frame_confidence)
+                results[i] = pred
             todo.clear(), tensors.clear()
 
         for i, labels in enumerate(masks):

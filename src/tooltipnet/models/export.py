@@ -23,7 +23,8 @@ ONNX_OPSET = 17
 
 
 def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None = None) -> Path:
-    """Write ``out_dir/model.safetensors`` and ``out_dir/model.json``; returns the weights path."""
+    """Write ``out_dir/model.safetensors`` and ``out_dir/model.json`` (and the detector's confidence calibration,
+    ``model.calibration.json``, when it has one); returns the weights path."""
     from safetensors.torch import save_file
 
     out_dir = Path(out_dir)
@@ -39,7 +40,12 @@ def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None
         "pixel_convention": "x right, y down; origin at the centre of the top-left pixel (tooltipnet.coords)",
         "meta": {**detector.meta, **(meta or {})},
     }
+    doc["meta"].pop("calibration", None)  # a path on the exporting machine; the file itself travels below
     write_text_atomic(out_dir / CONFIG_NAME, json.dumps(doc, indent=1, default=str))
+    if detector.calibration is not None:
+        from tooltipnet.eval.calibration import calibration_path
+
+        detector.calibration.save(calibration_path(weights))
     return weights
 
 

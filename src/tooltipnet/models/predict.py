@@ -48,9 +48,10 @@ def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
 
 def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str | Path | None = None,
                   overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
-                  threads: int = 2, progress: bool = True) -> str:
+                  threads: int = 2, progress: bool = True, min_confidence: float | None = None) -> str:
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
-    Returns a one-line summary."""
+    ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
+    (status ``low_confidence``); needs a calibrated model. Returns a one-line summary."""
     from tqdm import tqdm
 
     from tooltipnet.io.keypoints import keypoints_from_predictions, write_keypoints
@@ -59,6 +60,11 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     files = collect_mask_files(inputs)
     detector = TipDetector.pretrained(threads) if checkpoint is None else TipDetector.from_checkpoint(checkpoint,
                                                                                                        threads)
+    if min_confidence is not None:
+        if detector.calibration is None:
+            raise InputError("--min-confidence needs a calibrated model (no <name>.calibration.json beside the "
+                             "weights; fit one with 'tooltipnet calibrate-confidence')")
+        detector.min_frame_confidence = float(min_confidence)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictions: list[TipPrediction] = []

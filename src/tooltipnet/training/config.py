@@ -33,6 +33,9 @@ class DataConfig:
     limit_train: int = 0  # 0: all; else the first N training masks (tests, pilots)
 
 
+TIP_ORDERS = ("axis", "best")
+
+
 @dataclass
 class TrainConfig:
     epochs: int = 20
@@ -51,6 +54,9 @@ class TrainConfig:
     refine_jitter_px: float = 6.0  # std of the crop-centre offset from the true tip during training
     refine_jitter_max_px: float = 24.0
     pretrained: str = ""  # local backbone weights file; empty: training from scratch
+    init_from: str = ""  # a whole trained tooltipnet model (export folder, .safetensors, .ckpt, "bundled"): fine-tune it
+    tip_order: str = "axis"  # "axis": channel 0 is the tip right of the wrist->gripper axis; "best": either pairing
+    order_margin_px: float = 4.0  # "axis": tips closer than this across the axis fall back to the better pairing
     grad_clip: float = 5.0
     val_every: int = 1
     log_every: int = 20
@@ -130,6 +136,8 @@ def config_from_dict(raw: dict, where: str = "config") -> Config:
         seed = int(seed)
     except (TypeError, ValueError):
         raise InputError(f"{where}: seed must be an integer, not {seed!r}") from None
+    if parts["train"].tip_order not in TIP_ORDERS:
+        raise InputError(f"{where}: train.tip_order {parts['train'].tip_order!r}: choose one of {', '.join(TIP_ORDERS)}")
     return Config(parts["model"], parts["data"], parts["train"], seed)
 
 

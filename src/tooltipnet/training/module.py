@@ -1,7 +1,18 @@
 """The LightningModule: loss, optimiser, schedule and validation metrics around the plain :class:`ToolTipNet`.
 
-Loss (shapes: ``B`` images, ``K = 2`` tips), computed for both pairings of predicted to true tips, the smaller per
-image kept (one gripper label cannot tell the jaws apart; a fixed pairing teaches the network the tips' average):
+Loss (shapes: ``B`` images, ``K = 2`` tips). One gripper label cannot tell the jaws apart, so a pairing of
+predicted to true tips fixed by jaw teaches the network the tips' average. Two ways out (``train.tip_order``):
+
+* ``best``: the loss of both pairings, the smaller per image kept. Each map may then stand for either tip, and on
+  open jaws both maps learn to peak on the same, more salient one (measured: two thirds of the sim test frames
+  over 10 px with the first CPU model were such collapses).
+* ``axis`` (default): a rule the mask itself decides. Map 0 is the tip lying further right of the axis from the
+  wrist's centroid to the gripper's, as seen in the image (x right, y down), map 1 the other, so each map has
+  one answer. Where the two tips
+  are within ``order_margin_px`` of each other across the axis (closed jaws, jaws seen edge-on) the rule would
+  flip at random, and the better pairing is kept instead.
+
+Terms:
 
 * coarse: ``coord_weight * L1(coarse tips, true)`` (frame pixels) ``+ heatmap_weight * MSE(heatmaps, Gaussians)``;
 * refiner: the same with its own weights, on crops centred on jittered true tips; the crops are built around
@@ -18,29 +29,67 @@ import numpy as np
 import torch
 
 from tooltipnet.errors import TooltipnetError
+from tooltipnet.labels import INSTRUMENT_PARTS, Part
 from tooltipnet.eval.metrics import frame_rmse, summarize
 from tooltipnet.models.codec import heatmap_mse
-from tooltipnet.models.network import ToolTipNet
+from tooltipnet.models.network import GRIPPER_CHANNEL, ToolTipNet
 from tooltipnet.training.config import Config, config_from_dict
 from tooltipnet.training.data import labels_to_parts
 
 
+def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``axis`` tip order of :mod:`this module <tooltipnet.training.module>`: ``parts (B, 3, H, W)``, ``tips
+    (B, 2, 2)`` frame pixels -> ``swap (B,)`` (True: tip 1 is the right one) and ``decided (B,)`` (False: the
+    rule does not apply, no gripper or wrist/shaft to give the axis, or the tips within ``margin_px`` across it)."""
+    b, _, h, w = parts.shape
+    p = parts.float()
+    ys = torch.arange(h, dtype=p.dtype, device=p.device)
+    xs = torch.arange(w, dtype=p.dtype, device=p.device)
+
+    def centroid(channel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (B, H, W) -> (B, 2), (B,)
+        mass = channel.sum((1, 2))
+        cx = (channel.sum(1) * xs).sum(-1) / mass.clamp_min(1e-6)
+        cy = (channel.sum(2) * ys).sum(-1) / mass.clamp_min(1e-6)
+        return torch.stack([cx, cy], -1), mass
+
+    gripper, g_mass = centroid(p[:, GRIPPER_CHANNEL])
+    wrist, w_mass = centroid(p[:, INSTRUMENT_PARTS.index(Part.WRIST)])
+    shaft, _ = centroid(p[:, INSTRUMENT_PARTS.index(Part.SHAFT)])
+    base = torch.where((w_mass > 0)[:, None], wrist, shaft)
+    axis = gripper - base
+    length = axis.norm(dim=-1)
+    unit = axis / length.clamp_min(1e-6)[:, None]
+    rel = tips.float() - gripper[:, None, :]
+    # z of axis x (tip - gripper centroid): with y pointing down, positive is to the right of the axis on screen.
+    right = unit[:, None, 0] * rel[..., 1] - unit[:, None, 1] * rel[..., 0]  # (B, 2)
+    swap = right[:, 1] > right[:, 0]
+    decided = (g_mass > 0) & (length > 1.0) & ((right[:, 0] - right[:, 1]).abs() >= margin_px)
+    return swap, decided
+
+
 def coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: ToolTipNet, coord_weight: float,
-                heatmap_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-image coarse loss ``(B,)`` with the better pairing, and the chosen pairing ``(B,)`` (True: swapped)."""
+                heatmap_weight: float, order: tuple[torch.Tensor, torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-image coarse loss ``(B,)`` and the pairing used ``(B,)`` (True: swapped): the better of the two, or
+    ``order = (swap, decided)`` from :func:`axis_order` where it decided."""
     d = float(net.cfg.coarse_downsample)
     tips_in = (tips + 0.5) / d - 0.5  # frame -> backbone-input pixels (coords.resize_points)
     losses = []
-    for order in ((0, 1), (1, 0)):
-        t = tips[:, order]
-        v = valid[:, order].float()
+    for pairing in ((0, 1), (1, 0)):
+        t = tips[:, pairing]
+        v = valid[:, pairing].float()
         l1 = ((out["coarse"] - t).abs().sum(-1) * v).sum(-1) / 4.0  # mean over K*D elements
-        target = net.codec.encode_torch(tips_in[:, order])
+        target = net.codec.encode_torch(tips_in[:, pairing])
         mse = heatmap_mse(out["heatmaps"], target).mean(-1)
         losses.append(coord_weight * l1 + heatmap_weight * mse)
     stacked = torch.stack(losses, 0)
-    best, which = stacked.min(0)
-    return best, which.bool()
+    _, which = stacked.min(0)
+    which = which.bool()
+    if order is not None:
+        swap, decided = order
+        which = torch.where(decided, swap, which)
+    chosen = torch.where(which, stacked[1], stacked[0])
+    return chosen, which
 
 
 def refine_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, centres: torch.Tensor, net: ToolTipNet,
@@ -93,9 +142,12 @@ class TipNetModule(L.LightningModule):
             centres = self._jittered(tips)
             others = self._jittered(tips).flip(1)
         out = self.net(parts, centres, others)
-        loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight)
+        order = axis_order(parts, tips, t.order_margin_px) if t.tip_order == "axis" else None
+        loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight, order)
         loss = loss_c.mean()
         logs = {"train/loss_coarse": loss_c.mean()}
+        if order is not None:
+            logs["train/axis_order_share"] = order[1].float().mean()
         if self.net.refiner is not None:
             loss_r = refine_loss(out, tips, valid, centres, self.net, t.refine_coord_weight, t.refine_heatmap_weight)
             loss = loss + loss_r.mean()

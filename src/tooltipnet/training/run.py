@@ -63,6 +63,22 @@ def _setup_logging(out: Path) -> None:
         log.addHandler(logging.StreamHandler())
 
 
+def init_from_model(net, source: str) -> str:
+    """Copy a trained tooltipnet model's weights into ``net`` (same shape); ``"bundled"`` names the package's
+    own. Returns where they came from; :class:`InputError` when they do not fit."""
+    from tooltipnet.models.detector import ASSET_DIR, TipDetector
+
+    path = ASSET_DIR if source == "bundled" else Path(source)
+    trained = TipDetector.from_checkpoint(path, threads=None, fuse=False).original_net
+    theirs, ours = trained.state_dict(), net.state_dict()
+    wrong = sorted(k for k in ours if k not in theirs or theirs[k].shape != ours[k].shape)
+    if wrong:
+        raise InputError(f"train.init_from {source}: its {trained.cfg.backbone} network does not fit this model's "
+                         f"({len(wrong)} tensors differ, e.g. {wrong[0]}); use the same model section")
+    net.load_state_dict(theirs)
+    return str(path)
+
+
 def resolve_config(out: Path, config_path: str | None, overrides: Sequence[str], resume: bool) -> Config:
     """The run's config: read back from ``RUN/config.yaml`` on ``--resume``, else from the file and overrides."""
     stored = out / "config.yaml"
@@ -115,7 +131,10 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
         missing = module.net.load_backbone_weights(t.pretrained)
         log.info("backbone weights from %s (%d backbone tensors left at their initialisation)", t.pretrained,
                  len(missing))
-    elif not resume:
+    if t.init_from and not resume:
+        source = init_from_model(module.net, t.init_from)
+        log.info("fine-tuning: every network weight starts from %s", source)
+    elif not t.pretrained and not resume:
         log.info("training from scratch: no pretrained backbone file given (train.pretrained)")
     log.info("model %s, frame %s, backbone input %s, refiner %s; %d parameters", config.model.backbone,
              config.model.frame_size, config.model.input_size, config.model.refine,

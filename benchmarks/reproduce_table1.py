@@ -6,7 +6,9 @@
    (1,000 masks seed 1, 96 masks seed 2) and a realistic training supplement (3,000 masks seed 3) that stands in
    for the paper's 266 real training masks; every step resumes where a killed run stopped;
 2. trains the CPU preset (configs/cpu.yaml) on the mixture, resuming a run folder that exists;
-3. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
+3. fits the confidence calibration of the best checkpoint on a held-out realistic set (1,000 masks seed 79;
+   ``<best>.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
+4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
 
 The simulated test rows count the frames whose two tips lie inside the image (the paper's frames each show one
 instrument with two tips); frames with a tip past the border are reported apart, as the share a method answers.
@@ -31,6 +33,7 @@ DATASETS = {  # name: (num, seed, realistic)
     "realistic1000": (1000, 1, True),
     "realistic96": (96, 2, True),
     "realistic_train3000": (3000, 3, True),
+    "realistic_calib1000": (1000, 79, True),  # held out: fits the confidence calibration shipped with the model
 }
 
 
@@ -71,6 +74,8 @@ def main() -> None:
     checkpoint = best[-1] if best else None
     if checkpoint is None:
         sys.exit(f"no checkpoint in {args.run}")
+    tooltipnet("calibrate-confidence", "--checkpoint", str(checkpoint), "--dataset",
+               str(args.data_root / "realistic_calib1000"), "--split", "all")
     tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
                "--dataset", f"sim={args.data_root / 'sim9915'}", "--split", "test", "--tips-inside",
                "--no-progress")

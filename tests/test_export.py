@@ -194,7 +194,8 @@ def test_a_calibration_beside_the_weights_is_applied_and_travels_with_export(tra
     assert np.allclose(uncal.predict(masks[0]).confidence, raw[0].confidence)
     # Exported again, the calibration goes along.
     export_weights(detector, tmp_path / "again")
-    assert TipCalibration.load(tmp_path / "again" / "model.calibration.json").to_dict() == calib.to_dict()
+    again = (tmp_path / "again" / "model.calibration.json").read_text()
+    assert again == (tmp_path / "m" / "model.calibration.json").read_text()
     # A frame threshold above the calibrated frame confidence turns every answer into "no tip".
     detector.min_frame_confidence = 0.5
     assert all(p.status == LOW_CONFIDENCE and not p.answered for p in detector.predict_batch(masks))

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from tooltipnet.coords import resize_points
-from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction
+from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, calibration_path
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
 from tooltipnet.models.network import ModelConfig, ToolTipNet
@@ -35,8 +35,8 @@ from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
 #: Where the bundled CPU-preset weights live inside the package.
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
 WEIGHTS_NAME = "model.safetensors"
-PRECISIONS = ("32", "bf16")
 CONFIG_NAME = "model.json"
+PRECISIONS = ("32", "bf16")  # TipDetector.precision
 
 
 def check_labels(labels: np.ndarray, where: str = "mask") -> np.ndarray:
@@ -81,7 +81,7 @@ class TipDetector:
     """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads)."""
 
     def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True,
-                 calibration: "TipCalibration | None" = None, min_frame_confidence: float | None = None,
+                 calibration: TipCalibration | None = None, min_frame_confidence: float | None = None,
                  precision: str = "32"):
         if precision not in PRECISIONS:
             raise InputError(f"precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
@@ -147,8 +147,6 @@ class TipDetector:
         """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
         ``.json`` beside it, or a Lightning ``.ckpt`` of a training run. A confidence calibration beside the
         weights (``<name>.calibration.json``) is applied unless ``calibrated=False``."""
-        from tooltipnet.eval.calibration import TipCalibration, calibration_path
-
         detector = cls._load(Path(path), threads, fuse)
         calib = calibration_path(path)
         if calibrated and calib.is_file():

@@ -54,7 +54,7 @@ class TrainConfig:
     refine_jitter_px: float = 6.0  # std of the crop-centre offset from the true tip during training
     refine_jitter_max_px: float = 24.0
     pretrained: str = ""  # local backbone weights file; empty: training from scratch
-    init_from: str = ""  # a whole trained tooltipnet model (export folder, .safetensors, .ckpt, "bundled"): fine-tune it
+    init_from: str = ""  # fine-tune: a whole trained model (export folder, .safetensors, .ckpt or "bundled")
     tip_order: str = "axis"  # "axis": channel 0 is the tip right of the wrist->gripper axis; "best": either pairing
     order_margin_px: float = 4.0  # "axis": tips closer than this across the axis fall back to the better pairing
     grad_clip: float = 5.0
@@ -137,7 +137,8 @@ def config_from_dict(raw: dict, where: str = "config") -> Config:
     except (TypeError, ValueError):
         raise InputError(f"{where}: seed must be an integer, not {seed!r}") from None
     if parts["train"].tip_order not in TIP_ORDERS:
-        raise InputError(f"{where}: train.tip_order {parts['train'].tip_order!r}: choose one of {', '.join(TIP_ORDERS)}")
+        raise InputError(f"{where}: train.tip_order {parts['train'].tip_order!r}: choose one of "
+                         f"{', '.join(TIP_ORDERS)}")
     return Config(parts["model"], parts["data"], parts["train"], seed)
 
 

@@ -4,13 +4,12 @@ Loss (shapes: ``B`` images, ``K = 2`` tips). One gripper label cannot tell the j
 predicted to true tips fixed by jaw teaches the network the tips' average. Two ways out (``train.tip_order``):
 
 * ``best``: the loss of both pairings, the smaller per image kept. Each map may then stand for either tip, and on
-  open jaws both maps learn to peak on the same, more salient one (measured: two thirds of the sim test frames
-  over 10 px with the first CPU model were such collapses).
+  open jaws both maps may peak on the same, more salient one (with the first CPU model, two thirds of the sim
+  test frames over 10 px had both predictions on one tip; many of them are masks that do not show the other).
 * ``axis`` (default): a rule the mask itself decides. Map 0 is the tip lying further right of the axis from the
   wrist's centroid to the gripper's, as seen in the image (x right, y down), map 1 the other, so each map has
-  one answer. Where the two tips
-  are within ``order_margin_px`` of each other across the axis (closed jaws, jaws seen edge-on) the rule would
-  flip at random, and the better pairing is kept instead.
+  one answer. Where the two tips are within ``order_margin_px`` of each other across the axis (closed jaws, jaws
+  seen edge-on) the rule would flip at random, and the better pairing is kept instead.
 
 Terms:
 
@@ -29,8 +28,8 @@ import numpy as np
 import torch
 
 from tooltipnet.errors import TooltipnetError
-from tooltipnet.labels import INSTRUMENT_PARTS, Part
 from tooltipnet.eval.metrics import frame_rmse, summarize
+from tooltipnet.labels import INSTRUMENT_PARTS, Part
 from tooltipnet.models.codec import heatmap_mse
 from tooltipnet.models.network import GRIPPER_CHANNEL, ToolTipNet
 from tooltipnet.training.config import Config, config_from_dict

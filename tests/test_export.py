@@ -205,3 +205,22 @@ def test_a_calibration_beside_the_weights_is_applied_and_travels_with_export(tra
                "--min-confidence", "0.5")
     assert bad.returncode == 2 and "needs a calibrated model" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_predict_in_bf16_agrees_with_float32(trained, tmp_path):
+    base, data, ckpt = trained
+    one = sorted((data / "masks").glob("*.png"))[:3]
+    rows = {}
+    for precision in ("32", "bf16"):
+        r = _cli("predict", *map(str, one), "--checkpoint", str(ckpt), "--out", str(tmp_path / precision),
+                 "--no-progress", "--precision", precision)
+        assert r.returncode == 0, r.stderr[-800:]
+        from tooltipnet.io.keypoints import read_keypoints
+
+        rows[precision] = read_keypoints(tmp_path / precision / "predictions.csv").tips
+    # On this barely trained model some heatmaps have two near-equal peaks, which bf16 may swap; most tips agree.
+    shift = np.linalg.norm(rows["bf16"] - rows["32"], axis=-1)
+    assert np.isfinite(rows["bf16"]).all() and np.median(shift) < 0.5
+    bad = _cli("predict", str(one[0]), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"), "--no-progress",
+               "--precision", "fp8")
+    assert bad.returncode == 2 and "--precision 'fp8'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -45,13 +45,15 @@ def register(app: typer.Typer) -> None:
         min_confidence: Optional[float] = typer.Option(None, "--min-confidence", min=0.0, max=1.0,
                                                        help="Answer 'no tip' where the calibrated chance of both "
                                                        "tips within 10 px is lower (e.g. 0.5)."),
+        precision: str = typer.Option("32", "--precision", help="32, or bf16 (autocast; faster on CPUs with bf16 "
+                                      "units, tips move by ~0.02 px median)."),
     ) -> None:
         """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a
         calibrated confidence per tip when the model carries a calibration (the bundled one does)."""
         from tooltipnet.models.predict import predict_files
 
         summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
-                                progress, min_confidence)
+                                progress, min_confidence, precision)
         typer.echo(summary)
 
     @app.command()

@@ -48,10 +48,16 @@ def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
 
 def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str | Path | None = None,
                   overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
-                  threads: int = 2, progress: bool = True, min_confidence: float | None = None) -> str:
+                  threads: int = 2, progress: bool = True, min_confidence: float | None = None,
+                  precision: str = "32") -> str:
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
-    (status ``low_confidence``); needs a calibrated model. Returns a one-line summary."""
+    (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
+    CPUs with bf16 units (``TipDetector.precision``). Returns a one-line summary."""
+    from tooltipnet.models.detector import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise InputError(f"--precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
     from tqdm import tqdm
 
     from tooltipnet.io.keypoints import keypoints_from_predictions, write_keypoints
@@ -65,6 +71,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
             raise InputError("--min-confidence needs a calibrated model (no <name>.calibration.json beside the "
                              "weights; fit one with 'tooltipnet calibrate-confidence')")
         detector.min_frame_confidence = float(min_confidence)
+    detector.precision = precision
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictions: list[TipPrediction] = []

@@ -199,10 +199,46 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
     }
 
 
+def _held_out_calibration(label: str, raw: np.ndarray, pred: np.ndarray, true: np.ndarray, fit: np.ndarray,
+                          held: np.ndarray, answered: np.ndarray, thresholds: list[float], key_format: str,
+                          source: dict):
+    """Fit a calibration of ``raw`` confidences ``(N, 2)`` on the ``fit`` frames, measure it on the ``held`` ones
+    (``answered``: which held frames count) and print the row. Returns the calibration, the row, and the curves
+    of its reliability plot."""
+    from tooltipnet.eval.calibration import auroc
+
+    calib = fit_tip_calibration(raw[fit], pred[fit], true[fit], source=source)
+    hit_t = tip_hits(pred[held], true[held])[answered].ravel()
+    hit_f = frame_hits(pred[held], true[held])[answered]
+    raw_t, raw_f = raw[held][answered].ravel(), frame_raw_confidence(raw[held][answered])
+    cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
+    frame_conf_held = np.full(held.sum(), np.nan)
+    frame_conf_held[answered] = cal_f
+    curve = selective_curve(frame_conf_held, frame_rmse(pred[held], true[held]), thresholds=np.array(thresholds))
+    row = {
+        "tip_auroc": auroc(raw_t, hit_t), "frame_auroc": auroc(raw_f, hit_f),
+        "tip_ece_raw": expected_calibration_error(raw_t, hit_t),
+        "tip_ece_calibrated": expected_calibration_error(cal_t, hit_t),
+        "frame_ece_raw": expected_calibration_error(raw_f, hit_f),
+        "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
+        "selective": {f"{t:{key_format}}": {"coverage": float(c), "accuracy_answered": float(a)}
+                      for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
+    }
+    print(f"{label} confidence (held-out {int(answered.sum())} answered frames): AUROC tip "
+          f"{row['tip_auroc']:.3f} frame {row['frame_auroc']:.3f}; tip ECE raw {row['tip_ece_raw']:.3f} -> "
+          f"calibrated {row['tip_ece_calibrated']:.3f}; frame ECE raw {row['frame_ece_raw']:.3f} -> "
+          f"{row['frame_ece_calibrated']:.3f}")
+    for t, sel in row["selective"].items():
+        print(f"  answer if calibrated frame conf >= {t}: coverage {sel['coverage']:.3f} "
+              f"accuracy(answered) {sel['accuracy_answered']:.3f}")
+    curves = {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t), "calibrated (frame)": (cal_f, hit_f)}
+    return calib, row, curves
+
+
 def _calibration(args, folders: dict, results: dict) -> None:
     """Raw confidences for the SVD baseline (jaw shape; consistency under mild flaws), each calibrated on the even
     ids of the 1,000 realistic masks and measured on the odd ids; the shape confidence is stored and plotted."""
-    from tooltipnet.eval.calibration import auroc, consistency_confidence, svd_shape_confidence
+    from tooltipnet.eval.calibration import consistency_confidence, svd_shape_confidence
 
     truth = load_dataset_dir(folders["large-realistic"], split="all")
     preds, trues, ids, raws = [], [], [], {"shape": [], "consistency": []}
@@ -219,87 +255,33 @@ def _calibration(args, folders: dict, results: dict) -> None:
     pred, true, ids = np.array(preds), np.array(trues), np.array(ids)
     fit, held = ids % 2 == 0, ids % 2 == 1
     answered = np.isfinite(pred[held]).all(axis=(1, 2))
-    hit_t = tip_hits(pred[held], true[held])[answered].ravel()
-    hit_f = frame_hits(pred[held], true[held])[answered]
     results["calibration_svd"] = {"n_fit_frames": int(fit.sum()), "n_held_frames": int(held.sum()),
                                   "held_answered": int(answered.sum())}
     for name, raw in raws.items():
-        raw = np.array(raw)
-        calib = fit_tip_calibration(raw[fit], pred[fit], true[fit], source={
-            "detector": f"svd+{name}", "dataset": str(folders["large-realistic"]), "fitted_on": "even ids"})
-        raw_t, raw_f = raw[held][answered].ravel(), frame_raw_confidence(raw[held][answered])
-        cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
-        frame_conf_held = np.full(held.sum(), np.nan)
-        frame_conf_held[answered] = cal_f
-        curve = selective_curve(frame_conf_held, frame_rmse(pred[held], true[held]),
-                                thresholds=np.array([0.0, 0.2, 0.3, 0.4, 0.5, 0.6]))
-        row = {
-            "tip_auroc": auroc(raw_t, hit_t), "frame_auroc": auroc(raw_f, hit_f),
-            "tip_ece_raw": expected_calibration_error(raw_t, hit_t),
-            "tip_ece_calibrated": expected_calibration_error(cal_t, hit_t),
-            "frame_ece_raw": expected_calibration_error(raw_f, hit_f),
-            "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
-            "selective": {f"{t:.1f}": {"coverage": float(c), "accuracy_answered": float(a)}
-                          for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
-        }
+        calib, row, curves = _held_out_calibration(
+            f"svd {name}", np.array(raw), pred, true, fit, held, answered, [0.0, 0.2, 0.3, 0.4, 0.5, 0.6], ".1f",
+            {"detector": f"svd+{name}", "dataset": str(folders["large-realistic"]), "fitted_on": "even ids"})
         results["calibration_svd"][name] = row
-        print(f"svd {name} confidence (held-out {int(answered.sum())} answered frames): AUROC tip "
-              f"{row['tip_auroc']:.3f} frame {row['frame_auroc']:.3f}; tip ECE raw {row['tip_ece_raw']:.3f} -> "
-              f"calibrated {row['tip_ece_calibrated']:.3f}; frame ECE raw {row['frame_ece_raw']:.3f} -> "
-              f"{row['frame_ece_calibrated']:.3f}")
-        for t, sel in row["selective"].items():
-            print(f"  answer if calibrated frame conf >= {t}: coverage {sel['coverage']:.3f} "
-                  f"accuracy(answered) {sel['accuracy_answered']:.3f}")
         if name == "shape":
             calib.save(args.out / "svd.calibration.json")
-            plot_reliability(args.out / "reliability_svd.png",
-                             {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t),
-                              "calibrated (frame)": (cal_f, hit_f)},
+            plot_reliability(args.out / "reliability_svd.png", curves,
                              title="SVD jaw-shape confidence, realistic masks (held-out half)")
 
 
 def _calibration_model(args, folders: dict, results: dict, detector) -> None:
     """ToolTipNet's own raw confidence (its heatmap), calibrated on even ids and measured on odd ids of the
     1,000 realistic masks; stored beside the checkpoint's benchmark copy and plotted."""
-    from tooltipnet.eval.calibration import auroc
-
     pred, true, conf, ids = _run_detector(detector, folders["large-realistic"], "tooltipnet confidence",
                                           limit=args.model_frames)
     fit, held = ids % 2 == 0, ids % 2 == 1
     answered = np.isfinite(pred[held]).all(axis=(1, 2)) & np.isfinite(conf[held]).all(axis=1)
-    calib = fit_tip_calibration(conf[fit], pred[fit], true[fit], source={
-        "detector": f"tooltipnet:{results.get('checkpoint')}", "dataset": str(folders["large-realistic"]),
-        "fitted_on": "even ids"})
+    calib, row, curves = _held_out_calibration(
+        "tooltipnet", conf, pred, true, fit, held, answered, [0.0, 0.5, 0.7, 0.8, 0.9, 0.95], ".2f",
+        {"detector": f"tooltipnet:{results.get('checkpoint')}", "dataset": str(folders["large-realistic"]),
+         "fitted_on": "even ids"})
     calib.save(args.out / "tooltipnet.calibration.json")
-    hit_t = tip_hits(pred[held], true[held])[answered].ravel()
-    hit_f = frame_hits(pred[held], true[held])[answered]
-    raw_t, raw_f = conf[held][answered].ravel(), frame_raw_confidence(conf[held][answered])
-    cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
-    frame_conf_held = np.full(held.sum(), np.nan)
-    frame_conf_held[answered] = cal_f
-    curve = selective_curve(frame_conf_held, frame_rmse(pred[held], true[held]),
-                            thresholds=np.array([0.0, 0.5, 0.7, 0.8, 0.9, 0.95]))
-    row = {
-        "n_held_answered": int(answered.sum()),
-        "tip_auroc": auroc(raw_t, hit_t), "frame_auroc": auroc(raw_f, hit_f),
-        "tip_ece_raw": expected_calibration_error(raw_t, hit_t),
-        "tip_ece_calibrated": expected_calibration_error(cal_t, hit_t),
-        "frame_ece_raw": expected_calibration_error(raw_f, hit_f),
-        "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
-        "selective": {f"{t:.2f}": {"coverage": float(c), "accuracy_answered": float(a)}
-                      for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
-    }
-    results["calibration_tooltipnet"] = row
-    print(f"tooltipnet confidence (held-out {row['n_held_answered']} answered frames): AUROC tip "
-          f"{row['tip_auroc']:.3f} frame {row['frame_auroc']:.3f}; tip ECE raw {row['tip_ece_raw']:.3f} -> "
-          f"{row['tip_ece_calibrated']:.3f}; frame ECE raw {row['frame_ece_raw']:.3f} -> "
-          f"{row['frame_ece_calibrated']:.3f}")
-    for t, sel in row["selective"].items():
-        print(f"  answer if calibrated frame conf >= {t}: coverage {sel['coverage']:.3f} "
-              f"accuracy(answered) {sel['accuracy_answered']:.3f}")
-    plot_reliability(args.out / "reliability_tooltipnet.png",
-                     {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t),
-                      "calibrated (frame)": (cal_f, hit_f)},
+    results["calibration_tooltipnet"] = {"n_held_answered": int(answered.sum()), **row}
+    plot_reliability(args.out / "reliability_tooltipnet.png", curves,
                      title="ToolTipNet confidence, realistic masks (held-out half)")
 
 

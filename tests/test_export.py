@@ -22,12 +22,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A tiny model trained for a few steps through the real training entry point (a Lightning .ckpt)."""
+    """A tiny model trained for a few steps through the real training entry point (a Lightning .ckpt); with the
+    training-only jaw head, as the bundled model has, so export and inference are shown to ignore it."""
     from tooltipnet.training.run import train
 
     base = tmp_path_factory.mktemp("export")
     data = write_synthetic_dataset(base / "data", 24, seed=4, size=(128, 128))
-    best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], base / "run", ["train.epochs=1"], progress=False)
+    best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], base / "run", ["train.epochs=1", "model.jaw_head=true"],
+                 progress=False)
     return base, data, best
 
 
@@ -208,17 +210,18 @@ def test_a_calibration_beside_the_weights_is_applied_and_travels_with_export(tra
 
 
 def test_predict_in_bf16_agrees_with_float32(trained, tmp_path):
+    """On the bundled (trained) model: a barely trained one has flat heatmaps whose near-equal peaks bf16 may
+    swap, which says nothing about the autocast path."""
     base, data, ckpt = trained
-    one = sorted((data / "masks").glob("*.png"))[:3]
+    one = sorted((ASSET_DIR.parent / "samples" / "clean" / "masks").glob("*.png"))[:4]
     rows = {}
     for precision in ("32", "bf16"):
-        r = _cli("predict", *map(str, one), "--checkpoint", str(ckpt), "--out", str(tmp_path / precision),
-                 "--no-progress", "--precision", precision)
+        r = _cli("predict", *map(str, one), "--out", str(tmp_path / precision), "--no-progress",
+                 "--precision", precision)
         assert r.returncode == 0, r.stderr[-800:]
         from tooltipnet.io.keypoints import read_keypoints
 
         rows[precision] = read_keypoints(tmp_path / precision / "predictions.csv").tips
-    # On this barely trained model some heatmaps have two near-equal peaks, which bf16 may swap; most tips agree.
     shift = np.linalg.norm(rows["bf16"] - rows["32"], axis=-1)
     assert np.isfinite(rows["bf16"]).all() and np.median(shift) < 0.5
     bad = _cli("predict", str(one[0]), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"), "--no-progress",

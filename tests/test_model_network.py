@@ -7,7 +7,7 @@ import torch
 from tooltipnet.errors import InputError
 from tooltipnet.models.network import FUSED_STRIDES, ModelConfig, ToolTipNet
 from tooltipnet.training.config import load_config
-from tooltipnet.training.module import axis_order, coarse_loss
+from tooltipnet.training.module import axis_order, coarse_loss, jaw_loss
 
 TINY = dict(backbone="resnet10t", frame_size=(128, 128), coarse_downsample=2, neck_channels=16, head_channels=16,
             refine_crop=32, refine_channels=(8, 16, 32), hint_sigma_px=2.0)
@@ -118,6 +118,29 @@ def test_axis_order_fixes_the_pairing_the_loss_uses():
     assert torch.allclose(fixed, flipped) and which.item() and not which_f.item()
     best, _ = coarse_loss(out, tips, valid, net, 0.1, 100.0)
     assert (fixed >= best - 1e-6).all()  # the rule may choose the worse pairing; "best" never does
+
+
+def test_jaw_head_and_its_loss():
+    """The jaw head answers in training only; its loss ignores which jaw is called 1, falls as the logits match
+    the jaws, and is zero for a mask without a jaw map."""
+    torch.manual_seed(3)
+    net = ToolTipNet(ModelConfig(**TINY, jaw_head=True))
+    parts = _parts()
+    out = net.train()(parts)
+    cell = TINY["coarse_downsample"] * 4
+    assert out["jaw_logits"].shape == (2, 2, 128 // cell, 128 // cell)
+    assert "jaw_logits" not in net.eval()(parts)
+    jaws = torch.zeros(2, 128, 128, dtype=torch.uint8)
+    jaws[:, 40:56, 64:96] = 1
+    jaws[:, 56:64, 64:100] = 2
+    has = torch.tensor([True, False])
+    swapped = torch.where(jaws > 0, 3 - jaws, jaws)
+    a, b = jaw_loss(out["jaw_logits"], jaws, has, cell), jaw_loss(out["jaw_logits"], swapped, has, cell)
+    assert torch.allclose(a, b) and a[1] == 0 and a[0] > 0
+    coverage = torch.nn.functional.avg_pool2d(torch.stack([(jaws == 1), (jaws == 2)], 1).float(), cell)
+    good = torch.logit(coverage.clamp(0.01, 0.99))
+    assert (jaw_loss(good, jaws, has, cell)[0] < jaw_loss(torch.zeros_like(good), jaws, has, cell)[0])
+    assert torch.allclose(jaw_loss(good.flip(1), jaws, has, cell), jaw_loss(good, jaws, has, cell))
 
 
 def test_configs_build(tmp_path):

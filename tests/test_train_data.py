@@ -135,3 +135,35 @@ def test_bad_folders(tmp_path):
     (folder / "split.json").write_text(json.dumps({"train": [0]}))
     with pytest.raises(InputError, match="no 'test' split"):
         load_samples(folder, "test")
+
+
+def test_jaw_map_moves_with_the_labels(tmp_path):
+    """With jaws=True the simulator's jaw map goes through the same resize, flip and scale as the labels, so the
+    jaw pixels stay the gripper pixels; a folder without jaw maps yields zeros and has_jaws False."""
+    (tmp_path / "masks").mkdir(), (tmp_path / "jaws").mkdir()
+    labels = np.zeros((96, 128), np.uint8)
+    labels[40:52, 20:60] = Part.WRIST
+    labels[38:46, 60:90] = Part.GRIPPER
+    labels[46:56, 60:84] = Part.GRIPPER
+    jaws = np.where(labels == Part.GRIPPER, 1, 0).astype(np.uint8)
+    jaws[46:56, 60:84] = 2
+    cv2.imwrite(str(tmp_path / "masks" / "0.png"), labels)
+    cv2.imwrite(str(tmp_path / "jaws" / "0.png"), jaws)
+    from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
+
+    write_coco(tmp_path / "annotations.json",
+               [AnnotatedImage("masks/0.png", 128, 96, [TipInstance(np.array([[89.0, 40.0], [83.0, 55.0]]))])])
+    samples = load_samples(tmp_path)
+    assert samples[0].jaws == tmp_path / "jaws" / "0.png"
+    ds = TipDataset(samples * 12, (256, 192), DataConfig(flip_p=0.5, scale_p=1.0), augment=True, seed=5,
+                    jaws=True)
+    for i in range(12):
+        item = ds[i]
+        lab, jaw = item["labels"].numpy(), item["jaws"].numpy()
+        assert item["has_jaws"] and np.array_equal(jaw > 0, lab == Part.GRIPPER)
+        assert (jaw == 1).sum() > 0 and (jaw == 2).sum() > 0
+    (tmp_path / "jaws" / "0.png").unlink()
+    (tmp_path / "jaws").rmdir()
+    item = TipDataset(load_samples(tmp_path), (128, 96), jaws=True)[0]
+    assert not item["has_jaws"] and not item["jaws"].any()
+    assert "jaws" not in TipDataset(load_samples(tmp_path), (128, 96))[0]

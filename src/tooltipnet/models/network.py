@@ -55,6 +55,7 @@ class ModelConfig:
     refine_sigma: float = 1.5  # cells of the refiner's heatmap
     hint_sigma_px: float = 4.0  # the other tip's coarse position, drawn into the crop as a Gaussian
     decode_radius: float = 3.0  # > 0: at inference the coarse soft-argmax looks only this many cells round the peak
+    jaw_head: bool = False  # training only: a 1x1 conv on the fused features predicts each jaw's coverage
 
     def __post_init__(self) -> None:
         self.frame_size = tuple(int(v) for v in self.frame_size)
@@ -227,6 +228,7 @@ class ToolTipNet(nn.Module):
     """Part mask ``(B, 3, H, W)`` at ``frame_size`` -> dict of
 
     * ``heatmaps`` ``(B, K, h, w)`` coarse heatmaps, ``coarse`` ``(B, K, 2)`` their soft-argmax in frame pixels,
+    * ``jaw_logits`` ``(B, 2, h, w)`` (training with ``jaw_head`` only): logits of each jaw's coverage of a cell,
     * ``refine_heatmaps`` ``(B, K, c, c)`` and ``tips`` ``(B, K, 2)``: the refined tips (= ``coarse`` without a
       refiner), ``confidence`` ``(B, K)`` the coarse heatmap peak clipped to [0, 1].
 
@@ -264,6 +266,10 @@ class ToolTipNet(nn.Module):
                                   nn.Conv2d(cfg.head_channels, NUM_TIPS, 1))
         self.codec = HeatmapCodec(cfg.input_size, FUSION_STRIDE, cfg.sigma)
         self.refiner = TipRefiner(cfg) if cfg.refine else None
+        # Auxiliary target where the simulator knows which gripper pixel is which jaw: a jaw pointing at the camera
+        # hides its tip inside the gripper silhouette, and the heatmaps alone never learned where (see
+        # training/module.py, jaw_loss). Not computed at inference, so exports and latency are unchanged.
+        self.jaw_head = nn.Conv2d(cfg.neck_channels, NUM_TIPS, 1) if cfg.jaw_head else None
 
     def load_backbone_weights(self, path: str) -> list[str]:
         """Load ImageNet (or other) backbone weights from a local ``.safetensors``/``.pth`` file; returns the keys
@@ -298,6 +304,8 @@ class ToolTipNet(nn.Module):
         coarse = self.to_frame(coarse_in)
         confidence = heatmaps.flatten(2).amax(-1).clamp(0.0, 1.0)
         out = {"heatmaps": heatmaps, "coarse": coarse, "confidence": confidence}
+        if self.jaw_head is not None and self.training:
+            out["jaw_logits"] = self.jaw_head(fused).float()  # (B, 2, h, w) at the fused stride
         if self.refiner is None:
             out["tips"] = coarse
             return out

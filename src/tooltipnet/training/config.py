@@ -57,6 +57,7 @@ class TrainConfig:
     init_from: str = ""  # fine-tune: a whole trained model (export folder, .safetensors, .ckpt or "bundled")
     tip_order: str = "axis"  # "axis": channel 0 is the tip right of the wrist->gripper axis; "best": either pairing
     order_margin_px: float = 4.0  # "axis": tips closer than this across the axis fall back to the better pairing
+    jaw_weight: float = 1.0  # model.jaw_head: weight of the jaw-coverage loss (training/module.py)
     grad_clip: float = 5.0
     val_every: int = 1
     log_every: int = 20

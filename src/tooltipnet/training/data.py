@@ -39,12 +39,14 @@ KEYPOINT_SUFFIXES = (".json", ".csv", ".yaml", ".yml")
 
 @dataclass(frozen=True)
 class Sample:
-    """One training mask: its file, the two tips ``(2, 2)`` in the file's pixels and its size ``(W, H)``."""
+    """One training mask: its file, the two tips ``(2, 2)`` in the file's pixels and its size ``(W, H)``;
+    ``jaws``: the simulator's jaw map (0 none, 1 jaw 1, 2 jaw 2 per pixel) where the folder has one."""
 
     path: Path
     tips: np.ndarray
     size: tuple[int, int] | None
     source: str  # "sim" or "real"
+    jaws: Path | None = None
 
 
 def _read_split(folder: Path) -> dict[str, list[int]] | None:
@@ -70,11 +72,14 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
         images = [im for im in images if im.image_id in wanted]
     elif split not in ("train", "all"):
         images = []
+    jaw_dir = folder / "jaws"
+    has_jaws = jaw_dir.is_dir()
     out = []
     for im in images:
         if not im.instances:
             continue
-        out.append(Sample(folder / im.file_name, im.tips.copy(), (im.width, im.height), "sim"))
+        jaws = jaw_dir / Path(im.file_name).name if has_jaws else None
+        out.append(Sample(folder / im.file_name, im.tips.copy(), (im.width, im.height), "sim", jaws))
     return out
 
 
@@ -165,15 +170,18 @@ def build_augmentation(cfg: DataConfig, seed: int | None = None):
 
 
 class TipDataset(Dataset):
-    """Samples -> ``{"labels": (H, W) uint8, "tips": (2, 2) float32, "valid": (2,) bool}`` at the frame size.
+    """Samples -> ``{"labels": (H, W) uint8, "tips": (2, 2) float32, "valid": (2,) bool}`` at the frame size,
+    plus ``"jaws": (H, W) uint8`` and ``"has_jaws": bool`` when built with ``jaws=True`` (the jaw map moves with
+    the labels through resize and augmentation; zeros and ``has_jaws`` False where a sample has none).
 
     ``valid`` marks labelled tips. A tip past the frame edge stays valid: the coarse soft-argmax is pulled to the
     nearest edge, and the refiner's crop reaches past the edge (zero padding) to place it.
     """
 
     def __init__(self, samples: Sequence[Sample], frame_size: tuple[int, int], cfg: DataConfig | None = None,
-                 augment: bool = False, seed: int = 0):
+                 augment: bool = False, seed: int = 0, jaws: bool = False):
         self.samples = list(samples)
+        self.jaws = jaws
         self.frame_size = tuple(frame_size)
         self.cfg = cfg or DataConfig()
         self.augment = augment
@@ -211,17 +219,39 @@ class TipDataset(Dataset):
         if s.size is not None and (labels.shape[1], labels.shape[0]) != tuple(s.size):
             raise InputError(f"{s.path}: mask is {labels.shape[1]}x{labels.shape[0]}, annotations say "
                              f"{s.size[0]}x{s.size[1]}")
+        jaws = self._read_jaws(s, labels.shape) if self.jaws else None
+        has_jaws = jaws is not None
         labels, tips = to_frame(labels, s.tips, self.frame_size)
+        if has_jaws:
+            jaws, _ = to_frame(jaws, s.tips, self.frame_size)
         if self.augment:
             if s.source == "sim":
                 labels = self.augment_flaws(labels)
-            out = self.transform(image=labels, keypoints=np.asarray(tips, np.float32))
+            extra = {"mask": jaws} if has_jaws else {}
+            out = self.transform(image=labels, keypoints=np.asarray(tips, np.float32), **extra)
             labels = out["image"]
             tips = np.asarray(out["keypoints"], np.float64).reshape(2, 2)
+            if has_jaws:
+                jaws = out["mask"]
         valid = np.isfinite(tips).all(-1)
-        return {"labels": torch.from_numpy(np.ascontiguousarray(labels)),
+        item = {"labels": torch.from_numpy(np.ascontiguousarray(labels)),
                 "tips": torch.from_numpy(np.asarray(tips, np.float32)),
                 "valid": torch.from_numpy(valid)}
+        if self.jaws:
+            if jaws is None:
+                jaws = np.zeros_like(labels)
+            item["jaws"] = torch.from_numpy(np.ascontiguousarray(jaws))
+            item["has_jaws"] = torch.tensor(has_jaws)
+        return item
+
+    @staticmethod
+    def _read_jaws(sample: Sample, shape: tuple[int, int]) -> np.ndarray | None:
+        if sample.jaws is None:
+            return None
+        jaws = cv2.imread(str(sample.jaws), cv2.IMREAD_UNCHANGED)
+        if jaws is None or jaws.shape != shape or jaws.ndim != 2:
+            raise InputError(f"{sample.jaws}: not a jaw map of the mask's size {shape[1]}x{shape[0]}")
+        return jaws
 
 
 def _worker_init(worker_id: int) -> None:
@@ -277,7 +307,7 @@ class TipDataModule(L.LightningDataModule):
                 tr = tr[: cfg.data.limit_train]
             repeat = cfg.data.real_repeat if samples[0].source == "real" else 1
             train_parts.append(TipDataset(tr * max(repeat, 1), cfg.model.frame_size, cfg.data, augment=True,
-                                          seed=cfg.seed))
+                                          seed=cfg.seed, jaws=cfg.model.jaw_head))
             val_samples += va
         self.train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
         self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False)

@@ -15,7 +15,11 @@ Terms:
 
 * coarse: ``coord_weight * L1(coarse tips, true)`` (frame pixels) ``+ heatmap_weight * MSE(heatmaps, Gaussians)``;
 * refiner: the same with its own weights, on crops centred on jittered true tips; the crops are built around
-  true tip k, so the pairing is fixed by construction.
+  true tip k, so the pairing is fixed by construction;
+* jaws (``model.jaw_head``, simulated masks only): ``jaw_weight * BCE(jaw logits, each jaw's coverage of a
+  heatmap cell)`` over the cells at the gripper, the better of the two jaw orders per image. The simulator knows which gripper pixel is which jaw; a mask does not. Most failures of the second CPU
+  model were open jaws whose second tip lies inside the gripper silhouette (a jaw foreshortened towards the
+  camera), which the heatmap loss alone never taught the network to find.
 """
 
 from __future__ import annotations
@@ -26,12 +30,13 @@ import time
 import lightning as L
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from tooltipnet.errors import TooltipnetError
 from tooltipnet.eval.metrics import frame_rmse, summarize
 from tooltipnet.labels import INSTRUMENT_PARTS, Part
 from tooltipnet.models.codec import heatmap_mse
-from tooltipnet.models.network import GRIPPER_CHANNEL, ToolTipNet
+from tooltipnet.models.network import FUSION_STRIDE, GRIPPER_CHANNEL, ToolTipNet
 from tooltipnet.training.config import Config, config_from_dict
 from tooltipnet.training.data import labels_to_parts
 
@@ -108,6 +113,26 @@ def refine_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, centres: tor
     return coord_weight * l1 + heatmap_weight * mse
 
 
+def jaw_loss(logits: torch.Tensor, jaws: torch.Tensor, has_jaws: torch.Tensor, cell: int) -> torch.Tensor:
+    """Per-image jaw loss ``(B,)``: ``logits (B, 2, h, w)``, ``jaws (B, H, W)`` uint8 jaw ids at frame size with
+    ``H = h * cell``; zero where ``has_jaws`` is False. Invariant to which jaw is called 1 (no mask can tell).
+
+    The mean binary cross-entropy over the cells the gripper touches and their neighbours: the rest of the frame
+    says nothing about the jaws, and averaged in it would drown the few gripper cells."""
+    one_hot = torch.stack([(jaws == 1), (jaws == 2)], 1).float()
+    target = F.avg_pool2d(one_hot, cell)  # coverage in [0, 1]: keeps each jaw's edge to a fraction of a cell
+    if target.shape[-2:] != logits.shape[-2:]:
+        raise TooltipnetError(f"jaw map {tuple(jaws.shape[-2:])} does not fit the jaw logits "
+                              f"{tuple(logits.shape[-2:])} at {cell} px a cell")
+    near = F.max_pool2d((target.sum(1, keepdim=True) > 0).float(), 3, stride=1, padding=1)  # (B, 1, h, w)
+    cells = near.sum((1, 2, 3)).clamp_min(1.0) * 2
+
+    def bce(t: torch.Tensor) -> torch.Tensor:
+        return (F.binary_cross_entropy_with_logits(logits, t, reduction="none") * near).sum((1, 2, 3)) / cells
+
+    return torch.minimum(bce(target), bce(target.flip(1))) * has_jaws.float()
+
+
 class TipNetModule(L.LightningModule):
     def __init__(self, config: dict):
         super().__init__()
@@ -151,6 +176,11 @@ class TipNetModule(L.LightningModule):
             loss_r = refine_loss(out, tips, valid, centres, self.net, t.refine_coord_weight, t.refine_heatmap_weight)
             loss = loss + loss_r.mean()
             logs["train/loss_refine"] = loss_r.mean()
+        if "jaw_logits" in out and "jaws" in batch:
+            cell = self.net.cfg.coarse_downsample * FUSION_STRIDE
+            loss_j = jaw_loss(out["jaw_logits"], batch["jaws"], batch["has_jaws"], cell)
+            loss = loss + t.jaw_weight * loss_j.mean()
+            logs["train/loss_jaws"] = loss_j.mean()
         if not torch.isfinite(loss):
             raise TooltipnetError(f"training stopped: the loss became {loss.item()} at step {self.global_step} "
                                   f"(epoch {self.current_epoch}); lower train.lr or check the data")

@@ -117,7 +117,7 @@ def calibrate(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint to calibrate "
                                               "(default: the SVD baseline with its consistency confidence)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Calibration JSON (default: beside the checkpoint, "
-                                       "or DATASET/svd.calibration.json)."),
+                                       "or ./svd.calibration.json: never inside the data)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Reliability plot PNG (default: beside --out)."),
     method: str = typer.Option("isotonic", "--method", help="isotonic or platt."),
     confidence: str = typer.Option("shape", "--confidence", help="Raw confidence of the SVD baseline: shape "
@@ -172,7 +172,7 @@ def calibrate(
     calib = fit_tip_calibration(conf, pred, true, method=method,
                                 source={"detector": name, "dataset": str(dataset), "split": split})
     if out is None:
-        out = calibration_path(checkpoint) if checkpoint is not None else dataset / "svd.calibration.json"
+        out = calibration_path(checkpoint) if checkpoint is not None else Path("svd.calibration.json")
     calib.save(out)
     answered = np.isfinite(pred).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1)
     raw, hit = conf[answered].ravel(), tip_hits(pred, true)[answered].ravel()

@@ -319,9 +319,11 @@ class TipCalibration:
 def calibration_path(checkpoint: str | Path) -> Path:
     """Where the calibration of a checkpoint lives: ``best.ckpt`` -> ``best.calibration.json`` beside it; an
     exported folder keeps it beside its weights (``DIR/model.calibration.json``)."""
+    from tooltipnet.models.weights import WEIGHTS_NAME
+
     checkpoint = Path(checkpoint)
     if checkpoint.is_dir():
-        checkpoint = checkpoint / "model.safetensors"
+        checkpoint = checkpoint / WEIGHTS_NAME
     return checkpoint.with_name(checkpoint.stem + ".calibration.json")
 
 

@@ -30,12 +30,11 @@ from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, ca
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
 from tooltipnet.models.network import ModelConfig, ToolTipNet
+from tooltipnet.models.weights import CONFIG_NAME, WEIGHTS_NAME, read_state_dict
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
 
 #: Where the bundled CPU-preset weights live inside the package.
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
-WEIGHTS_NAME = "model.safetensors"
-CONFIG_NAME = "model.json"
 PRECISIONS = ("32", "bf16")  # TipDetector.precision
 
 
@@ -156,8 +155,6 @@ class TipDetector:
 
     @classmethod
     def _load(cls, path: Path, threads: int | None, fuse: bool) -> "TipDetector":
-        from tooltipnet.models.weights import read_state_dict
-
         if path.is_dir():
             path = path / WEIGHTS_NAME
         if not path.exists():

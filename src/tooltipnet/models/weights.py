@@ -4,15 +4,24 @@ only as an input, read with ``weights_only=True``."""
 from __future__ import annotations
 
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from tooltipnet.errors import InputError
 
+if TYPE_CHECKING:
+    import torch
 
-def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+#: The file names of an exported model folder (weights, and the JSON config beside them). Torch-free here, so the
+#: confidence calibration (:mod:`tooltipnet.eval.calibration`) can name a folder's files without importing torch.
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "model.json"
+
+
+def read_state_dict(path: str | Path) -> "dict[str, torch.Tensor]":
     """A flat ``{name: tensor}`` from ``.safetensors``, ``.pth``/``.pt`` or a Lightning ``.ckpt`` (its
     ``state_dict``). Raises :class:`InputError` naming the file if it is missing, truncated or not weights."""
+    import torch
+
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such weights file")

@@ -133,21 +133,32 @@ def _tooltipnet_detector(checkpoint: Path):
     return model.predict
 
 
-def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dict:
-    """Two instruments per frame vs the same instruments alone (same camera, same poses)."""
+def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, independent: bool = False) -> dict:
+    """Two instruments per frame vs the same instruments alone (same camera, same poses). The second pose is
+    drawn again until the two bodies keep 2 mm apart (``sim.multi.instruments_clear``): independent random poses
+    pass one instrument through the other, which no real view shows (``independent=True`` keeps them)."""
     from tooltipnet.sim.camera import sample_camera
     from tooltipnet.sim.render import Scene, default_renderer
+    from tooltipnet.sim.multi import instruments_clear
     from tooltipnet.sim.scene import SceneConfig, sample_placement
 
     config = SceneConfig()
     renderer = default_renderer()
     rng = np.random.default_rng(seed)
     alone_hits, alone_pipeline_hits, pair_hits, cases, statuses, visible_flags = [], [], [], {}, {}, []
-    done = 0
+    done = redrawn = 0
     bar = tqdm(total=n_pairs, desc=desc, unit="frame", leave=False)
     while done < n_pairs:
         camera = sample_camera(rng, config.camera)
         placed = [sample_placement(rng, camera, config, instance_id=k + 1) for k in range(2)]
+        for _ in range(0 if independent else 100):
+            if instruments_clear(placed[0], placed[1]):
+                break
+            redrawn += 1
+            placed[1] = sample_placement(rng, camera, config, instance_id=2)
+        else:
+            if not independent:
+                continue
         pair = renderer.render(Scene(camera, placed))
         alone = [renderer.render(Scene(camera, [p])) for p in placed]
         # Keep frames where each instrument, alone, shows a gripper and both tips on the image.
@@ -196,6 +207,7 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str) -> dic
         "accuracy_alone_visible": float(alone_hits[vis].mean()) if vis.any() else float("nan"),
         "accuracy_in_pair_visible": float(pair_hits[vis].mean()) if vis.any() else float("nan"),
         "frame_cases": cases, "instrument_statuses": statuses,
+        "poses": "independent" if independent else "clear of each other (2 mm)", "second_pose_redrawn": redrawn,
     }
 
 
@@ -296,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model-frames", type=int, default=None, help="ToolTipNet: only the first N masks of each set")
     ap.add_argument("--model-pairs", type=int, default=150, help="ToolTipNet: two-instrument frames")
     ap.add_argument("--no-split-rows", action="store_true", help="skip the '+split' rows")
+    ap.add_argument("--independent-pairs", action="store_true",
+                    help="two-instrument frames from independent poses (may pass through each other), as before")
     ap.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint (default: newest under runs/)")
     ap.add_argument("--only", choices=("all", "datasets", "calibration", "pairs"), default="all",
                     help="run one part (its figures replace that part in an existing bench_realistic.json)")
@@ -350,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
             for realistic in (False, True):
                 key = f"{method}-{'realistic' if realistic else 'clean'}"
                 n_pairs = args.pairs if method == "svd" else min(args.pairs, args.model_pairs)
-                r = _pairs(n_pairs, 7, det, realistic, f"pairs {key}")
+                r = _pairs(n_pairs, 7, det, realistic, f"pairs {key}", args.independent_pairs)
                 results["two_instruments"][key] = r
                 print(f"two instruments {key:18s} alone {r['accuracy_alone']:.3f} (through the splitter "
                       f"{r['accuracy_alone_pipeline']:.3f}) in pair {r['accuracy_in_pair']:.3f}; visible, "

@@ -215,3 +215,29 @@ def test_what_is_not_a_label_map_is_a_clear_error():
         split_instruments(np.zeros((4, 4, 3), np.uint8))
     with pytest.raises(InputError, match="Part"):
         split_instruments(np.full((4, 4), 7, np.uint8))
+
+
+def test_segment_distance_and_instrument_clearance():
+    """The exact segment distance (crossing, parallel, end to end), and the clearance test on two posed LNDs:
+    side by side an inch apart they are clear, pushed into one another they are not."""
+    from tooltipnet.sim import kinematics as kin
+    from tooltipnet.sim.instrument import builtin_lnd
+    from tooltipnet.sim.multi import _segment_distance, body_segments, instruments_clear
+    from tooltipnet.sim.render import PlacedInstrument
+
+    o, x, y, z = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])
+    assert _segment_distance(-x, x, -y + 0.3 * z, y + 0.3 * z) == pytest.approx(0.3)  # crossing, 0.3 apart
+    assert _segment_distance(o, x, 0.5 * y, x + 0.5 * y) == pytest.approx(0.5)  # parallel
+    assert _segment_distance(o, x, 2 * x, 3 * x) == pytest.approx(1.0)  # collinear, end to end
+    assert _segment_distance(o, x, 2 * x + y, 2 * x + 2 * y) == pytest.approx(np.sqrt(2.0))  # beyond both ends
+    lnd = builtin_lnd()
+    q = np.array([0.0, 0.0, 0.0, 0.5])
+
+    def placed(offset):
+        return PlacedInstrument(lnd, q, kin.transform(np.eye(3), np.array([offset, 0.0, 0.08])))
+
+    a = placed(0.0)
+    shaft = body_segments(a)[0]
+    assert np.linalg.norm(shaft[1] - shaft[0]) == pytest.approx(lnd.shaft_proximal_distance)
+    assert instruments_clear(a, placed(0.025)) and not instruments_clear(a, placed(0.006))
+    assert not instruments_clear(a, placed(0.0))

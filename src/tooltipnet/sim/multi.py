@@ -178,3 +178,49 @@ def render_instruments(specs: list[InstrumentSpec], camera=None, renderer=None):
                                instance_id=k + 1)
               for k, s in enumerate(specs)]
     return (renderer or default_renderer()).render(Scene(camera, placed))
+
+
+def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> float:
+    """Shortest distance between the 3D segments ``p0-p1`` and ``q0-q1``: minimise over ``s`` for the best ``t``
+    and the four end clamps (exact, and safe for parallel or degenerate segments)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a, e = float(d1 @ d1), float(d2 @ d2)
+
+    def closest_on_q(point: np.ndarray) -> float:
+        t = 0.0 if e <= 1e-18 else float(np.clip((point - q0) @ d2 / e, 0.0, 1.0))
+        return float(np.linalg.norm(point - (q0 + t * d2)))
+
+    candidates = [closest_on_q(p0), closest_on_q(p1)]
+    if a > 1e-18:
+        for q in (q0, q1):
+            s = float(np.clip((q - p0) @ d1 / a, 0.0, 1.0))
+            candidates.append(float(np.linalg.norm(p0 + s * d1 - q)))
+        b, c, f = float(d1 @ d2), float(d1 @ r), float(d2 @ r)
+        denom = a * e - b * b
+        if denom > 1e-18 * a * e:  # not parallel: the interior critical point, if it lies inside both
+            s, t = (b * f - c * e) / denom, (a * f - b * c) / denom
+            if 0.0 <= s <= 1.0 and 0.0 <= t <= 1.0:
+                candidates.append(float(np.linalg.norm(r + s * d1 - t * d2)))
+    return min(candidates)
+
+
+def body_segments(placed) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A posed instrument (:class:`tooltipnet.sim.render.PlacedInstrument`) as 3D segments in the camera frame,
+    metres: its shaft (from the root origin back along the shaft axis as far as the shaft meshes reach) and one
+    segment from the root origin to each jaw tip."""
+    inst = placed.instrument
+    T = placed.cam_T_instrument
+    origin = T[:3, 3]
+    axis = T[:3, :3] @ (inst.shaft_axis / np.linalg.norm(inst.shaft_axis))
+    tips = inst.tip_positions(placed.joints) @ T[:3, :3].T + origin
+    return [(origin, origin - axis * inst.shaft_proximal_distance)] + [(origin, tip) for tip in tips]
+
+
+def instruments_clear(a, b, clearance_m: float = 0.002) -> bool:
+    """True when two posed instruments keep at least ``clearance_m`` between their bodies, each body taken as
+    capsules of its shaft radius around :func:`body_segments` (a jaw counts as thick as the shaft: plausible
+    scenes, not tight contact). Independent random poses often pass one instrument through the other, which no
+    real view shows."""
+    reach = a.instrument.shaft_radius + b.instrument.shaft_radius + clearance_m
+    return all(_segment_distance(p0, p1, q0, q1) >= reach
+               for p0, p1 in body_segments(a) for q0, q1 in body_segments(b))

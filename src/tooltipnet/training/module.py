@@ -17,9 +17,10 @@ Terms:
 * refiner: the same with its own weights, on crops centred on jittered true tips; the crops are built around
   true tip k, so the pairing is fixed by construction;
 * jaws (``model.jaw_head``, simulated masks only): ``jaw_weight * BCE(jaw logits, each jaw's coverage of a
-  heatmap cell)`` over the cells at the gripper, the better of the two jaw orders per image. The simulator knows which gripper pixel is which jaw; a mask does not. Most failures of the second CPU
-  model were open jaws whose second tip lies inside the gripper silhouette (a jaw foreshortened towards the
-  camera), which the heatmap loss alone never taught the network to find.
+  heatmap cell)`` over the cells at the gripper, the better of the two jaw orders per image. The simulator
+  knows which gripper pixel is which jaw; a mask does not. Most failures of the second CPU model were open jaws
+  whose second tip lies inside the gripper silhouette (a jaw foreshortened towards the camera), which the
+  heatmap loss alone never taught the network to find.
 """
 
 from __future__ import annotations

@@ -330,8 +330,10 @@ def main(argv: list[str] | None = None) -> int:
             detectors["tooltipnet"] = model
             results["checkpoint"] = str(checkpoint)
 
-    folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
-    results["datasets"] = {k: str(v) for k, v in folders.items()}
+    folders = {}
+    if args.only != "pairs":  # the two-instrument frames are rendered on the fly
+        folders = _datasets(args.out, {"small": args.num_small, "large": args.num_large}, args.workers)
+        results["datasets"] = {k: str(v) for k, v in folders.items()}
     if args.only in ("all", "datasets"):
         results["methods"] = {}
     with_split = dict(detectors)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -241,3 +243,22 @@ def test_segment_distance_and_instrument_clearance():
     assert np.linalg.norm(shaft[1] - shaft[0]) == pytest.approx(lnd.shaft_proximal_distance)
     assert instruments_clear(a, placed(0.025)) and not instruments_clear(a, placed(0.006))
     assert not instruments_clear(a, placed(0.0))
+
+
+def test_a_far_wrist_against_a_near_shafts_side_is_an_instrument_of_its_own():
+    """A rendered pair from the two-instrument benchmark (`tests/data/far_wrist_beside_near_shaft.*.png`: part
+    labels and the renderer's instance ids): the far instrument's own shaft is hidden behind the near one, and its
+    wrist lies against the near shaft's side, far from the free end where the near wrist sits. It is an
+    instrument of its own, not a second wrist of the near one (which made the frame one instrument)."""
+    data = Path(__file__).parent / "data"
+    frame = cv2.imread(str(data / "far_wrist_beside_near_shaft.labels.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(data / "far_wrist_beside_near_shaft.instances.png"), cv2.IMREAD_UNCHANGED)
+    split = split_instruments(frame)
+    assert split.case == FRAME_OVERLAPPING and len(split.instances) == 2
+    for inst in split.instances:
+        gripper = inst.labels == Part.GRIPPER
+        ids, counts = np.unique(truth[gripper], return_counts=True)
+        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
+        assert counts[0] == ((truth == ids[0]) & (frame == Part.GRIPPER)).sum()
+    far = [inst for inst in split.instances if "no shaft in view" in inst.note]
+    assert len(far) == 1 and not (far[0].labels == Part.SHAFT).any()

@@ -301,10 +301,12 @@ def _shaft_ends(group_pieces: list[_Piece], shape: tuple[int, int]) -> _ShaftEnd
 
 
 def _free_end_scores(wp: _Piece, pieces: list[_Piece], contacts, neighbours: dict[int, int],
-                     ends: dict[int, _ShaftEnd], w: float, config: SplitConfig) -> dict[int, float]:
+                     ends: dict[int, _ShaftEnd], w: float, config: SplitConfig
+                     ) -> tuple[dict[int, float], dict[int, int]]:
     """How strongly a wrist piece meets each shaft group at the shaft's free end: contact pixels within reach of
-    the free end along the group's axis, plus a little for any contact."""
+    the free end along the group's axis, plus a little for any contact; and the first count alone per group."""
     scores: dict[int, float] = {}
+    at_end_px: dict[int, int] = {}
     reach = config.free_end_reach * w
     for b, n in neighbours.items():
         sp = pieces[b]
@@ -319,7 +321,8 @@ def _free_end_scores(wp: _Piece, pieces: list[_Piece], contacts, neighbours: dic
         if "min" in end.free:
             at_end |= t < end.axis.t_min + reach
         scores[sp.owner] = scores.get(sp.owner, 0.0) + float(at_end.sum()) + 0.1 * n
-    return scores
+        at_end_px[sp.owner] = at_end_px.get(sp.owner, 0) + int(at_end.sum())
+    return scores, at_end_px
 
 
 def _split_by_nearest_shaft(wp: _Piece, groups: list[int], pieces: list[_Piece], shape: tuple[int, int]
@@ -585,8 +588,9 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     wrists_of: dict[int, list[_Piece]] = {}
     unowned_wrists = []
     split_any = False
+    at_end_of: dict[int, int] = {}  # wrist piece -> its contact pixels at its shaft's free end
     for wp in wrists:
-        scores = _free_end_scores(wp, pieces, contacts, touching(wp.index), ends, w, config)
+        scores, at_end_px = _free_end_scores(wp, pieces, contacts, touching(wp.index), ends, w, config)
         if not scores:
             unowned_wrists.append(wp)
             continue
@@ -622,11 +626,13 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         best = ranked[0][0]
         wp.owner = best
         wrists_of.setdefault(best, []).append(wp)
+        at_end_of[wp.index] = at_end_px.get(best, 0)
     if split_any:
         contacts = _contacts(piece_map)
         neighbour_index = _neighbours(contacts)
     n_shaft_groups = len(group_ids)
     resplit = False
+    cut: set[int] = set()
     for g, ws in list(wrists_of.items()):
         # Two wrist pieces on one shaft are one wrist broken by something lying over it when instrument fills the
         # gap between them; with background between them they are two instruments whose shafts run together
@@ -658,6 +664,21 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             for wp in strip_wrists:
                 wp.owner = owner
         resplit = True
+        cut.add(g)
+    # A wrist that only lies against a shaft's side while another wrist meets that shaft's free end belongs to
+    # an instrument whose own shaft is hidden (a far instrument seen past a near one): it starts a group of its
+    # own. Not on shafts just cut into strips: their wrists were scored against the uncut shaft's axis.
+    for g, ws in wrists_of.items():
+        if g in cut or len(ws) < 2 or not any(at_end_of.get(p.index, 1) > 0 for p in ws):
+            continue
+        beside = [p for p in ws if at_end_of.get(p.index, 1) == 0]
+        for p in beside:
+            ws.remove(p)
+            p.owner = -1
+            unowned_wrists.append(p)
+        if beside and len(ws) == 1 and g in shared:
+            shared.discard(g)
+            notes[g] = [n for n in notes[g] if "cannot be cut into straight shafts" not in n]
     if resplit:
         big = [p for p in pieces if p.index not in fragment_of and p.owner != -2]
         contacts = _contacts(piece_map)

@@ -304,7 +304,7 @@ def _free_end_scores(wp: _Piece, pieces: list[_Piece], contacts, neighbours: dic
                      ends: dict[int, _ShaftEnd], w: float, config: SplitConfig
                      ) -> tuple[dict[int, float], dict[int, int]]:
     """How strongly a wrist piece meets each shaft group at the shaft's free end: contact pixels within reach of
-    the free end along the group's axis, plus a little for any contact; and the first count alone per group."""
+    the free end along the group's axis, plus a little for any contact; and, per group, the free-end pixels alone."""
     scores: dict[int, float] = {}
     at_end_px: dict[int, int] = {}
     reach = config.free_end_reach * w

@@ -245,14 +245,16 @@ def test_segment_distance_and_instrument_clearance():
     assert not instruments_clear(a, placed(0.0))
 
 
-def test_a_far_wrist_against_a_near_shafts_side_is_an_instrument_of_its_own():
-    """A rendered pair from the two-instrument benchmark (`tests/data/far_wrist_beside_near_shaft.*.png`: part
-    labels and the renderer's instance ids): the far instrument's own shaft is hidden behind the near one, and its
-    wrist lies against the near shaft's side, far from the free end where the near wrist sits. It is an
-    instrument of its own, not a second wrist of the near one (which made the frame one instrument)."""
+@pytest.mark.parametrize("name", ["far_wrist_beside_near_shaft", "small_far_instrument_on_near_shaft"])
+def test_a_far_instrument_against_a_near_shaft_is_an_instrument_of_its_own(name):
+    """Rendered pairs from the two-instrument benchmark (`tests/data/NAME.*.png`: part labels and the renderer's
+    instance ids) in which the near instrument hides the far one's shaft. In the first, the far wrist lies against
+    the near shaft's side, far from the free end where the near wrist sits: not a second wrist of the near one.
+    In the second the far wrist and gripper are small beside a 170-px shaft: not slivers of it, and not a speck
+    (measured against their own wrist's width). Each made the frame one instrument before."""
     data = Path(__file__).parent / "data"
-    frame = cv2.imread(str(data / "far_wrist_beside_near_shaft.labels.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(data / "far_wrist_beside_near_shaft.instances.png"), cv2.IMREAD_UNCHANGED)
+    frame = cv2.imread(str(data / f"{name}.labels.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(data / f"{name}.instances.png"), cv2.IMREAD_UNCHANGED)
     split = split_instruments(frame)
     assert split.case == FRAME_OVERLAPPING and len(split.instances) == 2
     for inst in split.instances:

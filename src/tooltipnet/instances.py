@@ -551,6 +551,9 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         larger = {b: n for b, n in touching(p.index).items() if pieces[b].area > p.area}
         if not larger or largest_of_label[(blob_of[p.index], p.part)] < 4 * p.area:
             continue
+        if p.part in (Part.WRIST, Part.GRIPPER) and all(pieces[b].part == Part.SHAFT for b in larger) and any(
+                pieces[b].part in (Part.WRIST, Part.GRIPPER) and pieces[b].part != p.part for b in touching(p.index)):
+            continue  # a wrist and a gripper that meet, lying on a shaft: a far instrument's end, not a sliver
         scale = max(thickness[b] for b in larger)
         if p.area < config.min_piece_area * scale * scale:
             fragment_of[p.index] = max(larger, key=larger.get)
@@ -774,7 +777,11 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             mask[p.rows, p.cols] = True
         parts = {p.part for p in members}
         has_shaft = Part.SHAFT in parts
-        small = mask.sum() < config.min_instance_area * w * w
+        # A wrist with its gripper is measured against its own wrist's width, not the frame's widest instrument:
+        # a far instrument beside a near one is small only against the near one.
+        own = [thickness.get(p.index, w) for p in members if p.part == Part.WRIST]
+        scale = min(w, max(own)) if own and Part.GRIPPER in parts and not has_shaft else w
+        small = mask.sum() < config.min_instance_area * scale * scale
         speck = (not _touches_border(mask) and (
             (not has_shaft and small)
             # A shaft enters from the border; a lone shaft-labelled blob inside the image is a speck.

@@ -101,8 +101,23 @@ void main() { colour = ids; }
 """
 
 
+def _load_triton_first() -> None:
+    """Load triton's native library, where it is installed, before the EGL context: Mesa's llvmpipe brings its own
+    LLVM, and triton's LLVM loaded after it segfaulted, so a process that rendered and then imported timm or
+    torchvision (which load torch._dynamo and with it triton) crashed. Loaded first, both work (0.13 s)."""
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is None:
+        return
+    try:
+        import triton._C.libtriton  # noqa: F401
+    except Exception:  # noqa: BLE001 - a broken triton only matters to code that uses it
+        pass
+
+
 def create_context():
     """A headless moderngl context (EGL); a one-line :class:`TooltipnetError` where none can be made."""
+    _load_triton_first()
     try:
         import moderngl
     except ImportError as exc:

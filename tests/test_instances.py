@@ -264,3 +264,15 @@ def test_a_far_instrument_against_a_near_shaft_is_an_instrument_of_its_own(name)
         assert counts[0] == ((truth == ids[0]) & (frame == Part.GRIPPER)).sum()
     far = [inst for inst in split.instances if "no shaft in view" in inst.note]
     assert len(far) == 1 and not (far[0].labels == Part.SHAFT).any()
+
+
+def test_one_instrument_whose_wrist_cuts_its_shaft_in_two_at_the_border():
+    """A rendered one-instrument frame (`tests/data/shaft_in_two_pieces_at_border.labels.png`): the wrist, nearer
+    the camera, covers the shaft where it enters, so the shaft shows as two pieces that both meet the wrist. With
+    one gripper on that wrist it is one instrument (it was split into an `ok` and a `no_gripper` one)."""
+    frame = cv2.imread(str(Path(__file__).parent / "data" / "shaft_in_two_pieces_at_border.labels.png"),
+                       cv2.IMREAD_UNCHANGED)
+    split = split_instruments(frame)
+    assert split.case == FRAME_SINGLE and len(split.instances) == 1 and split.instances[0].case == OK
+    assert (split.instances[0].labels > 0).sum() >= (frame > 0).sum() - split.dropped_px
+    assert (split.instances[0].labels == Part.SHAFT).sum() == (frame == Part.SHAFT).sum()

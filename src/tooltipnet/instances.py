@@ -592,6 +592,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     unowned_wrists = []
     split_any = False
     at_end_of: dict[int, int] = {}  # wrist piece -> its contact pixels at its shaft's free end
+    shaft_pieces_of_one: list[tuple[int, int]] = []  # (shaft group, the group it is part of)
     for wp in wrists:
         scores, at_end_px = _free_end_scores(wp, pieces, contacts, touching(wp.index), ends, w, config)
         if not scores:
@@ -613,6 +614,13 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                 # wrist, not a second instrument.
                 ranked = [(max(sizes, key=sizes.get), 1.0)]
                 contested = False
+            elif sum(1 for b in touching(wp.index) if pieces[b].part == Part.GRIPPER and b not in fragment_of) <= 1:
+                # One gripper on a wrist that two shaft pieces meet: one instrument whose wrist, nearer the
+                # camera, cuts its own shaft in two where it enters (two wrists run together carry two grippers,
+                # or one instrument's is hidden and it has no tip to give anyway).
+                shaft_pieces_of_one.append((ranked[1][0], ranked[0][0]))
+                ranked = ranked[:1]
+                contested = False
         if contested:
             for part_piece, g in _split_by_nearest_shaft(wp, [g for g, _ in ranked], pieces, labels.shape):
                 part_piece.index = len(pieces)
@@ -630,6 +638,12 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         wp.owner = best
         wrists_of.setdefault(best, []).append(wp)
         at_end_of[wp.index] = at_end_px.get(best, 0)
+    for part_of, whole in shaft_pieces_of_one:
+        if part_of in wrists_of or part_of == whole:
+            continue  # that shaft has a wrist of its own: two instruments after all
+        for p in groups[group_ids[part_of]]:
+            p.owner = whole
+        notes[whole].append("shaft seen in two pieces beside its wrist")
     if split_any:
         contacts = _contacts(piece_map)
         neighbour_index = _neighbours(contacts)

@@ -320,8 +320,8 @@ def main(argv: list[str] | None = None) -> int:
     results["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t0 = time.time()
 
-    # The model is loaded first: importing torch after the simulator's libraries are loaded crashed (triton's
-    # import segfaulted) on the 2-core CPU machine.
+    # The model is loaded before anything renders (sim.render.create_context now loads triton ahead of EGL, which
+    # is what crashed when torch came second; the order is kept, it costs nothing).
     detectors = {"svd": detect_tips_svd}
     checkpoint = _find_checkpoint(args.checkpoint)
     if checkpoint is not None:

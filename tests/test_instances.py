@@ -266,12 +266,13 @@ def test_a_far_instrument_against_a_near_shaft_is_an_instrument_of_its_own(name)
     assert len(far) == 1 and not (far[0].labels == Part.SHAFT).any()
 
 
-def test_one_instrument_whose_wrist_cuts_its_shaft_in_two_at_the_border():
-    """A rendered one-instrument frame (`tests/data/shaft_in_two_pieces_at_border.labels.png`): the wrist, nearer
-    the camera, covers the shaft where it enters, so the shaft shows as two pieces that both meet the wrist. With
-    one gripper on that wrist it is one instrument (it was split into an `ok` and a `no_gripper` one)."""
-    frame = cv2.imread(str(Path(__file__).parent / "data" / "shaft_in_two_pieces_at_border.labels.png"),
-                       cv2.IMREAD_UNCHANGED)
+@pytest.mark.parametrize("name", ["shaft_in_two_pieces_at_border", "wrist_end_on_at_border"])
+def test_one_instrument_whose_wrist_cuts_its_shaft_in_two_at_the_border(name):
+    """Rendered one-instrument frames (`tests/data/NAME.labels.png`): the wrist, nearer the camera, covers the
+    shaft where it enters, so the shaft shows as two pieces that both meet the wrist. In the first the wrist carries
+    one gripper piece (it was split into an `ok` and a `no_gripper` instrument), in the second, seen end-on, its two
+    jaws are separate pieces but the wrist reaches the border itself (it was split into two `ok` ones)."""
+    frame = cv2.imread(str(Path(__file__).parent / "data" / f"{name}.labels.png"), cv2.IMREAD_UNCHANGED)
     split = split_instruments(frame)
     assert split.case == FRAME_SINGLE and len(split.instances) == 1 and split.instances[0].case == OK
     assert (split.instances[0].labels > 0).sum() >= (frame > 0).sum() - split.dropped_px

@@ -614,10 +614,11 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                 # wrist, not a second instrument.
                 ranked = [(max(sizes, key=sizes.get), 1.0)]
                 contested = False
-            elif sum(1 for b in touching(wp.index) if pieces[b].part == Part.GRIPPER and b not in fragment_of) <= 1:
-                # One gripper on a wrist that two shaft pieces meet: one instrument whose wrist, nearer the
-                # camera, cuts its own shaft in two where it enters (two wrists run together carry two grippers,
-                # or one instrument's is hidden and it has no tip to give anyway).
+            elif _piece_on_border(wp, labels.shape) or sum(
+                    1 for b in touching(wp.index) if pieces[b].part == Part.GRIPPER and b not in fragment_of) <= 1:
+                # A wrist that two shaft pieces meet, with one gripper or reaching the border itself: one
+                # instrument whose wrist, nearer the camera, cuts its own shaft in two where it enters (two wrists
+                # run together sit at their shafts' free ends, inside the picture, and carry two grippers).
                 shaft_pieces_of_one.append((ranked[1][0], ranked[0][0]))
                 ranked = ranked[:1]
                 contested = False

@@ -89,7 +89,11 @@ def test_resume_after_a_kill_gives_the_same_dataset(tmp_path):
     proc.wait()
     done = len(list((out / "records").glob("*.json")))
     assert 25 <= done < 150 and not (out / "annotations.json").exists()
-    for png in (out / "masks").glob("*.png"):  # nothing half-written under a final name
+    # Nothing half-written under a final name. pathlib's glob also lists the hidden temporary files of writes the
+    # kill cut short (".NAME.XXXX.partial.png", empty): they are not final names, and the resume removes them.
+    finals = [png for png in (out / "masks").glob("*.png") if not png.name.startswith(".")]
+    assert len(finals) >= 25
+    for png in finals:
         assert cv2.imread(str(png), cv2.IMREAD_UNCHANGED) is not None
     # finish it with another number of processes but the same arguments (a smaller run would be refused)
     r = run_cli("simulate", "--out", out, "--num", 150, "--workers", 2, "--seed", 9, "--no-progress")

@@ -63,6 +63,12 @@ def test_specks_are_dropped_not_counted_as_instruments():
     labels[230:233, 40:43] = Part.WRIST
     split = split_instruments(labels)
     assert len(split.instances) == 1 and split.dropped_px == 16 + 9
+    # A speck of wrist and gripper together, alone in the tissue, is a speck too (a far instrument's end is told
+    # apart only where it lies against another instrument).
+    labels[200:206, 250:256] = Part.WRIST
+    labels[200:206, 256:262] = Part.GRIPPER
+    split = split_instruments(labels)
+    assert len(split.instances) == 1 and split.dropped_px == 16 + 9 + 72
 
 
 def test_two_separate_drawn_instruments_get_their_own_tips_and_stable_ids():

@@ -792,10 +792,13 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             mask[p.rows, p.cols] = True
         parts = {p.part for p in members}
         has_shaft = Part.SHAFT in parts
-        # A wrist with its gripper is measured against its own wrist's width, not the frame's widest instrument:
-        # a far instrument beside a near one is small only against the near one.
+        # A wrist with its gripper against another instrument is measured against its own wrist's width, not the
+        # frame's widest instrument: a far instrument seen past a near one is small only against the near one.
+        # (Alone in the tissue, such a blob is a flaw's speck and keeps the frame's scale.)
         own = [thickness.get(p.index, w) for p in members if p.part == Part.WRIST]
-        scale = min(w, max(own)) if own and Part.GRIPPER in parts and not has_shaft else w
+        against = own and Part.GRIPPER in parts and not has_shaft and any(
+            pieces[b].owner not in (g, -1, -2) for p in members for b in touching(p.index) if b < len(pieces))
+        scale = min(w, max(own)) if against else w
         small = mask.sum() < config.min_instance_area * scale * scale
         speck = (not _touches_border(mask) and (
             (not has_shaft and small)

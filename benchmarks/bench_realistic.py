@@ -151,14 +151,14 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
     while done < n_pairs:
         camera = sample_camera(rng, config.camera)
         placed = [sample_placement(rng, camera, config, instance_id=k + 1) for k in range(2)]
-        for _ in range(0 if independent else 100):
-            if instruments_clear(placed[0], placed[1]):
-                break
-            redrawn += 1
-            placed[1] = sample_placement(rng, camera, config, instance_id=2)
-        else:
-            if not independent:
-                continue
+        if not independent:
+            for _ in range(100):
+                if instruments_clear(placed[0], placed[1]):
+                    break
+                redrawn += 1
+                placed[1] = sample_placement(rng, camera, config, instance_id=2)
+            else:
+                continue  # no clear second pose in this camera: draw another camera
         pair = renderer.render(Scene(camera, placed))
         alone = [renderer.render(Scene(camera, [p])) for p in placed]
         # Keep frames where each instrument, alone, shows a gripper and both tips on the image.

@@ -23,13 +23,13 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny model trained for a few steps through the real training entry point (a Lightning .ckpt); with the
-    training-only jaw head, as the bundled model has, so export and inference are shown to ignore it."""
+    training-only jaw head (``model.jaw_head``), so export and inference are shown to ignore it."""
     from tooltipnet.training.run import train
 
     base = tmp_path_factory.mktemp("export")
     data = write_synthetic_dataset(base / "data", 24, seed=4, size=(128, 128))
-    best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], base / "run", ["train.epochs=1", "model.jaw_head=true"],
-                 progress=False)
+    best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], base / "run",
+                 ["train.epochs=1", "model.jaw_head=true"], progress=False)
     return base, data, best
 
 
@@ -227,3 +227,7 @@ def test_predict_in_bf16_agrees_with_float32(trained, tmp_path):
     bad = _cli("predict", str(one[0]), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"), "--no-progress",
                "--precision", "fp8")
     assert bad.returncode == 2 and "--precision 'fp8'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    detector = TipDetector.from_checkpoint(ckpt)
+    with pytest.raises(InputError, match="precision 'fp8': choose one of 32, bf16"):
+        detector.precision = "fp8"  # checked on assignment too, not only in the constructor
+    assert detector.precision == "32"

@@ -797,7 +797,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         # (Alone in the tissue, such a blob is a flaw's speck and keeps the frame's scale.)
         own = [thickness.get(p.index, w) for p in members if p.part == Part.WRIST]
         against = own and Part.GRIPPER in parts and not has_shaft and any(
-            pieces[b].owner not in (g, -1, -2) for p in members for b in touching(p.index) if b < len(pieces))
+            pieces[b].owner not in (g, -1, -2) for p in members for b in touching(p.index))
         scale = min(w, max(own)) if against else w
         small = mask.sum() < config.min_instance_area * scale * scale
         speck = (not _touches_border(mask) and (

@@ -38,6 +38,14 @@ ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
 PRECISIONS = ("32", "bf16")  # TipDetector.precision
 
 
+def check_precision(precision: str, name: str = "precision") -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a one-line :class:`InputError` naming ``name`` (the
+    attribute, or the command-line flag that set it)."""
+    if precision not in PRECISIONS:
+        raise InputError(f"{name} {precision!r}: choose one of {', '.join(PRECISIONS)}")
+    return precision
+
+
 def check_labels(labels: np.ndarray, where: str = "mask") -> np.ndarray:
     """A part label map ``(H, W)`` as uint8, or an :class:`InputError` saying what kind of thing it is instead."""
     a = np.asarray(labels)
@@ -82,11 +90,8 @@ class TipDetector:
     def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True,
                  calibration: TipCalibration | None = None, min_frame_confidence: float | None = None,
                  precision: str = "32"):
-        if precision not in PRECISIONS:
-            raise InputError(f"precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
         self.net = net.eval()
-        #: "bf16": the convolutions run under bfloat16 autocast (AMX/AVX512-BF16 CPUs), decoding stays float32.
-        self.precision = precision
+        self.precision = precision  # checked by the property below
         #: Maps the raw confidence (heatmap peaks) to P(tip within 10 px), fitted on held-out masks by
         #: ``tooltipnet calibrate-confidence``; None: predictions carry the raw confidence.
         self.calibration = calibration
@@ -118,6 +123,16 @@ class TipDetector:
             a, b = self.net(probe)["tips"], fused.eval()(probe)["tips"]
         if torch.allclose(a, b, atol=1e-3):
             self.net = fused.to(memory_format=torch.channels_last)
+
+    @property
+    def precision(self) -> str:
+        """The arithmetic of :meth:`run`: ``"32"``, or ``"bf16"`` (the convolutions under bfloat16 autocast, for
+        AMX/AVX512-BF16 CPUs; decoding stays float32). Checked on every assignment."""
+        return self._precision
+
+    @precision.setter
+    def precision(self, value: str) -> None:
+        self._precision = check_precision(value)
 
     # -- loading --------------------------------------------------------------------------------------------------
     @classmethod

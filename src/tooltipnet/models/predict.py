@@ -54,10 +54,9 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
     (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
     CPUs with bf16 units (``TipDetector.precision``). Returns a one-line summary."""
-    from tooltipnet.models.detector import PRECISIONS
+    from tooltipnet.models.detector import check_precision
 
-    if precision not in PRECISIONS:
-        raise InputError(f"--precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
+    check_precision(precision, "--precision")  # before the model loads
     from tqdm import tqdm
 
     from tooltipnet.io.keypoints import keypoints_from_predictions, write_keypoints

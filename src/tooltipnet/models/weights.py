@@ -17,7 +17,7 @@ WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "model.json"
 
 
-def read_state_dict(path: str | Path) -> "dict[str, torch.Tensor]":
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """A flat ``{name: tensor}`` from ``.safetensors``, ``.pth``/``.pt`` or a Lightning ``.ckpt`` (its
     ``state_dict``). Raises :class:`InputError` naming the file if it is missing, truncated or not weights."""
     import torch

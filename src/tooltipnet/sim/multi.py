@@ -222,5 +222,5 @@ def instruments_clear(a, b, clearance_m: float = 0.002) -> bool:
     scenes, not tight contact). Independent random poses often pass one instrument through the other, which no
     real view shows."""
     reach = a.instrument.shaft_radius + b.instrument.shaft_radius + clearance_m
-    return all(_segment_distance(p0, p1, q0, q1) >= reach
-               for p0, p1 in body_segments(a) for q0, q1 in body_segments(b))
+    segments_a, segments_b = body_segments(a), body_segments(b)
+    return all(_segment_distance(p0, p1, q0, q1) >= reach for p0, p1 in segments_a for q0, q1 in segments_b)

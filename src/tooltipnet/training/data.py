@@ -249,7 +249,7 @@ class TipDataset(Dataset):
         if sample.jaws is None:
             return None
         jaws = cv2.imread(str(sample.jaws), cv2.IMREAD_UNCHANGED)
-        if jaws is None or jaws.shape != shape or jaws.ndim != 2:
+        if jaws is None or jaws.shape != shape:
             raise InputError(f"{sample.jaws}: not a jaw map of the mask's size {shape[1]}x{shape[0]}")
         return jaws
 

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from tooltipnet.errors import TooltipnetError
 from tooltipnet.eval.metrics import frame_rmse, summarize
-from tooltipnet.labels import INSTRUMENT_PARTS, Part
+from tooltipnet.labels import INSTRUMENT_PARTS, Jaw, Part
 from tooltipnet.models.codec import heatmap_mse
 from tooltipnet.models.network import FUSION_STRIDE, GRIPPER_CHANNEL, ToolTipNet
 from tooltipnet.training.config import Config, config_from_dict
@@ -120,7 +120,7 @@ def jaw_loss(logits: torch.Tensor, jaws: torch.Tensor, has_jaws: torch.Tensor, c
 
     The mean binary cross-entropy over the cells the gripper touches and their neighbours: the rest of the frame
     says nothing about the jaws, and averaged in it would drown the few gripper cells."""
-    one_hot = torch.stack([(jaws == 1), (jaws == 2)], 1).float()
+    one_hot = torch.stack([(jaws == int(Jaw.JAW1)), (jaws == int(Jaw.JAW2))], 1).float()
     target = F.avg_pool2d(one_hot, cell)  # coverage in [0, 1]: keeps each jaw's edge to a fraction of a cell
     if target.shape[-2:] != logits.shape[-2:]:
         raise TooltipnetError(f"jaw map {tuple(jaws.shape[-2:])} does not fit the jaw logits "

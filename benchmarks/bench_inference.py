@@ -1,5 +1,7 @@
-"""Inference speed from a decoded mask array to tips: the bundled model in PyTorch and in onnxruntime, and the
-paper's preset (HRNet-w32 at 512x640, untrained weights: speed does not depend on them), in one run, two threads.
+"""Inference speed from a decoded mask array to tips: the bundled model in PyTorch (float32, bf16 autocast) and in
+onnxruntime (float32, int8), and the paper's preset (HRNet-w32 at 512x640, untrained weights: speed does not
+depend on them), in one run, two threads. Every row goes through ``TipDetector.predict_batch`` (label checks,
+resizing, decoding), as a user's call does.
 
     python benchmarks/bench_inference.py [--checkpoint DIR_OR_CKPT] [--masks data/sim9915] [--paper-reps 3]
 
@@ -21,6 +23,7 @@ import torch
 from tooltipnet.demo import SAMPLES_DIR
 from tooltipnet.io.coco import read_coco
 from tooltipnet.models.detector import TipDetector
+from tooltipnet.models.export import export_onnx, export_onnx_int8
 from tooltipnet.models.network import ToolTipNet
 from tooltipnet.training.config import load_config
 
@@ -43,25 +46,6 @@ def ms_per_mask(fn, masks: list[np.ndarray], batch: int, reps: int) -> float:
             n += len(c)
         best = min(best, (time.perf_counter() - t0) * 1000 / n)
     return best
-
-
-def onnx_runner(detector: TipDetector, path: Path, threads: int):
-    import onnxruntime as ort
-
-    from tooltipnet.models.export import export_onnx
-
-    export_onnx(detector, path)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    name = session.get_inputs()[0].name
-
-    def run(batch: list[np.ndarray]):
-        parts = np.stack([detector.parts_tensor(m).numpy() for m in batch])
-        return session.run(None, {name: parts})
-
-    return run
 
 
 def main() -> None:
@@ -89,9 +73,17 @@ def main() -> None:
         b: ms_per_mask(lambda c: detector.predict_batch(c, batch_size=b), masks, b, args.reps) for b in (1, 32)}
     bf16 = np.stack([p.tips for p in detector.predict_batch(masks, batch_size=32)])
     detector.precision = "32"
+    int8_masks = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for name in ("clean", "flawed")
+                  for f in sorted((SAMPLES_DIR / name / "masks").glob("*.png"))]
+    answers = {}
     with tempfile.TemporaryDirectory() as tmp:
-        run = onnx_runner(detector, Path(tmp) / "model.onnx", args.threads)
-        results["bundled, onnxruntime"] = {b: ms_per_mask(run, masks, b, args.reps) for b in (1, 32)}
+        for name, runtime, export in (("bundled, onnxruntime", "onnx", lambda p: export_onnx(detector, p)),
+                                      ("bundled, onnxruntime int8", "onnx-int8",
+                                       lambda p: export_onnx_int8(detector, p, int8_masks))):
+            detector.use_onnx(export(Path(tmp) / f"{runtime}.onnx"), runtime)
+            results[name] = {b: ms_per_mask(lambda c: detector.predict_batch(c, batch_size=b), masks, b, args.reps)
+                             for b in (1, 32)}
+            answers[name] = np.stack([p.tips for p in detector.predict_batch(masks, batch_size=32)])
 
     paper_cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "paper.yaml").model
     paper = TipDetector(ToolTipNet(paper_cfg), threads=args.threads)
@@ -108,7 +100,10 @@ def main() -> None:
     shift = np.linalg.norm(bf16 - fp32, axis=-1)
     print(f"bf16 autocast moves the tips by {np.median(shift):.3f} px median, {shift.max():.3f} px max "
           f"(against float32, {len(masks)} masks)")
-    for name in ("bundled, PyTorch", "bundled, PyTorch, bf16 autocast", "bundled, onnxruntime"):
+    shift = np.linalg.norm(answers["bundled, onnxruntime int8"] - fp32, axis=-1)
+    print(f"int8 onnxruntime moves the tips by {np.median(shift):.3f} px median, {shift.max():.3f} px max")
+    for name in ("bundled, PyTorch", "bundled, PyTorch, bf16 autocast", "bundled, onnxruntime",
+                 "bundled, onnxruntime int8"):
         r = results[name]
         print(f"paper / {name}: {ref[1] / r[1]:.0f}x at batch 1, {ref[32] / r[32]:.0f}x at batch 32")
 

@@ -5,7 +5,9 @@
 
 The samples are simulated with fixed seeds (disjoint from the training seed 0) and kept only where both tips lie
 inside the image, so every sample has an answer to compare with; the flawed set passes the same kind of masks
-through the real-mask flaw model. The weights are exported from a training checkpoint as safetensors + JSON.
+through the real-mask flaw model. The weights are exported from a training checkpoint as safetensors + JSON, with
+the int8 ONNX pipeline beside them (calibrated on the bundled samples; ``TipDetector.pretrained(runtime=
+"onnx-int8")``). A checkpoint's confidence calibration (``<stem>.calibration.json``) goes along.
 """
 
 from __future__ import annotations
@@ -50,12 +52,18 @@ def build_samples(out_root: Path = SAMPLES_DIR, per_set: int = SAMPLES_PER_SET) 
 
 
 def bundle_weights(checkpoint: Path) -> None:
+    import cv2
+
     from tooltipnet.models.detector import ASSET_DIR, TipDetector
-    from tooltipnet.models.export import export_weights
+    from tooltipnet.models.export import INT8_ONNX_NAME, export_onnx_int8, export_weights
 
     detector = TipDetector.from_checkpoint(checkpoint)
     path = export_weights(detector, ASSET_DIR, meta={"source_checkpoint": checkpoint.name})
     print(f"{path}: {path.stat().st_size / 1e6:.1f} MB")
+    masks = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for name in SAMPLE_SEEDS
+             for f in sorted((SAMPLES_DIR / name / "masks").glob("*.png"))]
+    int8 = export_onnx_int8(detector, ASSET_DIR / INT8_ONNX_NAME, masks)
+    print(f"{int8}: {int8.stat().st_size / 1e6:.1f} MB (int8, calibrated on {len(masks)} sample masks)")
 
 
 def main() -> None:

@@ -30,6 +30,8 @@ def test_bundled_weights_are_small_safetensors():
         assert json.loads(f.read(n))
     detector = TipDetector.pretrained()
     assert detector.config.backbone
+    int8 = ASSET_DIR / "model.int8.onnx"  # its fingerprint matches the weights, or this load raises
+    assert int8.stat().st_size <= 8e6 and TipDetector.pretrained(runtime="onnx-int8").runtime == "onnx-int8"
 
 
 def test_demo_writes_valid_files(demo_run):

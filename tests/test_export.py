@@ -13,7 +13,7 @@ import torch
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.models.detector import ASSET_DIR, TipDetector
-from tooltipnet.models.export import OnnxTipModel, export_onnx, export_weights
+from tooltipnet.models.export import OnnxTipModel, export_onnx, export_onnx_int8, export_weights
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY
 from tooltipnet.training.synthetic import synthetic_instrument, write_synthetic_dataset
 
@@ -84,6 +84,47 @@ def test_onnx_pipeline_agrees_with_pytorch(trained, masks):
     assert np.abs(theirs["confidence"] - ours["confidence"]).max() < 1e-4
     one = onnx_model(parts[:1].numpy())  # dynamic batch axis
     assert np.abs(one["tips"] - ours["tips"][:1]).max() < 1e-3
+
+
+def test_int8_pipeline_quantises_all_but_the_stem_and_runs_in_the_detector(trained, masks, tmp_path):
+    import onnx
+
+    detector = TipDetector.from_checkpoint(trained[2])
+    rng = np.random.default_rng(12)
+    calibration = [synthetic_instrument(rng, (128, 128))[0] for _ in range(12)]
+    path = export_onnx_int8(detector, tmp_path / "model.int8.onnx", calibration)
+    graph = onnx.load(str(path)).graph
+    dequantised = {n.output[0] for n in graph.node if n.op_type == "DequantizeLinear"}
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    int8 = [c for c in convs if c.input[1] in dequantised]  # weights that come out of an int8 tensor
+    stem = next(c for c in convs if "/backbone/" in c.name)
+    assert stem not in int8 and len(int8) == len(convs) - 1
+    ours = detector.predict_batch(masks)
+    detector.use_onnx(path, "onnx-int8")
+    assert detector.runtime == "onnx-int8"
+    theirs = detector.predict_batch(masks)
+    shift = np.array([np.linalg.norm(p.tips - q.tips, axis=-1).max() for p, q in zip(ours, theirs)])
+    # Most answers stay put (the bundled model's tips move 0.3 px median, test_predict_in_bf16_and_int8_...); a
+    # barely trained model's flat heatmaps let int8 flip the odd peak (2 of these 6 masks), hence the median.
+    assert all(q.status == OK and np.isfinite(q.tips).all() for q in theirs)
+    assert np.median(shift) < 3.0, shift
+    with pytest.raises(InputError, match="at least 8"):
+        export_onnx_int8(detector, tmp_path / "few.onnx", calibration[:3])
+
+
+def test_an_onnx_file_of_other_weights_is_refused(trained, masks, tmp_path):
+    detector = TipDetector.from_checkpoint(trained[2])
+    path = export_onnx(detector, tmp_path / "model.onnx")
+    other = TipDetector.from_checkpoint(trained[2])
+    with torch.no_grad():
+        next(other.original_net.parameters()).add_(1e-3)
+    with pytest.raises(InputError, match="exported from other weights"):
+        other.use_onnx(path)
+    assert other.runtime == "torch" and detector.use_onnx(path).runtime == "onnx"
+    with pytest.raises(InputError, match="choose one of torch, onnx, onnx-int8"):
+        TipDetector.from_checkpoint(trained[2], runtime="tensorrt")
+    with pytest.raises(InputError, match="tooltipnet export --checkpoint .* --onnx --int8"):
+        TipDetector.from_checkpoint(trained[2], runtime="onnx-int8")  # no int8 file beside the .ckpt
 
 
 def test_masks_of_the_wrong_kind(trained):
@@ -161,9 +202,15 @@ def test_predict_and_export_commands(trained, tmp_path):
     img = cv2.imread(str(out / "overlays" / f"{masks[0].stem}.png"))
     assert img is not None and img.shape == (128, 128, 3)
     # export, then predict from the exported folder
-    e = _cli("export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "exp"), "--onnx")
+    e = _cli("export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "exp"), "--onnx", "--int8")
     assert e.returncode == 0, e.stderr[-800:]
-    assert (tmp_path / "exp" / "model.onnx").is_file()
+    assert (tmp_path / "exp" / "model.onnx").is_file() and "calibrated on 48 masks" in e.stdout
+    for runtime in ("onnx", "onnx-int8"):
+        r = _cli("predict", str(masks[0]), "--checkpoint", str(tmp_path / "exp"), "--out", str(tmp_path / runtime),
+                 "--no-progress", "--runtime", runtime)
+        assert r.returncode == 0 and "1 of 1 masks answered" in r.stdout, r.stderr[-800:]
+    bad = _cli("export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "exp2"), "--int8")
+    assert bad.returncode == 2 and "add --onnx" in bad.stderr
     # bad input: a truncated checkpoint and a colour photo, each a one-line error with exit code 2
     (tmp_path / "bad.ckpt").write_bytes(b"\x80\x02garbage")
     bad = _cli("predict", str(masks[0]), "--checkpoint", str(tmp_path / "bad.ckpt"), "--out", str(tmp_path / "o2"),
@@ -209,21 +256,24 @@ def test_a_calibration_beside_the_weights_is_applied_and_travels_with_export(tra
     assert len(bad.stderr.strip().splitlines()) == 1
 
 
-def test_predict_in_bf16_agrees_with_float32(trained, tmp_path):
-    """On the bundled (trained) model: a barely trained one has flat heatmaps whose near-equal peaks bf16 may
-    swap, which says nothing about the autocast path."""
-    base, data, ckpt = trained
-    one = sorted((ASSET_DIR.parent / "samples" / "clean" / "masks").glob("*.png"))[:4]
-    rows = {}
-    for precision in ("32", "bf16"):
-        r = _cli("predict", *map(str, one), "--out", str(tmp_path / precision), "--no-progress",
-                 "--precision", precision)
-        assert r.returncode == 0, r.stderr[-800:]
-        from tooltipnet.io.keypoints import read_keypoints
+def test_predict_in_bf16_and_int8_agrees_with_float32(trained, tmp_path):
+    """On the bundled (trained) model, with its shipped int8 pipeline: a barely trained one has flat heatmaps
+    whose near-equal peaks bf16 or int8 may swap, which says nothing about those paths."""
+    from tooltipnet.io.keypoints import read_keypoints
 
-        rows[precision] = read_keypoints(tmp_path / precision / "predictions.csv").tips
-    shift = np.linalg.norm(rows["bf16"] - rows["32"], axis=-1)
-    assert np.isfinite(rows["bf16"]).all() and np.median(shift) < 0.5
+    base, data, ckpt = trained
+    one = sorted((ASSET_DIR.parent / "samples" / "clean" / "masks").glob("*.png"))[:8]
+    rows = {}
+    for name, flags in {"32": [], "bf16": ["--precision", "bf16"], "int8": ["--runtime", "onnx-int8"]}.items():
+        r = _cli("predict", *map(str, one), "--out", str(tmp_path / name), "--no-progress", *flags)
+        assert r.returncode == 0, r.stderr[-800:]
+        rows[name] = read_keypoints(tmp_path / name / "predictions.csv").tips
+    for name in ("bf16", "int8"):
+        shift = np.linalg.norm(rows[name] - rows["32"], axis=-1)
+        assert np.isfinite(rows[name]).all() and np.median(shift) < 0.5, (name, shift)
+    bad = _cli("predict", str(one[0]), "--out", str(tmp_path / "y"), "--no-progress", "--runtime", "onnx-int8",
+               "--precision", "bf16")
+    assert bad.returncode == 2 and "applies to the torch runtime" in bad.stderr
     bad = _cli("predict", str(one[0]), "--checkpoint", str(ckpt), "--out", str(tmp_path / "x"), "--no-progress",
                "--precision", "fp8")
     assert bad.returncode == 2 and "--precision 'fp8'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -47,13 +47,16 @@ def register(app: typer.Typer) -> None:
                                                        "tips within 10 px is lower (e.g. 0.5)."),
         precision: str = typer.Option("32", "--precision", help="32, or bf16 (autocast; faster on CPUs with bf16 "
                                       "units, tips move by ~0.02 px median)."),
+        runtime: str = typer.Option("torch", "--runtime", help="torch, onnx or onnx-int8 (onnxruntime on the "
+                                    "model.onnx / model.int8.onnx beside the weights; the bundled model ships "
+                                    "the int8 one)."),
     ) -> None:
         """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a
         calibrated confidence per tip when the model carries a calibration (the bundled one does)."""
         from tooltipnet.models.predict import predict_files
 
         summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
-                                progress, min_confidence, precision)
+                                progress, min_confidence, precision, runtime)
         typer.echo(summary)
 
     @app.command()
@@ -61,13 +64,30 @@ def register(app: typer.Typer) -> None:
         checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint (.ckpt) or exported folder."),
         out: Path = typer.Option(..., "--out", help="Folder for model.safetensors + model.json (+ model.onnx)."),
         onnx: bool = typer.Option(False, "--onnx", help="Also write the whole pipeline as ONNX (model.onnx)."),
+        int8: bool = typer.Option(False, "--int8", help="With --onnx: also an int8 pipeline (model.int8.onnx; "
+                                  "about 2x faster on CPUs with VNNI/AMX; predict --runtime onnx-int8)."),
+        calibration_masks: List[Path] = typer.Option([], "--calibration-masks", help="Masks or folders that set "
+                                                     "the int8 ranges; default: the bundled clean and flawed "
+                                                     "samples."),
     ) -> None:
-        """Export weights as safetensors + JSON config (no pickle), optionally ONNX."""
+        """Export weights as safetensors + JSON config (no pickle), optionally ONNX (float32, int8)."""
+        from tooltipnet.errors import InputError
         from tooltipnet.models.detector import TipDetector
-        from tooltipnet.models.export import ONNX_NAME, export_onnx, export_weights
+        from tooltipnet.models.export import INT8_ONNX_NAME, ONNX_NAME, export_onnx, export_onnx_int8, export_weights
 
+        if int8 and not onnx:
+            raise InputError("--int8 is an ONNX export: add --onnx")
         detector = TipDetector.from_checkpoint(checkpoint)
         weights = export_weights(detector, out)
         typer.echo(f"wrote {weights} and {weights.with_suffix('.json')}")
         if onnx:
             typer.echo(f"wrote {export_onnx(detector, out / ONNX_NAME)}")
+        if int8:
+            from tooltipnet.demo import SAMPLES_DIR
+            from tooltipnet.io.masks import read_mask
+            from tooltipnet.models.predict import collect_mask_files
+
+            sources = calibration_masks or [SAMPLES_DIR / "clean" / "masks", SAMPLES_DIR / "flawed" / "masks"]
+            masks = [read_mask(f) for f in collect_mask_files(sources)]
+            typer.echo(f"wrote {export_onnx_int8(detector, out / INT8_ONNX_NAME, masks)} "
+                       f"(int8, calibrated on {len(masks)} masks)")

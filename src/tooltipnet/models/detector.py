@@ -30,12 +30,14 @@ from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, ca
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
 from tooltipnet.models.network import ModelConfig, ToolTipNet
-from tooltipnet.models.weights import CONFIG_NAME, WEIGHTS_NAME, read_state_dict
+from tooltipnet.models.weights import CONFIG_NAME, INT8_ONNX_NAME, ONNX_NAME, WEIGHTS_NAME, read_state_dict
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
 
 #: Where the bundled CPU-preset weights live inside the package.
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
 PRECISIONS = ("32", "bf16")  # TipDetector.precision
+#: What runs the network: PyTorch, or onnxruntime on the exported float32 / int8 pipeline beside the weights.
+RUNTIMES = {"torch": None, "onnx": ONNX_NAME, "onnx-int8": INT8_ONNX_NAME}
 
 
 def check_precision(precision: str, name: str = "precision") -> str:
@@ -44,6 +46,13 @@ def check_precision(precision: str, name: str = "precision") -> str:
     if precision not in PRECISIONS:
         raise InputError(f"{name} {precision!r}: choose one of {', '.join(PRECISIONS)}")
     return precision
+
+
+def check_runtime(runtime: str, name: str = "runtime") -> str:
+    """``runtime`` if it is one of :data:`RUNTIMES`, else a one-line :class:`InputError`."""
+    if runtime not in RUNTIMES:
+        raise InputError(f"{name} {runtime!r}: choose one of {', '.join(RUNTIMES)}")
+    return runtime
 
 
 def check_labels(labels: np.ndarray, where: str = "mask") -> np.ndarray:
@@ -92,6 +101,9 @@ class TipDetector:
                  precision: str = "32"):
         self.net = net.eval()
         self.precision = precision  # checked by the property below
+        self.threads = threads
+        self.runtime = "torch"
+        self._onnx = None  # an OnnxTipModel once use_onnx() was called
         #: Maps the raw confidence (heatmap peaks) to P(tip within 10 px), fitted on held-out masks by
         #: ``tooltipnet calibrate-confidence``; None: predictions carry the raw confidence.
         self.calibration = calibration
@@ -134,6 +146,22 @@ class TipDetector:
     def precision(self, value: str) -> None:
         self._precision = check_precision(value)
 
+    def use_onnx(self, path: str | Path, runtime: str = "onnx") -> "TipDetector":
+        """Run the network in onnxruntime from ``path``, an ONNX pipeline exported from these same weights
+        (``tooltipnet export --onnx [--int8]``); resizing, "no tip" answers and the confidence calibration stay
+        as they are. A file exported from other weights is an :class:`InputError` (export stamps a fingerprint)."""
+        from tooltipnet.models.export import OnnxTipModel, onnx_fingerprint
+        from tooltipnet.models.weights import weights_fingerprint
+
+        path = Path(path)
+        model = OnnxTipModel(path, threads=self.threads or 2)
+        ours, theirs = weights_fingerprint(self.original_net), onnx_fingerprint(path)
+        if theirs != ours:
+            raise InputError(f"{path}: exported from other weights (fingerprint {theirs or 'missing'}, these "
+                             f"weights {ours}); export it again with 'tooltipnet export --onnx'")
+        self._onnx, self.runtime = model, check_runtime(runtime)
+        return self
+
     # -- loading --------------------------------------------------------------------------------------------------
     @classmethod
     def from_state(cls, model_config: dict, state: dict[str, torch.Tensor], source: str, meta: dict | None = None,
@@ -157,15 +185,26 @@ class TipDetector:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, threads: int | None = 2, fuse: bool = True,
-                        calibrated: bool = True) -> "TipDetector":
+                        calibrated: bool = True, runtime: str = "torch") -> "TipDetector":
         """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
         ``.json`` beside it, or a Lightning ``.ckpt`` of a training run. A confidence calibration beside the
-        weights (``<name>.calibration.json``) is applied unless ``calibrated=False``."""
+        weights (``<name>.calibration.json``) is applied unless ``calibrated=False``. ``runtime`` ``"onnx"`` or
+        ``"onnx-int8"`` runs the ONNX pipeline exported beside the weights (``model.onnx`` / ``model.int8.onnx``;
+        the bundled model ships the int8 one) in onnxruntime."""
+        check_runtime(runtime)
         detector = cls._load(Path(path), threads, fuse)
         calib = calibration_path(path)
         if calibrated and calib.is_file():
             detector.calibration = TipCalibration.load(calib)
             detector.meta["calibration"] = str(calib)
+        if RUNTIMES[runtime] is not None:
+            folder = Path(path) if Path(path).is_dir() else Path(path).parent
+            onnx_path = folder / RUNTIMES[runtime]
+            if not onnx_path.is_file():
+                flags = "--onnx --int8" if runtime == "onnx-int8" else "--onnx"
+                raise InputError(f"{onnx_path}: no such file for runtime {runtime}; write it with 'tooltipnet "
+                                 f"export --checkpoint {path} --out {folder} {flags}'")
+            detector.use_onnx(onnx_path, runtime)
         return detector
 
     @classmethod
@@ -198,13 +237,14 @@ class TipDetector:
     load = from_checkpoint
 
     @classmethod
-    def pretrained(cls, threads: int | None = 2, calibrated: bool = True) -> "TipDetector":
-        """The CPU-preset weights bundled with the package (``tooltipnet/assets/model/``)."""
+    def pretrained(cls, threads: int | None = 2, calibrated: bool = True, runtime: str = "torch") -> "TipDetector":
+        """The CPU-preset weights bundled with the package (``tooltipnet/assets/model/``); ``runtime="onnx-int8"``
+        runs their shipped int8 ONNX pipeline in onnxruntime (about twice as fast, docs/benchmarks.md)."""
         weights = ASSET_DIR / WEIGHTS_NAME
         if not weights.is_file():
             raise TooltipnetError(f"no bundled model weights in {ASSET_DIR} (this build ships none yet); train one "
                                   f"with 'tooltipnet train --config configs/cpu.yaml' and pass --checkpoint")
-        return cls.from_checkpoint(weights, threads, calibrated=calibrated)
+        return cls.from_checkpoint(weights, threads, calibrated=calibrated, runtime=runtime)
 
     # -- inference ------------------------------------------------------------------------------------------------
     def parts_tensor(self, labels: np.ndarray) -> torch.Tensor:
@@ -219,6 +259,9 @@ class TipDetector:
     def run(self, parts: torch.Tensor) -> dict[str, np.ndarray]:
         """The raw network on a batch ``(B, 3, H, W)`` at frame size -> numpy ``tips``, ``coarse`` ``(B, 2, 2)``
         and ``confidence`` ``(B, 2)``, frame pixels."""
+        if self._onnx is not None:
+            out = self._onnx(parts.numpy())
+            return {k: np.asarray(out[k], dtype=np.float64) for k in ("tips", "coarse", "confidence")}
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             out = self.net(parts.contiguous(memory_format=torch.channels_last))
         conf = out["confidence"]
@@ -243,7 +286,8 @@ class TipDetector:
         def flush() -> None:
             if not tensors:
                 return
-            out = self.run(torch.stack(tensors))
+            # One mask needs no copy; stacking a single 4 MB frame cost 2 ms at batch 1 (a quarter of int8's time).
+            out = self.run(tensors[0][None] if len(tensors) == 1 else torch.stack(tensors))
             for j, (i, size) in enumerate(todo):
                 tips = resize_points(out["tips"][j], self.config.frame_size, size)
                 pred = TipPrediction(tips, np.clip(out["confidence"][j], 0.0, 1.0), OK)

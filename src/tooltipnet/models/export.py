@@ -1,25 +1,60 @@
-"""Export a trained model for users: safetensors weights + JSON config (no pickle), and ONNX.
+"""Export a trained model for users: safetensors weights + JSON config (no pickle), and ONNX (float32 or int8).
 
 The ONNX graph is the whole pipeline, coarse network and refiner: input ``parts`` ``(B, 3, H, W)`` float32, the
 one-hot shaft/wrist/gripper channels at the model's frame size (``model.json`` gives it; resize other masks by area
 first, as :meth:`TipDetector.parts_tensor` does), outputs ``tips`` ``(B, 2, 2)`` (frame pixels, project
 convention), ``confidence`` ``(B, 2)`` and ``coarse`` ``(B, 2, 2)``. The batch axis is dynamic.
+
+The int8 graph (:func:`export_onnx_int8`) is onnxruntime's static QDQ quantisation of the convolutions, calibrated
+on a few dozen masks; everything after the last convolution (soft-argmax decoding, the crops) stays float32. It
+runs about twice as fast on CPUs with VNNI/AMX int8 units; docs/benchmarks.md has its accuracy next to float32's.
 """
 
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
+from typing import Sequence
 
+import numpy as np
 import torch
 
 from tooltipnet.errors import InputError
 from tooltipnet.io.atomic import atomic_path, write_text_atomic
-from tooltipnet.models.detector import CONFIG_NAME, WEIGHTS_NAME, TipDetector
+from tooltipnet.models.detector import CONFIG_NAME, WEIGHTS_NAME, TipDetector, check_labels, no_answer_status
+from tooltipnet.models.weights import INT8_ONNX_NAME, ONNX_NAME
+
+__all__ = ["FORMAT_VERSION", "INT8_ONNX_NAME", "ONNX_NAME", "ONNX_OPSET", "OnnxTipModel", "export_onnx",
+           "export_onnx_int8", "export_weights", "float_convolutions", "onnx_fingerprint"]
 
 FORMAT_VERSION = 1
-ONNX_NAME = "model.onnx"
 ONNX_OPSET = 17
+#: ONNX metadata key holding :func:`tooltipnet.models.weights.weights_fingerprint` of the exporting weights.
+FINGERPRINT_KEY = "tooltipnet_weights"
+
+
+def _stamp(path: Path, detector: TipDetector) -> None:
+    import onnx
+
+    from tooltipnet.models.weights import weights_fingerprint
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    entry = model.metadata_props.add()
+    entry.key, entry.value = FINGERPRINT_KEY, weights_fingerprint(detector.original_net)
+    onnx.save(model, str(path))
+
+
+def onnx_fingerprint(path: str | Path) -> str | None:
+    """The weights fingerprint an exported ONNX file carries (None for a file this project did not write)."""
+    import onnx
+
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception:  # a damaged file; OnnxTipModel says so when it is opened
+        return None
+    return next((p.value for p in model.metadata_props if p.key == FINGERPRINT_KEY), None)
 
 
 def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None = None) -> Path:
@@ -79,7 +114,57 @@ def export_onnx(detector: TipDetector, path: str | Path) -> Path:
                                         "coarse": {0: "batch"}},
                           opset_version=ONNX_OPSET, dynamo=False)
         onnx.checker.check_model(str(tmp))
+        _stamp(tmp, detector)
     detector.net.to(memory_format=torch.channels_last)
+    return path
+
+
+def float_convolutions(conv_names: Sequence[str]) -> list[str]:
+    """The convolutions the int8 export keeps in float32: the backbone's first one, which reads the area-averaged
+    coverage fractions that carry every edge's sub-pixel position (quantising it too cost 0.01-0.02 of accuracy on
+    flawed masks, docs/benchmarks.md). ``conv_names`` in graph order."""
+    return [name for name in conv_names if "/backbone/" in name][:1]
+
+
+def export_onnx_int8(detector: TipDetector, path: str | Path, calibration_masks: Sequence[np.ndarray]) -> Path:
+    """Write the pipeline as ONNX with int8 convolutions (static, per-channel weights, QDQ format), the activation
+    ranges measured on ``calibration_masks`` (label maps of any size; those without a gripper are skipped). The
+    first backbone convolution stays float32 (:func:`float_convolutions`)."""
+    import onnx
+    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
+                                          quantize_static)
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Feeds(CalibrationDataReader):
+        def __init__(self, batches: list[np.ndarray]):
+            self._batches = iter(batches)
+
+        def get_next(self):
+            x = next(self._batches, None)
+            return None if x is None else {"parts": x}
+
+    parts = []
+    for i, labels in enumerate(calibration_masks):
+        labels = check_labels(labels, f"calibration mask {i}")
+        if no_answer_status(labels) is None:
+            parts.append(detector.parts_tensor(labels).numpy()[None])
+    if len(parts) < 8:
+        raise InputError(f"int8 export: {len(parts)} calibration masks with a gripper; give at least 8 (a few "
+                         f"dozen like the ones the model will see, e.g. clean and flawed)")
+    path = Path(path)
+    with tempfile.TemporaryDirectory() as tmp:
+        plain = export_onnx(detector, Path(tmp) / "float.onnx")
+        prepared = Path(tmp) / "prepared.onnx"
+        quant_pre_process(str(plain), str(prepared))  # shape inference + graph clean-up, as onnxruntime advises
+        convs = [n.name for n in onnx.load(str(prepared)).graph.node if n.op_type == "Conv"]
+        keep = set(float_convolutions(convs))
+        with atomic_path(path) as out:
+            quantize_static(str(prepared), str(out), Feeds(parts), quant_format=QuantFormat.QDQ,
+                            op_types_to_quantize=["Conv"], nodes_to_quantize=[c for c in convs if c not in keep],
+                            per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax)
+            onnx.checker.check_model(str(out))
+            _stamp(out, detector)
     return path
 
 

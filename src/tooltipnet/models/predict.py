@@ -49,22 +49,27 @@ def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
 def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str | Path | None = None,
                   overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
                   threads: int = 2, progress: bool = True, min_confidence: float | None = None,
-                  precision: str = "32") -> str:
+                  precision: str = "32", runtime: str = "torch") -> str:
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
     (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
-    CPUs with bf16 units (``TipDetector.precision``). Returns a one-line summary."""
-    from tooltipnet.models.detector import check_precision
+    CPUs with bf16 units (``TipDetector.precision``). ``runtime``: ``torch``, or ``onnx`` / ``onnx-int8`` for the
+    exported pipeline beside the weights in onnxruntime. Returns a one-line summary."""
+    from tooltipnet.models.detector import check_precision, check_runtime
 
     check_precision(precision, "--precision")  # before the model loads
+    check_runtime(runtime, "--runtime")
+    if runtime != "torch" and precision != "32":
+        raise InputError(f"--precision {precision} applies to the torch runtime; --runtime {runtime} runs its "
+                         f"ONNX file's own arithmetic")
     from tqdm import tqdm
 
     from tooltipnet.io.keypoints import keypoints_from_predictions, write_keypoints
     from tooltipnet.models.detector import TipDetector
 
     files = collect_mask_files(inputs)
-    detector = TipDetector.pretrained(threads) if checkpoint is None else TipDetector.from_checkpoint(checkpoint,
-                                                                                                       threads)
+    detector = (TipDetector.pretrained(threads, runtime=runtime) if checkpoint is None
+                else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime))
     if min_confidence is not None:
         if detector.calibration is None:
             raise InputError("--min-confidence needs a calibrated model (no <name>.calibration.json beside the "

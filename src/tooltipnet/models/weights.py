@@ -15,6 +15,9 @@ if TYPE_CHECKING:
 #: confidence calibration (:mod:`tooltipnet.eval.calibration`) can name a folder's files without importing torch.
 WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "model.json"
+#: The exported ONNX pipelines beside them: float32, and int8 (``tooltipnet export --onnx --int8``).
+ONNX_NAME = "model.onnx"
+INT8_ONNX_NAME = "model.int8.onnx"
 
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
@@ -39,3 +42,19 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise InputError(f"{path}: holds no state dict of tensors")
     return obj
+
+
+def weights_fingerprint(net: torch.nn.Module) -> str:
+    """A short hash of a network's parameters and buffers (names, shapes, float32 values): stamped into exported
+    ONNX files so that a pipeline is never run beside weights it was not exported from."""
+    import hashlib
+
+    import numpy as np
+
+    digest = hashlib.sha256()
+    for name, tensor in sorted(net.state_dict().items()):
+        values = tensor.detach().cpu().float().contiguous().numpy() if tensor.is_floating_point() else \
+            tensor.detach().cpu().contiguous().numpy()
+        digest.update(name.encode() + str(tuple(values.shape)).encode())
+        digest.update(np.ascontiguousarray(values).tobytes())
+    return digest.hexdigest()[:16]

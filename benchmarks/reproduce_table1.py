@@ -3,9 +3,11 @@
     python benchmarks/reproduce_table1.py [--data-root data] [--run runs/cpu] [--budget-min 75]
 
 1. simulates the paper-sized dataset (9,915 masks, seed 0: 8,092 train / 1,823 test), the realistic test splits
-   (1,000 masks seed 1, 96 masks seed 2) and a realistic training supplement (3,000 masks seed 3) that stands in
-   for the paper's 266 real training masks; every step resumes where a killed run stopped;
-2. trains the CPU preset (configs/cpu.yaml) on the mixture, resuming a run folder that exists;
+   (1,000 masks seed 1, 96 masks seed 2) and realistic training supplements (3,000 masks seed 3, 7,000 masks seed
+   11) that stand in for the paper's 266 real training masks; every step resumes where a killed run stopped;
+2. trains the CPU preset (configs/cpu.yaml) on the simulated set and the first supplement (stage 1, ~89 min on a
+   quiet 2-core machine), then fine-tunes its best checkpoint for 30 minutes on all three with more flawed masks
+   (stage 2, ``FINETUNE`` below, in ``RUN_finetune``); each stage resumes a run folder that exists;
 3. fits the confidence calibration of the best checkpoint on a held-out realistic set (1,000 masks seed 79;
    ``<best>.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
@@ -33,8 +35,14 @@ DATASETS = {  # name: (num, seed, realistic)
     "realistic1000": (1000, 1, True),
     "realistic96": (96, 2, True),
     "realistic_train3000": (3000, 3, True),
+    "realistic_train7000": (7000, 11, True),  # stage 2 only: more flawed masks (tip clip/bleed cost most, bench-model)
     "realistic_calib1000": (1000, 79, True),  # held out: fits the confidence calibration shipped with the model
 }
+
+
+#: Stage 2 of the CPU preset: the stage-1 model fine-tuned on a mixture with more flawed masks (configs/cpu.yaml
+#: with these overrides; docs/bench-model.md "Fine-tuning on flawed masks").
+FINETUNE = ["train.lr=3e-4", "train.warmup_epochs=0.05", "train.time_budget_min=30", "train.epochs=8"]
 
 
 def tooltipnet(*args: str) -> None:
@@ -50,7 +58,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/table1"))
     parser.add_argument("--config", type=Path, default=Path("configs/cpu.yaml"))
     parser.add_argument("--budget-min", type=float, default=None, help="wall-time budget of the training run")
-    parser.add_argument("--skip-train", action="store_true", help="evaluate the checkpoint already in --run")
+    parser.add_argument("--skip-train", action="store_true", help="evaluate the stage-2 checkpoint already in RUN_finetune")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
@@ -60,20 +68,15 @@ def main() -> None:
                    "--workers", str(args.workers), "--no-progress", *extra)
 
     t0 = time.time()
+    finetune_run = args.run.with_name(args.run.name + "_finetune")
     if not args.skip_train:
-        train = ["train", "--config", str(args.config), "--out", str(args.run), "--no-progress",
-                 "--data", str(args.data_root / "sim9915"), "--data", str(args.data_root / "realistic_train3000")]
-        if args.budget_min:
-            train += ["--set", f"train.time_budget_min={args.budget_min}"]
-        if (args.run / "last.ckpt").exists() or (args.run / "checkpoints" / "last.ckpt").exists():
-            train.append("--resume")
-        tooltipnet(*train)
+        data = [str(args.data_root / "sim9915"), str(args.data_root / "realistic_train3000")]
+        train(args.config, args.run, data, [f"train.time_budget_min={args.budget_min}"] if args.budget_min else [])
+        train(args.config, finetune_run, data + [str(args.data_root / "realistic_train7000")],
+              [f"train.init_from={best_checkpoint(args.run)}", *FINETUNE])
     train_min = (time.time() - t0) / 60
 
-    best = sorted((args.run / "checkpoints").glob("best-*.ckpt"))
-    checkpoint = best[-1] if best else None
-    if checkpoint is None:
-        sys.exit(f"no checkpoint in {args.run}")
+    checkpoint = best_checkpoint(finetune_run)
     tooltipnet("calibrate-confidence", "--checkpoint", str(checkpoint), "--dataset",
                str(args.data_root / "realistic_calib1000"), "--split", "all")
     tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
@@ -85,6 +88,25 @@ def main() -> None:
     sim = json.loads((args.out / "report.json").read_text())
     real = json.loads((args.out / "realistic" / "report.json").read_text())
     print_table(sim, real, train_min if not args.skip_train else None)
+
+
+def train(config: Path, run: Path, data: list[str], overrides: list[str]) -> None:
+    """One training stage; resumed where a killed one stopped."""
+    cmd = ["train", "--config", str(config), "--out", str(run), "--no-progress"]
+    for folder in data:
+        cmd += ["--data", folder]
+    for item in overrides:
+        cmd += ["--set", item]
+    if (run / "checkpoints" / "last.ckpt").exists():
+        cmd.append("--resume")
+    tooltipnet(*cmd)
+
+
+def best_checkpoint(run: Path) -> Path:
+    best = sorted((run / "checkpoints").glob("best-*.ckpt"))
+    if not best:
+        sys.exit(f"no checkpoint in {run}")
+    return best[-1]
 
 
 def _cell(report: dict, dataset: str, method: str) -> tuple[float, float] | None:

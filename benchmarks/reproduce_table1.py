@@ -6,8 +6,9 @@
    (1,000 masks seed 1, 96 masks seed 2) and realistic training supplements (3,000 masks seed 3, 7,000 masks seed
    11) that stand in for the paper's 266 real training masks; every step resumes where a killed run stopped;
 2. trains the CPU preset (configs/cpu.yaml) on the simulated set and the first supplement (stage 1, ~89 min on a
-   quiet 2-core machine), then fine-tunes its best checkpoint for 30 minutes on all three with more flawed masks
-   (stage 2, ``FINETUNE`` below, in ``RUN_finetune``); each stage resumes a run folder that exists;
+   quiet 2-core machine), then fine-tunes its best checkpoint for 28 minutes on all three with more flawed masks
+   (stage 2, ``FINETUNE`` below, in ``RUN_finetune``), so that both fit in 2 hours; each stage resumes a run
+   folder that exists;
 3. fits the confidence calibration of the best checkpoint on a held-out realistic set (1,000 masks seed 79;
    ``<best>.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
@@ -41,8 +42,10 @@ DATASETS = {  # name: (num, seed, realistic)
 
 
 #: Stage 2 of the CPU preset: the stage-1 model fine-tuned on a mixture with more flawed masks (configs/cpu.yaml
-#: with these overrides; docs/bench-model.md "Fine-tuning on flawed masks").
-FINETUNE = ["train.lr=3e-4", "train.warmup_epochs=0.05", "train.time_budget_min=30", "train.epochs=8"]
+#: with these overrides; docs/bench-model.md "Stage 2"). The bundled stage 2 had a 30-minute budget, its first
+#: third beside other work (1,976 steps); 28 quiet minutes make about 2,300 at its last epochs' 0.72 s a step and
+#: leave room for the final validation inside the 2 hours.
+FINETUNE = ["train.lr=3e-4", "train.warmup_epochs=0.05", "train.time_budget_min=28", "train.epochs=8"]
 
 
 def tooltipnet(*args: str) -> None:

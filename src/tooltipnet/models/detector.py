@@ -149,7 +149,8 @@ class TipDetector:
     def use_onnx(self, path: str | Path, runtime: str = "onnx") -> "TipDetector":
         """Run the network in onnxruntime from ``path``, an ONNX pipeline exported from these same weights
         (``tooltipnet export --onnx [--int8]``); resizing, "no tip" answers and the confidence calibration stay
-        as they are. A file exported from other weights is an :class:`InputError` (export stamps a fingerprint)."""
+        as they are, :attr:`precision` no longer applies (the file has its own arithmetic). A file exported from
+        other weights is an :class:`InputError` (export stamps a fingerprint)."""
         from tooltipnet.models.export import OnnxTipModel, onnx_fingerprint
         from tooltipnet.models.weights import weights_fingerprint
 

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from tooltipnet.errors import InputError
+from tooltipnet.labels import Jaw
 from tooltipnet.models.network import FUSED_STRIDES, ModelConfig, ToolTipNet
 from tooltipnet.training.config import load_config
 from tooltipnet.training.module import axis_order, coarse_loss, jaw_loss
@@ -131,13 +132,13 @@ def test_jaw_head_and_its_loss():
     assert out["jaw_logits"].shape == (2, 2, 128 // cell, 128 // cell)
     assert "jaw_logits" not in net.eval()(parts)
     jaws = torch.zeros(2, 128, 128, dtype=torch.uint8)
-    jaws[:, 40:56, 64:96] = 1
-    jaws[:, 56:64, 64:100] = 2
+    jaws[:, 40:56, 64:96] = Jaw.JAW1
+    jaws[:, 56:64, 64:100] = Jaw.JAW2
     has = torch.tensor([True, False])
-    swapped = torch.where(jaws > 0, 3 - jaws, jaws)
+    swapped = torch.where(jaws > 0, Jaw.JAW1 + Jaw.JAW2 - jaws, jaws)
     a, b = jaw_loss(out["jaw_logits"], jaws, has, cell), jaw_loss(out["jaw_logits"], swapped, has, cell)
     assert torch.allclose(a, b) and a[1] == 0 and a[0] > 0
-    coverage = torch.nn.functional.avg_pool2d(torch.stack([(jaws == 1), (jaws == 2)], 1).float(), cell)
+    coverage = torch.nn.functional.avg_pool2d(torch.stack([(jaws == Jaw.JAW1), (jaws == Jaw.JAW2)], 1).float(), cell)
     good = torch.logit(coverage.clamp(0.01, 0.99))
     assert (jaw_loss(good, jaws, has, cell)[0] < jaw_loss(torch.zeros_like(good), jaws, has, cell)[0])
     assert torch.allclose(jaw_loss(good.flip(1), jaws, has, cell), jaw_loss(good, jaws, has, cell))

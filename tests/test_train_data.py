@@ -10,7 +10,7 @@ import pytest
 from tooltipnet.coords import flip_points_horizontal, resize_points
 from tooltipnet.errors import InputError
 from tooltipnet.io.keypoints import keypoints_from_mapping, write_keypoints
-from tooltipnet.labels import Part
+from tooltipnet.labels import Jaw, Part
 from tooltipnet.training.config import DataConfig, load_config
 from tooltipnet.training.data import (TipDataModule, TipDataset, build_augmentation, load_samples, to_frame)
 from tooltipnet.training.synthetic import write_synthetic_dataset
@@ -145,8 +145,8 @@ def test_jaw_map_moves_with_the_labels(tmp_path):
     labels[40:52, 20:60] = Part.WRIST
     labels[38:46, 60:90] = Part.GRIPPER
     labels[46:56, 60:84] = Part.GRIPPER
-    jaws = np.where(labels == Part.GRIPPER, 1, 0).astype(np.uint8)
-    jaws[46:56, 60:84] = 2
+    jaws = np.where(labels == Part.GRIPPER, Jaw.JAW1, Jaw.NONE).astype(np.uint8)
+    jaws[46:56, 60:84] = Jaw.JAW2
     cv2.imwrite(str(tmp_path / "masks" / "0.png"), labels)
     cv2.imwrite(str(tmp_path / "jaws" / "0.png"), jaws)
     from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
@@ -161,7 +161,7 @@ def test_jaw_map_moves_with_the_labels(tmp_path):
         item = ds[i]
         lab, jaw = item["labels"].numpy(), item["jaws"].numpy()
         assert item["has_jaws"] and np.array_equal(jaw > 0, lab == Part.GRIPPER)
-        assert (jaw == 1).sum() > 0 and (jaw == 2).sum() > 0
+        assert (jaw == Jaw.JAW1).sum() > 0 and (jaw == Jaw.JAW2).sum() > 0
     (tmp_path / "jaws" / "0.png").unlink()
     (tmp_path / "jaws").rmdir()
     item = TipDataset(load_samples(tmp_path), (128, 96), jaws=True)[0]

@@ -145,6 +145,100 @@ class HeatmapCodec:
         _, heat = self.soft_argmax(logits)
         return points, heat
 
+    def window_variance(self, radius: int) -> float:
+        """Variance along one axis, in input pixels squared, of a single target Gaussian centred on a cell and
+        seen through a Chebyshev window of ``radius`` cells (what :meth:`two_tips` subtracts before it splits a
+        blob in two)."""
+        offsets = np.arange(-radius, radius + 1, dtype=np.float64)
+        g = np.exp(-offsets**2 / (2 * self.sigma**2))
+        return float((offsets**2 * g).sum() / g.sum()) * float(self.stride) ** 2
+
+    def two_tips(self, logits: torch.Tensor, radius: int = 3, separation: int = 2, min_ratio: float = 0.2
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Both tips from one shared heatmap ``(N, 1, h, w)`` of logits that marks every tip alike (the network's
+        ``tip_heatmaps: shared`` head): ``tips (N, 2, 2)`` input pixels, the heatmap ``(N, 1, h, w)`` on the
+        targets' scale, and a raw confidence ``(N, 2)``.
+
+        The two jaws cannot be told apart, so a per-tip heatmap must be taught an order, and where the order is
+        unclear both maps may settle on one tip. A shared map has no order to learn. Decoding:
+
+        * two modes: the strongest cell, and the strongest local maximum more than ``separation`` cells
+          (Chebyshev) from it if it holds at least ``min_ratio`` of the first one's probability; each tip is the
+          soft-argmax over the cells within ``radius`` of its mode that lie nearer to it than to the other;
+        * one mode (tips closer than the Gaussians' width merge into one blob): the blob's mean and covariance
+          within ``radius`` of the peak; the tips sit on its long axis at ``mean +- a``, where ``a**2`` is the
+          variance along that axis less that of a single target Gaussian (two Gaussians ``2a`` apart have
+          variance ``a**2 + sigma**2`` along their line). Closed jaws give ``a`` near 0.
+
+        Confidence: the probability mass each tip's window holds (a peak's height would depend on where the tip
+        falls inside its cell). A clean two-mode map holds half per tip, so a mode's mass is doubled; a single
+        blob holding about half the map is a map that found one tip and not the other, and keeps its mass.
+        All of it runs batched and exports to ONNX (no data-dependent control flow)."""
+        n, _, h, w = logits.shape
+        prob = torch.softmax(logits.float().flatten(1), dim=-1).view(n, h, w)
+        heat = prob[:, None] * self.peak_scale
+        xs, ys = self.cell_centres(logits.device)
+        rows = torch.arange(h, device=logits.device)[None, :, None]
+        cols = torch.arange(w, device=logits.device)[None, None, :]
+        flat = prob.flatten(1)
+
+        def cell(index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            iy = torch.div(index, w, rounding_mode="floor")
+            return iy[:, None, None], (index - iy * w)[:, None, None]
+
+        i1 = flat.argmax(-1)
+        y1, x1 = cell(i1)
+        cheb1 = torch.maximum((rows - y1).abs(), (cols - x1).abs())
+        is_peak = prob >= F.max_pool2d(prob[:, None], 3, stride=1, padding=1)[:, 0]
+        candidates = torch.where((cheb1 > separation) & is_peak, prob, torch.zeros_like(prob))
+        i2 = candidates.flatten(1).argmax(-1)
+        p1 = flat.gather(1, i1[:, None])[:, 0]
+        p2 = candidates.flatten(1).gather(1, i2[:, None])[:, 0]
+        two = (p2 >= min_ratio * p1) & (p2 > 0)
+        y2, x2 = cell(i2)
+        cheb2 = torch.maximum((rows - y2).abs(), (cols - x2).abs())
+        d1 = (rows - y1) ** 2 + (cols - x1) ** 2
+        d2 = (rows - y2) ** 2 + (cols - x2) ** 2
+
+        def moments(window: torch.Tensor):
+            wgt = prob * window.to(prob.dtype)
+            mass = wgt.sum((1, 2)).clamp_min(1e-12)
+            mx = (wgt.sum(1) * xs).sum(-1) / mass
+            my = (wgt.sum(2) * ys).sum(-1) / mass
+            return wgt, mass, mx, my
+
+        # Two modes, each over its own side of the bisector.
+        _, mass_a, ax, ay = moments((cheb1 <= radius) & (d1 <= d2))
+        _, mass_b, bx, by = moments((cheb2 <= radius) & (d2 < d1))
+        # One mode: split the blob along its long axis, in a window centred on the blob's mean rather than its
+        # peak (two tips a few cells apart make a flat-topped blob whose peak sits at one end).
+        _, _, mx, my = moments(cheb1 <= radius)
+        s = float(self.stride)
+        cx = torch.round((mx + 0.5) / s - 0.5)[:, None, None]
+        cy = torch.round((my + 0.5) / s - 0.5)[:, None, None]
+        wgt, mass, mx, my = moments(torch.maximum((rows - cy).abs(), (cols - cx).abs()) <= radius)
+        dx = xs[None, None, :] - mx[:, None, None]
+        dy = ys[None, :, None] - my[:, None, None]
+        cxx = (wgt * dx * dx).sum((1, 2)) / mass
+        cyy = (wgt * dy * dy).sum((1, 2)) / mass
+        cxy = (wgt * dx * dy).sum((1, 2)) / mass
+        half = 0.5 * (cxx - cyy)
+        lam = 0.5 * (cxx + cyy) + torch.sqrt(half * half + cxy * cxy + 1e-12)
+        vx, vy = lam - cyy, cxy
+        norm = torch.sqrt(vx * vx + vy * vy)
+        flat_axis = norm < 1e-6  # isotropic blob: any axis; a is ~0 then
+        vx = torch.where(flat_axis, torch.ones_like(vx), vx / norm.clamp_min(1e-6))
+        vy = torch.where(flat_axis, torch.zeros_like(vy), vy / norm.clamp_min(1e-6))
+        a = torch.sqrt((lam - self.window_variance(radius)).clamp_min(0.0) + 1e-6)
+        one_a = torch.stack([mx + a * vx, my + a * vy], -1)
+        one_b = torch.stack([mx - a * vx, my - a * vy], -1)
+        two_a = torch.stack([ax, ay], -1)
+        two_b = torch.stack([bx, by], -1)
+        sel = two[:, None]
+        tips = torch.stack([torch.where(sel, two_a, one_a), torch.where(sel, two_b, one_b)], 1)
+        conf = torch.stack([torch.where(two, 2 * mass_a, mass), torch.where(two, 2 * mass_b, mass)], -1)
+        return tips, heat, conf.clamp(0.0, 1.0)
+
     def decode(self, heatmaps: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Heatmaps ``(N, K, h, w)`` -> keypoints ``(N, K, 2)`` in input pixels and confidence ``(N, K)`` in [0, 1].
 

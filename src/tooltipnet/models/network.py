@@ -35,6 +35,7 @@ IN_CHANNELS = 3  # shaft, wrist, gripper
 GRIPPER_CHANNEL = 2
 FUSION_STRIDE = 4
 FUSED_STRIDES = (2, 4, 8, 16)
+TIP_HEATMAPS = ("per_tip", "shared")
 
 
 @dataclass
@@ -56,8 +57,17 @@ class ModelConfig:
     hint_sigma_px: float = 4.0  # the other tip's coarse position, drawn into the crop as a Gaussian
     decode_radius: float = 3.0  # > 0: at inference the coarse soft-argmax looks only this many cells round the peak
     jaw_head: bool = False  # training only: a 1x1 conv on the fused features predicts each jaw's coverage
+    # "per_tip": one heatmap per tip (their order taught by train.tip_order); "shared": one heatmap marks both
+    # tips and decoding takes its two modes (HeatmapCodec.two_tips), so no order has to be learned.
+    tip_heatmaps: str = "per_tip"
+    mode_separation: int = 2  # "shared": cells (Chebyshev) between the two modes; closer tips are one blob, split
+    second_mode_ratio: float = 0.2  # "shared": a second mode weaker than this share of the first is not a tip
 
     def __post_init__(self) -> None:
+        if self.tip_heatmaps not in TIP_HEATMAPS:
+            raise InputError(f"model.tip_heatmaps {self.tip_heatmaps!r}: choose one of {', '.join(TIP_HEATMAPS)}")
+        if self.tip_heatmaps == "shared" and self.decode_radius < 1:
+            raise InputError("model.decode_radius must be at least 1 cell with tip_heatmaps: shared")
         self.frame_size = tuple(int(v) for v in self.frame_size)
         self.refine_channels = tuple(int(v) for v in self.refine_channels)
         w, h = self.frame_size
@@ -227,7 +237,8 @@ class TipRefiner(nn.Module):
 class ToolTipNet(nn.Module):
     """Part mask ``(B, 3, H, W)`` at ``frame_size`` -> dict of
 
-    * ``heatmaps`` ``(B, K, h, w)`` coarse heatmaps, ``coarse`` ``(B, K, 2)`` their soft-argmax in frame pixels,
+    * ``heatmaps`` ``(B, K, h, w)`` coarse heatmaps (``(B, 1, h, w)`` with ``tip_heatmaps: shared``),
+      ``coarse`` ``(B, K, 2)`` the tips decoded from them in frame pixels,
     * ``jaw_logits`` ``(B, 2, h, w)`` (training with ``jaw_head`` only): logits of each jaw's coverage of a cell,
     * ``refine_heatmaps`` ``(B, K, c, c)`` and ``tips`` ``(B, K, 2)``: the refined tips (= ``coarse`` without a
       refiner), ``confidence`` ``(B, K)`` the coarse heatmap peak clipped to [0, 1].
@@ -263,13 +274,17 @@ class ToolTipNet(nn.Module):
         self.neck = FusionNeck(channels, list(FUSED_STRIDES), cfg.neck_channels)
         self.attention = GripperAttention() if cfg.attention else None
         self.head = nn.Sequential(conv_bn_relu(cfg.neck_channels, cfg.head_channels),
-                                  nn.Conv2d(cfg.head_channels, NUM_TIPS, 1))
+                                  nn.Conv2d(cfg.head_channels, self.heatmap_channels, 1))
         self.codec = HeatmapCodec(cfg.input_size, FUSION_STRIDE, cfg.sigma)
         self.refiner = TipRefiner(cfg) if cfg.refine else None
         # Auxiliary target where the simulator knows which gripper pixel is which jaw: a jaw pointing at the camera
         # hides its tip inside the gripper silhouette, and the heatmaps alone never learned where (see
         # training/module.py, jaw_loss). Not computed at inference, so exports and latency are unchanged.
         self.jaw_head = nn.Conv2d(cfg.neck_channels, NUM_TIPS, 1) if cfg.jaw_head else None
+
+    @property
+    def heatmap_channels(self) -> int:
+        return 1 if self.cfg.tip_heatmaps == "shared" else NUM_TIPS
 
     def load_backbone_weights(self, path: str) -> list[str]:
         """Load ImageNet (or other) backbone weights from a local ``.safetensors``/``.pth`` file; returns the keys
@@ -299,10 +314,15 @@ class ToolTipNet(nn.Module):
         if self.attention is not None:
             gripper = F.avg_pool2d(x[:, GRIPPER_CHANNEL:GRIPPER_CHANNEL + 1], FUSION_STRIDE)
             fused = fused * self.attention(gripper)
-        radius = 0.0 if self.training else self.cfg.decode_radius
-        coarse_in, heatmaps = self.codec.local_soft_argmax(self.head(fused).float(), radius)
+        logits = self.head(fused).float()
+        if self.cfg.tip_heatmaps == "shared":
+            coarse_in, heatmaps, confidence = self.codec.two_tips(
+                logits, int(self.cfg.decode_radius), self.cfg.mode_separation, self.cfg.second_mode_ratio)
+        else:
+            radius = 0.0 if self.training else self.cfg.decode_radius
+            coarse_in, heatmaps = self.codec.local_soft_argmax(logits, radius)
+            confidence = heatmaps.flatten(2).amax(-1).clamp(0.0, 1.0)
         coarse = self.to_frame(coarse_in)
-        confidence = heatmaps.flatten(2).amax(-1).clamp(0.0, 1.0)
         out = {"heatmaps": heatmaps, "coarse": coarse, "confidence": confidence}
         if self.jaw_head is not None and self.training:
             out["jaw_logits"] = self.jaw_head(fused).float()  # (B, 2, h, w) at the fused stride

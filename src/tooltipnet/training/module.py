@@ -11,6 +11,10 @@ predicted to true tips fixed by jaw teaches the network the tips' average. Two w
   one answer. Where the two tips are within ``order_margin_px`` of each other across the axis (closed jaws, jaws
   seen edge-on) the rule would flip at random, and the better pairing is kept instead.
 
+A third way is not a loss but a head (``model.tip_heatmaps: shared``): one heatmap marks both tips, its target the
+mean of their Gaussians, decoded into its two modes; the L1 term then takes the better pairing
+(:func:`shared_coarse_loss`), and ``tip_order`` does not apply.
+
 Terms:
 
 * coarse: ``coord_weight * L1(coarse tips, true)`` (frame pixels) ``+ heatmap_weight * MSE(heatmaps, Gaussians)``;
@@ -97,6 +101,22 @@ def coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: ToolTip
     return chosen, which
 
 
+def shared_coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: ToolTipNet, coord_weight: float,
+                       heatmap_weight: float) -> torch.Tensor:
+    """Per-image coarse loss ``(B,)`` of a ``tip_heatmaps: shared`` network: its one heatmap against the mean of
+    the true tips' Gaussians (a distribution, as the softmax map is), and the L1 of the better pairing of the two
+    decoded tips to the true ones (the decoded tips have no order)."""
+    d = float(net.cfg.coarse_downsample)
+    tips_in = (tips + 0.5) / d - 0.5
+    v = valid.float()
+    gaussians = net.codec.encode_torch(tips_in) * v[..., None, None]
+    target = gaussians.sum(1, keepdim=True) / v.sum(1).clamp_min(1.0)[:, None, None, None]
+    mse = heatmap_mse(out["heatmaps"], target)[:, 0]
+    l1 = torch.stack([((out["coarse"] - tips[:, pairing]).abs().sum(-1) * v[:, pairing]).sum(-1) / 4.0
+                      for pairing in ((0, 1), (1, 0))]).amin(0)
+    return coord_weight * l1 + heatmap_weight * mse
+
+
 def refine_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, centres: torch.Tensor, net: ToolTipNet,
                 coord_weight: float, heatmap_weight: float) -> torch.Tensor:
     """Per-image refiner loss ``(B,)``; crop k was centred near true tip k."""
@@ -167,8 +187,12 @@ class TipNetModule(L.LightningModule):
             centres = self._jittered(tips)
             others = self._jittered(tips).flip(1)
         out = self.net(parts, centres, others)
-        order = axis_order(parts, tips, t.order_margin_px) if t.tip_order == "axis" else None
-        loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight, order)
+        if self.net.cfg.tip_heatmaps == "shared":
+            order = None
+            loss_c = shared_coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight)
+        else:
+            order = axis_order(parts, tips, t.order_margin_px) if t.tip_order == "axis" else None
+            loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight, order)
         loss = loss_c.mean()
         logs = {"train/loss_coarse": loss_c.mean()}
         if order is not None:

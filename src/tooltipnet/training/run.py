@@ -71,6 +71,11 @@ def init_from_model(net, source: str) -> str:
     path = ASSET_DIR if source == "bundled" else Path(source)
     trained = TipDetector.from_checkpoint(path, threads=None, fuse=False).original_net
     theirs, ours = trained.state_dict(), net.state_dict()
+    for key in ("head.1.weight", "head.1.bias"):
+        # A per-tip model starts a shared-heatmap one: the mean of its two tip maps' logits peaks at both tips.
+        if key in theirs and key in ours and theirs[key].shape[0] == 2 and ours[key].shape[0] == 1 \
+                and theirs[key].shape[1:] == ours[key].shape[1:]:
+            theirs[key] = theirs[key].mean(0, keepdim=True)
     wrong = sorted(k for k in ours if k not in theirs or theirs[k].shape != ours[k].shape)
     if wrong:
         raise InputError(f"train.init_from {source}: its {trained.cfg.backbone} network does not fit this model's "

@@ -19,6 +19,7 @@ model:
   hint_sigma_px: 4.0
   decode_radius: 3.0  # inference: coarse soft-argmax within 3 cells of the peak (sim test median 3.8 -> 3.3 px at epoch 2)
   jaw_head: false  # training-only jaw-coverage head: no gain at 20 epochs (held-out 0.851 -> 0.854 clean, 0.675 -> 0.664 realistic; docs/bench-model.md)
+  tip_heatmaps: per_tip  # 'shared' (one map, two modes) cut collapsed misses 92 -> 69 but gained no accuracy (docs/bench-model.md)
 data:
   flip_p: 0.5
   scale_p: 0.7

@@ -166,7 +166,7 @@ class HeatmapCodec:
           (Chebyshev) from it if it holds at least ``min_ratio`` of the first one's probability; each tip is the
           soft-argmax over the cells within ``radius`` of its mode that lie nearer to it than to the other;
         * one mode (tips closer than the Gaussians' width merge into one blob): the blob's mean and covariance
-          within ``radius`` of the peak; the tips sit on its long axis at ``mean +- a``, where ``a**2`` is the
+          within ``radius`` of its mean (found first round the peak); the tips sit on its long axis at ``mean +- a``, where ``a**2`` is the
           variance along that axis less that of a single target Gaussian (two Gaussians ``2a`` apart have
           variance ``a**2 + sigma**2`` along their line). Closed jaws give ``a`` near 0.
 

@@ -241,7 +241,8 @@ class ToolTipNet(nn.Module):
       ``coarse`` ``(B, K, 2)`` the tips decoded from them in frame pixels,
     * ``jaw_logits`` ``(B, 2, h, w)`` (training with ``jaw_head`` only): logits of each jaw's coverage of a cell,
     * ``refine_heatmaps`` ``(B, K, c, c)`` and ``tips`` ``(B, K, 2)``: the refined tips (= ``coarse`` without a
-      refiner), ``confidence`` ``(B, K)`` the coarse heatmap peak clipped to [0, 1].
+      refiner), ``confidence`` ``(B, K)`` the coarse heatmap peak clipped to [0, 1] (a shared map: the mass
+      round each tip, :meth:`HeatmapCodec.two_tips`).
 
     ``refine_centres``/``refine_others`` (``(B, K, 2)``) override where the refiner crops (training crops around
     jittered true tips so both stages learn at once from the first step).

@@ -64,16 +64,18 @@ def _setup_logging(out: Path) -> None:
 
 
 def init_from_model(net, source: str) -> str:
-    """Copy a trained tooltipnet model's weights into ``net`` (same shape); ``"bundled"`` names the package's
-    own. Returns where they came from; :class:`InputError` when they do not fit."""
+    """Copy a trained tooltipnet model's weights into ``net`` (same shape, but for the one heatmap of a shared
+    head, which starts as the mean of a per-tip model's two); ``"bundled"`` names the package's own.
+    Returns where they came from; :class:`InputError` when they do not fit."""
     from tooltipnet.models.detector import ASSET_DIR, TipDetector
+    from tooltipnet.models.network import NUM_TIPS
 
     path = ASSET_DIR if source == "bundled" else Path(source)
     trained = TipDetector.from_checkpoint(path, threads=None, fuse=False).original_net
     theirs, ours = trained.state_dict(), net.state_dict()
     for key in ("head.1.weight", "head.1.bias"):
         # A per-tip model starts a shared-heatmap one: the mean of its two tip maps' logits peaks at both tips.
-        if key in theirs and key in ours and theirs[key].shape[0] == 2 and ours[key].shape[0] == 1 \
+        if key in theirs and key in ours and theirs[key].shape[0] == NUM_TIPS and ours[key].shape[0] == 1 \
                 and theirs[key].shape[1:] == ours[key].shape[1:]:
             theirs[key] = theirs[key].mean(0, keepdim=True)
     wrong = sorted(k for k in ours if k not in theirs or theirs[k].shape != ours[k].shape)

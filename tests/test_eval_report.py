@@ -238,3 +238,38 @@ def test_a_tooltipnet_checkpoint_plugs_in(tmp_path):
     assert cell["summary"]["n_frames"] == 5 and cell["ms_per_frame"] > 0
     assert all(len(f["pred"]) == 2 for f in cell["frames"])
     assert "| tiny |" in (out / "report.md").read_text()
+
+
+def test_frames_with_a_hidden_tip_are_reported_apart(tmp_path):
+    """The annotation's COCO flags split the frames: a method that misses exactly the frames with a hidden tip
+    scores 1.0 on the visible ones and 0.0 on the others; in-memory truth without flags has no such table."""
+    root = tmp_path / "ds"
+    images = []
+    for i in range(5):
+        lab, tips = instrument(shift=i * 2)
+        write_mask(root / "masks" / f"{i:06d}.png", lab)
+        hidden = i in (1, 3)  # tip 2 behind a part
+        images.append(AnnotatedImage(f"masks/{i:06d}.png", W, H,
+                                     [TipInstance(tips, visibility=[2, 1 if hidden else 2])], image_id=i))
+    write_coco(root / "annotations.json", images)
+    truth = load_dataset_dir(root, split="all")
+    assert [bool(f.visible.all()) for f in truth.frames] == [True, False, True, False, True]
+    by_mask = {f.name: f for f in truth.frames}
+
+    def misses_hidden(labels):
+        shift = (int((labels[30] == Part.SHAFT).sum()) - 30)
+        frame = by_mask[f"masks/{shift // 2:06d}.png"]
+        return TipPrediction(frame.tips + (0.0 if frame.visible.all() else 20.0))
+
+    report, _ = evaluate({"m": misses_hidden}, {"ds": truth}, split="all", progress=False)
+    visible, hidden = report.cell("ds", "m").summary_by_visibility()
+    assert (visible.n_frames, visible.accuracy, hidden.n_frames, hidden.accuracy) == (3, 1.0, 2, 0.0)
+    doc = report.to_dict()["results"]["ds"]["m"]
+    assert doc["summary_tips_visible"]["accuracy"] == 1.0 and doc["summary_tip_hidden"]["n_frames"] == 2
+    assert [f["tips_visible"] for f in doc["frames"]] == [True, False, True, False, True]
+    assert "## By tip visibility" in report.markdown()
+    labels, tips = instrument()
+    plain, _ = evaluate({"m": lambda lab: TipPrediction(tips)},
+                        {"mem": ground_truth_from_arrays("mem", {"a": labels}, {"a": tips})}, progress=False)
+    assert plain.cell("mem", "m").summary_by_visibility() is None
+    assert "By tip visibility" not in plain.markdown()

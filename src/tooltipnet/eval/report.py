@@ -91,9 +91,13 @@ class Cell:
     identity: bool
     issues: list[FrameIssue] = field(default_factory=list)
     ms_per_frame: float | None = None
+    #: Per frame (N,), True where the annotation calls every tip visible; None where it has no such flags.
+    all_visible: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.frames)
+        if self.all_visible is not None:
+            self.all_visible = np.asarray(self.all_visible, dtype=bool).reshape(n)
         self.true = np.asarray(self.true, dtype=np.float64).reshape(n, 2, 2)
         self.pred = np.asarray(self.pred, dtype=np.float64).reshape(n, 2, 2)
         self.rmse = frame_rmse(self.pred, self.true) if n else np.zeros(0)
@@ -108,6 +112,14 @@ class Cell:
     @property
     def summary_identity(self) -> Summary | None:
         return None if self.rmse_identity is None else summarize(self.rmse_identity, self.threshold_px)
+
+    def summary_by_visibility(self) -> tuple[Summary, Summary] | None:
+        """Frames whose every tip the annotation calls visible, and frames with a hidden tip (behind a part, or
+        past the border): no mask shows a hidden tip, so the two say what a method does on what it can see."""
+        if self.all_visible is None:
+            return None
+        v = self.all_visible
+        return summarize(self.rmse[v], self.threshold_px), summarize(self.rmse[~v], self.threshold_px)
 
     def pck(self, identity: bool = False) -> np.ndarray:
         return pck(self.rmse_identity if identity else self.rmse, PCK_THRESHOLDS_PX)
@@ -211,6 +223,17 @@ class Report:
                 why = ", ".join(f"{k} {v}" for k, v in sorted(c.no_answer_counts().items())) or "0"
                 ms = _f(c.ms_per_frame, 2) if c.ms_per_frame is not None else "—"
                 out.append(f"| {d} | {m} | {s.n_frames} | {s.n_answered} | {why} | {_f(s.rmse_median, 2)} | {ms} |")
+        by_vis = [(d, m, c.summary_by_visibility()) for d in self.datasets for m in self.methods
+                  if (c := self.cell(d, m)) is not None and c.all_visible is not None]
+        if by_vis:
+            out += ["", "## By tip visibility", "",
+                    "Frames whose tips the annotation calls visible (COCO v = 2) and frames with a tip hidden behind "
+                    "a part or past the border (v = 1), which no mask shows.", "",
+                    "| Dataset | Method | Tips visible: frames | RMSE (px) | Accuracy | A tip hidden: frames | RMSE (px) "
+                    "| Accuracy |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+            for d, m, (vis, hid) in by_vis:
+                out.append(f"| {d} | {m} | {vis.n_frames} | {_f(vis.rmse_mean, 2)} | {_f(vis.accuracy, 3)} | "
+                           f"{hid.n_frames} | {_f(hid.rmse_mean, 2)} | {_f(hid.accuracy, 3)} |")
         out += ["", "## Skipped and problem frames", ""]
         any_issue = False
         for d in self.datasets:
@@ -250,9 +273,12 @@ class Report:
         results: dict = {}
         for (d, m), c in self.cells.items():
             si = c.summary_identity
+            by_vis = c.summary_by_visibility()
             results.setdefault(d, {})[m] = {
                 "summary": _num(c.summary.to_dict()),
                 "summary_identity": None if si is None else _num(si.to_dict()),
+                "summary_tips_visible": None if by_vis is None else _num(by_vis[0].to_dict()),
+                "summary_tip_hidden": None if by_vis is None else _num(by_vis[1].to_dict()),
                 "pck": _num(c.pck()),
                 "pck_identity": None if c.rmse_identity is None else _num(c.pck(identity=True)),
                 "ms_per_frame": _num(c.ms_per_frame),
@@ -261,7 +287,8 @@ class Report:
                 "frames": [
                     {"frame": f, "rmse": _num(c.rmse[i]),
                      "rmse_identity": None if c.rmse_identity is None else _num(c.rmse_identity[i]),
-                     "status": c.status[i], "pred": _num(c.pred[i]), "true": _num(c.true[i])}
+                     "status": c.status[i], "pred": _num(c.pred[i]), "true": _num(c.true[i]),
+                     "tips_visible": None if c.all_visible is None else bool(c.all_visible[i])}
                     for i, f in enumerate(c.frames)
                 ],
             }
@@ -338,6 +365,13 @@ def _as_truth(name: str, spec: GroundTruth | str | Path, split: str, strict: boo
     return load_dataset_dir(spec, split, name, strict, limit)
 
 
+def _all_visible(flags: list[np.ndarray | None]) -> np.ndarray | None:
+    """Per frame, every tip visible; None unless every frame carries visibility flags."""
+    if not flags or any(f is None for f in flags):
+        return None
+    return np.array([bool(np.all(f)) for f in flags])
+
+
 def evaluate(
     methods: Mapping[str, MethodLike],
     datasets: Mapping[str, GroundTruth | str | Path],
@@ -376,8 +410,8 @@ def evaluate(
                 kps = obj.get(d, obj.get(None))
                 if kps is not None:
                     active[m] = (kind, kps)
-        rows: dict[str, dict] = {m: {"frames": [], "true": [], "pred": [], "status": [], "issues": [], "ms": []}
-                                 for m in active}
+        rows: dict[str, dict] = {m: {"frames": [], "true": [], "pred": [], "status": [], "issues": [], "ms": [],
+                                     "visible": []} for m in active}
         for m, (kind, kps) in active.items():
             if kind == "file":
                 rows[m]["issues"] += list(kps.issues)
@@ -436,6 +470,7 @@ def evaluate(
                         tips, status = obj.tips[row], obj.status[row] or ("ok" if np.isfinite(obj.tips[row]).all()
                                                                           else "no_answer")
                 r["frames"].append(frame.name)
+                r["visible"].append(frame.visible)
                 r["true"].append(frame.tips)
                 r["pred"].append(tips)
                 r["status"].append(status)
@@ -444,7 +479,8 @@ def evaluate(
         for m, r in rows.items():
             cells[(d, m)] = Cell(d, m, r["frames"], np.array(r["true"]).reshape(-1, 2, 2),
                                  np.array(r["pred"]).reshape(-1, 2, 2), r["status"], threshold_px, truth.identity,
-                                 r["issues"], float(np.mean(r["ms"])) if r["ms"] else None)
+                                 r["issues"], float(np.mean(r["ms"])) if r["ms"] else None,
+                                 _all_visible(r["visible"]))
     report = Report(list(truths), list(methods), cells, skipped, {d: t.source for d, t in truths.items()},
                     threshold_px, snapped)
     return report, truths

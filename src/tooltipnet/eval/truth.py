@@ -19,7 +19,7 @@ import numpy as np
 
 from tooltipnet.coords import inside_image
 from tooltipnet.errors import InputError
-from tooltipnet.io.coco import read_coco
+from tooltipnet.io.coco import V_VISIBLE, read_coco
 from tooltipnet.io.keypoints import FrameIssue, frame_key, read_keypoints
 from tooltipnet.io.masks import Palette, read_mask_detailed
 
@@ -37,6 +37,8 @@ class TruthFrame:
     mask_path: Path | None = None
     labels: np.ndarray | None = None
     size: tuple[int, int] | None = None
+    #: Per tip (2,), True where the annotation calls it visible (COCO ``v = 2``); None where it says nothing.
+    visible: np.ndarray | None = None
 
     @property
     def key(self) -> str:
@@ -118,7 +120,8 @@ def load_dataset_dir(path: str | Path, split: str = "test", name: str | None = N
         if not np.isfinite(img.tips).all():
             _note(issues, FrameIssue(str(ann_path), img.file_name, "no labelled tips"), strict)
             continue
-        frames.append(TruthFrame(img.file_name, img.tips.copy(), root / img.file_name, size=(img.width, img.height)))
+        frames.append(TruthFrame(img.file_name, img.tips.copy(), root / img.file_name, size=(img.width, img.height),
+                                 visible=img.instances[0].visibility == V_VISIBLE))
     return GroundTruth(name or root.name, frames, identity=True, issues=issues, source=str(root),
                        excluded_tips_outside=excluded)
 

@@ -268,6 +268,15 @@ def test_frames_with_a_hidden_tip_are_reported_apart(tmp_path):
     assert doc["summary_tips_visible"]["accuracy"] == 1.0 and doc["summary_tip_hidden"]["n_frames"] == 2
     assert [f["tips_visible"] for f in doc["frames"]] == [True, False, True, False, True]
     assert "## By tip visibility" in report.markdown()
+    # The sheet of misses draws only misses whose tips are visible: none for this method, three for one that
+    # misses everything.
+    paths = report.write(tmp_path / "out", {"ds": truth}, worst=0, misses=8)
+    assert not any(k.startswith("misses") for k in paths)
+    report_all, _ = evaluate({"m": lambda lab: TipPrediction(misses_hidden(lab).tips + 20.0)}, {"ds": truth},
+                             split="all", progress=False)
+    paths = report_all.write(tmp_path / "out_all", {"ds": truth}, worst=0, misses=8)
+    with Image.open(paths["misses ds / m"]) as img:
+        assert img.format == "PNG" and img.size[0] > 200
     labels, tips = instrument()
     plain, _ = evaluate({"m": lambda lab: TipPrediction(tips)},
                         {"mem": ground_truth_from_arrays("mem", {"a": labels}, {"a": tips})}, progress=False)

@@ -82,6 +82,8 @@ def register(app: typer.Typer) -> None:
                                               "FILE, METHOD=FILE, or METHOD@DATASET=FILE for one dataset."),
         threshold: float = typer.Option(10.0, help="Accuracy threshold on the per-frame RMSE, px."),
         worst: int = typer.Option(8, help="Worst frames drawn per method and dataset (0: none)."),
+        misses: int = typer.Option(0, help="Misses drawn at random per method and dataset, from those whose tips "
+                                           "the annotation calls visible (0: none)."),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first bad frame instead of skipping it."),
         mask_encoding: str = typer.Option("auto", help="Encoding of --masks: auto, indexed, endovis, colour, "
                                           "palette."),
@@ -104,7 +106,7 @@ def register(app: typer.Typer) -> None:
         methods = _methods(method, checkpoint, predictions, set(truths))
         report, truths = run_evaluation(methods, truths, threshold_px=threshold, strict=strict, progress=progress,
                                         instrument=instrument)
-        paths = report.write(out, truths, worst)
+        paths = report.write(out, truths, worst, misses)
         typer.echo("\n".join(report.table()))
         n_skipped = sum(len(v) for v in report.skipped.values())
         n_issues = sum(len(c.issues) for c in report.cells.values())

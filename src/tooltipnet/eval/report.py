@@ -307,9 +307,11 @@ class Report:
     # -------------------------------------------------------------------------------------------- files
 
     def write(self, out_dir: str | Path, truths: Mapping[str, GroundTruth] | None = None,
-              worst: int = 8) -> dict[str, Path]:
+              worst: int = 8, misses: int = 0) -> dict[str, Path]:
         """Write ``report.md``, ``report.json``, ``pck.png`` and, given the ground truth (for the masks),
-        ``worst_<dataset>_<method>.png`` per cell. Returns the paths by label."""
+        ``worst_<dataset>_<method>.png`` per cell and (``misses > 0``) ``misses_<dataset>_<method>.png``: that many
+        misses drawn at random (seed 0) from those whose tips the annotation calls visible, where it says (the
+        worst frames are the strangest; a random sample shows the usual failure). Returns the paths by label."""
         from tooltipnet.eval.figures import contact_sheet, overlay_tile, plot_pck
         from tooltipnet.io.atomic import write_text_atomic
 
@@ -320,21 +322,34 @@ class Report:
                   for d in self.datasets}
         paths["PCK"] = out / "pck.png"
         plot_pck(curves, PCK_THRESHOLDS_PX, paths["PCK"], self.threshold_px)
-        if truths and worst > 0:
-            for (d, m), c in self.cells.items():
-                truth = truths.get(d)
-                if truth is None:
-                    continue
-                by_name = {f.name: f for f in truth.frames}
+        for (d, m), c in self.cells.items():
+            truth = (truths or {}).get(d)
+            if truth is None:
+                continue
+            by_name = {f.name: f for f in truth.frames}
+
+            def sheet(rows: list[int], label: str, path: Path, title: str) -> None:
                 tiles = []
-                for row in c.worst(worst):
+                for row in rows:
                     labels, _ = truth.read_labels(by_name[c.frames[row]])
                     caption = [f"{c.frames[row]}", f"RMSE {c.rmse[row]:.1f} px  ({c.status[row]})"]
                     tiles.append(overlay_tile(labels, c.true[row], c.pred[row], caption, bool(c.swapped[row])))
-                label = f"worst frames {d} / {m}"
-                paths[label] = out / f"worst_{_safe(d)}_{_safe(m)}.png"
-                contact_sheet(tiles, paths[label], f"{m} on {d}: the {len(tiles)} answered frames with the largest "
-                                                   f"RMSE")
+                paths[label] = path
+                contact_sheet(tiles, path, title)
+
+            if worst > 0:
+                rows = c.worst(worst)
+                sheet(rows, f"worst frames {d} / {m}", out / f"worst_{_safe(d)}_{_safe(m)}.png",
+                      f"{m} on {d}: the {len(rows)} answered frames with the largest RMSE")
+            missed = np.flatnonzero(np.isfinite(c.rmse) & (c.rmse >= self.threshold_px))
+            if misses > 0 and missed.size:
+                seen = "" if c.all_visible is None else " with every tip visible"
+                if c.all_visible is not None:
+                    missed = missed[c.all_visible[missed]]
+                rows = sorted(np.random.default_rng(0).permutation(missed)[:misses].tolist())
+                if rows:
+                    sheet(rows, f"misses {d} / {m}", out / f"misses_{_safe(d)}_{_safe(m)}.png",
+                          f"{m} on {d}: {len(rows)} of the {missed.size} misses{seen}, drawn at random")
         paths["JSON"] = out / "report.json"
         write_text_atomic(paths["JSON"], json.dumps(self.to_dict(), indent=1))
         paths["Markdown"] = out / "report.md"

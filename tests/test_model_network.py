@@ -107,6 +107,23 @@ def test_axis_order_names_the_tip_left_of_the_instrument_axis():
     assert not axis_order(no_gripper, tips, margin_px=4.0)[1].item()
 
 
+def test_axis_along_orders_a_foreshortened_jaw_by_distance_along_the_axis():
+    parts, _ = _instrument()
+    # Both tips on the axis line (within the margin across it), 30 px apart along it (+x): the distal one is map 0.
+    tips = torch.tensor([[[70.0, 64.0], [100.0, 65.0]]])
+    assert not axis_order(parts, tips, margin_px=4.0)[1].item()  # plain "axis" leaves it to the better pairing
+    swap, decided = axis_order(parts, tips, margin_px=4.0, along=True)
+    assert decided.item() and swap.item()
+    swap_r, _ = axis_order(parts, tips.flip(1), margin_px=4.0, along=True)
+    assert not swap_r.item()
+    # Tips apart across the axis keep the across rule; tips together both ways still decide nothing.
+    across = torch.tensor([[[100.0, 50.0], [100.0, 80.0]]])
+    (s_along, d_along), (s_plain, d_plain) = axis_order(parts, across, 4.0, along=True), axis_order(parts, across, 4.0)
+    assert d_along.item() and d_plain.item() and s_along.item() == s_plain.item()
+    closed = torch.tensor([[[100.0, 63.0], [101.0, 65.0]]])
+    assert not axis_order(parts, closed, margin_px=4.0, along=True)[1].item()
+
+
 def test_axis_order_fixes_the_pairing_the_loss_uses():
     torch.manual_seed(2)
     net = ToolTipNet(ModelConfig(**TINY))

@@ -33,7 +33,7 @@ class DataConfig:
     limit_train: int = 0  # 0: all; else the first N training masks (tests, pilots)
 
 
-TIP_ORDERS = ("axis", "best")
+TIP_ORDERS = ("axis", "axis_along", "best")
 
 
 @dataclass

@@ -46,10 +46,16 @@ from tooltipnet.training.config import Config, config_from_dict
 from tooltipnet.training.data import labels_to_parts
 
 
-def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float) -> tuple[torch.Tensor, torch.Tensor]:
+def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float, along: bool = False
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``axis`` tip order of :mod:`this module <tooltipnet.training.module>`: ``parts (B, 3, H, W)``, ``tips
     (B, 2, 2)`` frame pixels -> ``swap (B,)`` (True: tip 1 is the right one) and ``decided (B,)`` (False: the
-    rule does not apply, no gripper or wrist/shaft to give the axis, or the tips within ``margin_px`` across it)."""
+    rule does not apply, no gripper or wrist/shaft to give the axis, or the tips within ``margin_px`` across it).
+
+    ``along`` (``train.tip_order: axis_along``): where the tips lie within the margin across the axis but not
+    along it, map 0 is the tip further along it (the distal one). Those are mostly a jaw pointing towards or away
+    from the camera, whose tip projects inside the other jaw's silhouette; left to the better pairing, both maps
+    settle on the far, salient tip."""
     b, _, h, w = parts.shape
     p = parts.float()
     ys = torch.arange(h, dtype=p.dtype, device=p.device)
@@ -72,7 +78,13 @@ def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float) -> tup
     # z of axis x (tip - gripper centroid): with y pointing down, positive is to the right of the axis on screen.
     right = unit[:, None, 0] * rel[..., 1] - unit[:, None, 1] * rel[..., 0]  # (B, 2)
     swap = right[:, 1] > right[:, 0]
-    decided = (g_mass > 0) & (length > 1.0) & ((right[:, 0] - right[:, 1]).abs() >= margin_px)
+    has_axis = (g_mass > 0) & (length > 1.0)
+    decided = has_axis & ((right[:, 0] - right[:, 1]).abs() >= margin_px)
+    if along:
+        ahead = (unit[:, None, :] * rel).sum(-1)  # (B, 2) distance along the axis from the gripper centroid
+        by_along = has_axis & ~decided & ((ahead[:, 0] - ahead[:, 1]).abs() >= margin_px)
+        swap = torch.where(by_along, ahead[:, 1] > ahead[:, 0], swap)
+        decided = decided | by_along
     return swap, decided
 
 
@@ -191,7 +203,8 @@ class TipNetModule(L.LightningModule):
             order = None
             loss_c = shared_coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight)
         else:
-            order = axis_order(parts, tips, t.order_margin_px) if t.tip_order == "axis" else None
+            order = (axis_order(parts, tips, t.order_margin_px, along=t.tip_order == "axis_along")
+                     if t.tip_order in ("axis", "axis_along") else None)
             loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight, order)
         loss = loss_c.mean()
         logs = {"train/loss_coarse": loss_c.mean()}

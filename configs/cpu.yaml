@@ -37,7 +37,7 @@ train:
   precision: bf16-mixed
   channels_last: true
   threads: 2
-  tip_order: axis  # map 0 = the tip right of the wrist->gripper axis (training/module.py); 'best' let open jaws collapse
+  tip_order: axis  # map 0 = the tip right of the wrist->gripper axis (training/module.py); 'best' let open jaws collapse; 'axis_along' no gain
   order_margin_px: 4.0
   coord_weight: 0.1
   heatmap_weight: 100.0

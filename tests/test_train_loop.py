@@ -72,7 +72,7 @@ def test_config_errors_name_the_key(tmp_path):
         load_config(bad)
     with pytest.raises(InputError, match="must be a int"):
         load_config(TINY, ["train.epochs=many"])
-    with pytest.raises(InputError, match="train.tip_order 'jaw': choose one of axis, best"):
+    with pytest.raises(InputError, match="train.tip_order 'jaw': choose one of axis, axis_along, best"):
         load_config(TINY, ["train.tip_order=jaw"])
     cfg = load_config(TINY, ["train.lr=1e-4", "model.refine=false", "seed=3"])
     assert cfg.train.lr == 1e-4 and cfg.model.refine is False and cfg.seed == 3

@@ -277,6 +277,11 @@ def test_frames_with_a_hidden_tip_are_reported_apart(tmp_path):
     paths = report_all.write(tmp_path / "out_all", {"ds": truth}, worst=0, misses=8)
     with Image.open(paths["misses ds / m"]) as img:
         assert img.format == "PNG" and img.size[0] > 200
+    # The same flags read from a COCO truth file beside a folder of masks (--masks DIR --truth FILE).
+    from tooltipnet.eval.truth import load_mask_folder
+    from_file = load_mask_folder(root / "masks", root / "annotations.json")
+    assert sorted((f.name, bool(f.visible.all())) for f in from_file.frames) == \
+        sorted((f.name.split("/")[-1], bool(f.visible.all())) for f in truth.frames)
     labels, tips = instrument()
     plain, _ = evaluate({"m": lambda lab: TipPrediction(tips)},
                         {"mem": ground_truth_from_arrays("mem", {"a": labels}, {"a": tips})}, progress=False)

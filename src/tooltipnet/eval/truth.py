@@ -162,7 +162,8 @@ def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = No
         if not np.isfinite(tips).all():
             _note(issues, FrameIssue(str(truth), kps.frames[row], "a true tip is not labelled (null)"), strict)
             continue
-        frames.append(TruthFrame(p.name, tips.copy(), p, size=kps.sizes[row]))
+        frames.append(TruthFrame(p.name, tips.copy(), p, size=kps.sizes[row],
+                                 visible=None if kps.visible is None else kps.visible[row].copy()))
     for key, row in index.items():
         if key not in mask_files:
             _note(issues, FrameIssue(str(folder), kps.frames[row], "no mask file for this frame"), strict)

@@ -74,6 +74,7 @@ class Keypoints:
     source: str = "<memory>"
     issues: list[FrameIssue] = field(default_factory=list)
     sizes: list[tuple[int, int] | None] | None = None  # (W, H) per frame where the file states it (COCO)
+    visible: np.ndarray | None = None  # (N, 2) bool: the tip is labelled visible (COCO v = 2); None: not stated
 
     def __post_init__(self) -> None:
         n = len(self.frames)
@@ -83,6 +84,8 @@ class Keypoints:
                            else np.asarray(self.confidence, dtype=np.float64).reshape(n, 2))
         self.status = [""] * n if self.status is None else [str(s) for s in self.status]
         self.sizes = [None] * n if self.sizes is None else list(self.sizes)
+        if self.visible is not None:
+            self.visible = np.asarray(self.visible, dtype=bool).reshape(n, 2)
         self._index: dict[str, int] | None = None
 
     def __len__(self) -> int:
@@ -306,7 +309,9 @@ def read_keypoints_coco(path: str | Path) -> Keypoints:
         status.append(str(meta.get("status", "")))
     return Keypoints([img.file_name for img in images], np.array([img.tips for img in images]).reshape(-1, 2, 2),
                      np.array(conf).reshape(-1, 2), status, str(path),
-                     sizes=[(img.width, img.height) for img in images])
+                     sizes=[(img.width, img.height) for img in images],
+                     visible=np.array([img.instances[0].visibility == V_VISIBLE if img.instances else [False, False]
+                                       for img in images]).reshape(-1, 2))
 
 
 def write_keypoints_coco(path: str | Path, keypoints: Keypoints, image_size: tuple[int, int] | None = None) -> None:

@@ -97,13 +97,12 @@ def test_a_per_tip_model_starts_a_shared_one_and_the_export_agrees(tmp_path):
     """``train.init_from`` a per-tip model (its two tip maps averaged into the one), a short run, then the ONNX
     pipeline of the result against PyTorch."""
     from tooltipnet.models.detector import TipDetector
-    from tooltipnet.models.export import OnnxTipModel, export_onnx
+    from tooltipnet.models.export import OnnxTipModel, export_onnx, export_weights
     from tooltipnet.training.run import init_from_model, train
     from tooltipnet.training.synthetic import synthetic_instrument, write_synthetic_dataset
 
     per_tip = ToolTipNet(ModelConfig(**{**TINY, "tip_heatmaps": "per_tip"}))
     checkpoint = tmp_path / "per_tip"
-    from tooltipnet.models.export import export_weights
     export_weights(TipDetector(per_tip, fuse=False), checkpoint)
     shared = ToolTipNet(ModelConfig(**TINY))
     init_from_model(shared, str(checkpoint))

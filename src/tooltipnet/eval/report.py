@@ -341,8 +341,8 @@ class Report:
                 rows = c.worst(worst)
                 sheet(rows, f"worst frames {d} / {m}", out / f"worst_{_safe(d)}_{_safe(m)}.png",
                       f"{m} on {d}: the {len(rows)} answered frames with the largest RMSE")
-            missed = np.flatnonzero(np.isfinite(c.rmse) & (c.rmse >= self.threshold_px))
-            if misses > 0 and missed.size:
+            if misses > 0:
+                missed = np.flatnonzero(np.isfinite(c.rmse) & (c.rmse >= self.threshold_px))
                 seen = "" if c.all_visible is None else " with every tip visible"
                 if c.all_visible is not None:
                     missed = missed[c.all_visible[missed]]

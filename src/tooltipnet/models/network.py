@@ -305,6 +305,11 @@ class ToolTipNet(nn.Module):
         d = float(self.cfg.coarse_downsample)
         return (points + 0.5) * d - 0.5
 
+    def to_input(self, points: torch.Tensor) -> torch.Tensor:
+        """Frame pixels -> backbone-input pixels, the inverse of :meth:`to_frame`."""
+        d = float(self.cfg.coarse_downsample)
+        return (points + 0.5) / d - 0.5
+
     def forward(self, parts: torch.Tensor, refine_centres: torch.Tensor | None = None,
                 refine_others: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         d = self.cfg.coarse_downsample

@@ -88,18 +88,21 @@ def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float, along:
     return swap, decided
 
 
+def masked_l1(pred: torch.Tensor, true: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Per-image L1 ``(B,)`` of tips ``(B, K, 2)``, each tip weighted by ``weight (B, K)``; the mean over the
+    ``K * 2`` coordinates."""
+    return ((pred - true).abs().sum(-1) * weight).sum(-1) / (2 * true.shape[1])
+
+
 def coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: ToolTipNet, coord_weight: float,
                 heatmap_weight: float, order: tuple[torch.Tensor, torch.Tensor] | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-image coarse loss ``(B,)`` and the pairing used ``(B,)`` (True: swapped): the better of the two, or
     ``order = (swap, decided)`` from :func:`axis_order` where it decided."""
-    d = float(net.cfg.coarse_downsample)
-    tips_in = (tips + 0.5) / d - 0.5  # frame -> backbone-input pixels (coords.resize_points)
+    tips_in = net.to_input(tips)
     losses = []
     for pairing in ((0, 1), (1, 0)):
-        t = tips[:, pairing]
-        v = valid[:, pairing].float()
-        l1 = ((out["coarse"] - t).abs().sum(-1) * v).sum(-1) / 4.0  # mean over K*D elements
+        l1 = masked_l1(out["coarse"], tips[:, pairing], valid[:, pairing].float())
         target = net.codec.encode_torch(tips_in[:, pairing])
         mse = heatmap_mse(out["heatmaps"], target).mean(-1)
         losses.append(coord_weight * l1 + heatmap_weight * mse)
@@ -118,13 +121,11 @@ def shared_coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: 
     """Per-image coarse loss ``(B,)`` of a ``tip_heatmaps: shared`` network: its one heatmap against the mean of
     the true tips' Gaussians (a distribution, as the softmax map is), and the L1 of the better pairing of the two
     decoded tips to the true ones (the decoded tips have no order)."""
-    d = float(net.cfg.coarse_downsample)
-    tips_in = (tips + 0.5) / d - 0.5
     v = valid.float()
-    gaussians = net.codec.encode_torch(tips_in) * v[..., None, None]
+    gaussians = net.codec.encode_torch(net.to_input(tips)) * v[..., None, None]
     target = gaussians.sum(1, keepdim=True) / v.sum(1).clamp_min(1.0)[:, None, None, None]
     mse = heatmap_mse(out["heatmaps"], target)[:, 0]
-    l1 = torch.stack([((out["coarse"] - tips[:, pairing]).abs().sum(-1) * v[:, pairing]).sum(-1) / 4.0
+    l1 = torch.stack([masked_l1(out["coarse"], tips[:, pairing], v[:, pairing])
                       for pairing in ((0, 1), (1, 0))]).amin(0)
     return coord_weight * l1 + heatmap_weight * mse
 
@@ -139,7 +140,7 @@ def refine_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, centres: tor
     x, y = tips[..., 0], tips[..., 1]
     within = (x > -0.5 - reach) & (x < w - 0.5 + reach) & (y > -0.5 - reach) & (y < h - 0.5 + reach)
     v = (valid & within).float()
-    l1 = ((out["tips"] - tips).abs().sum(-1) * v).sum(-1) / 4.0
+    l1 = masked_l1(out["tips"], tips, v)
     local = tips - refiner.crop_origin(centres)  # true tips in crop pixels
     target = refiner.codec.encode_torch(local)
     mse = heatmap_mse(out["refine_heatmaps"], target).mean(-1)

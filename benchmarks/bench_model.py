@@ -123,7 +123,7 @@ def main() -> None:
                 path = export_onnx(det, Path(tmp) / "model.onnx")
                 model = OnnxTipModel(path, args.threads)
                 for b in args.batch:
-                    parts = torch.stack([det.parts_tensor(m) for m in _masks(b)]).numpy()
+                    parts = torch.stack([det.frame_parts(m)[0] for m in _masks(b)]).numpy()
                     model(parts), model(parts)
                     ms = _median_ms(lambda: model(parts), args.repeats, b)
                     rows.append((preset, "onnxruntime", b, ms))

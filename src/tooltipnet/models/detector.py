@@ -10,7 +10,8 @@ Weights come as safetensors with a JSON config beside them (``model.safetensors`
 
 A mask of another size is resized to the network's frame by area averaging of its one-hot parts (an edge pixel
 becomes a fractional coverage, not a jagged step), and the tips are mapped back with
-:func:`tooltipnet.coords.resize_points`. A mask without a gripper gets no answer (NaN tips) with a status word
+:func:`tooltipnet.coords.resize_points`; a model of ``model.frame: gripper`` takes the mask's gripper frame
+(:mod:`tooltipnet.models.gripper_frame`) instead and maps the tips back by its affine map. A mask without a gripper gets no answer (NaN tips) with a status word
 saying why; a mask that is not a label map at all (an RGB photo, values past the labels) is an
 :class:`~tooltipnet.errors.InputError`.
 """
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -29,6 +30,7 @@ from tooltipnet.coords import resize_points
 from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, calibration_path
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
+from tooltipnet.models.gripper_frame import gripper_frame
 from tooltipnet.models.network import ModelConfig, ToolTipNet
 from tooltipnet.models.weights import CONFIG_NAME, INT8_ONNX_NAME, ONNX_NAME, WEIGHTS_NAME, read_state_dict
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
@@ -256,6 +258,17 @@ class TipDetector:
             parts = np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA) for c in parts])
         return torch.from_numpy(np.ascontiguousarray(parts))
 
+    def frame_parts(self, labels: np.ndarray) -> tuple[torch.Tensor, Callable[[np.ndarray], np.ndarray]]:
+        """Labels ``(H, W)`` with a gripper -> the network's input ``(3, S, S)`` or ``(3, H', W')`` and the map of
+        frame points back to the mask's pixels (``model.frame``: the gripper frame or the resized image)."""
+        if self.config.frame == "gripper":
+            frame = gripper_frame(labels, self.config.frame_size[0], self.config.gripper_margin)
+            if frame is None:
+                raise InputError("mask has no gripper")  # callers answer such masks with no_answer_status first
+            return torch.from_numpy(one_hot(frame.warp(labels))), frame.to_image
+        size = (labels.shape[1], labels.shape[0])
+        return self.parts_tensor(labels), lambda tips: resize_points(tips, self.config.frame_size, size)
+
     @torch.inference_mode()
     def run(self, parts: torch.Tensor) -> dict[str, np.ndarray]:
         """The raw network on a batch ``(B, 3, H, W)`` at frame size -> numpy ``tips``, ``coarse`` ``(B, 2, 2)``
@@ -289,8 +302,8 @@ class TipDetector:
                 return
             # One mask needs no copy; stacking a single 4 MB frame cost 2 ms at batch 1 (a quarter of int8's time).
             out = self.run(tensors[0][None] if len(tensors) == 1 else torch.stack(tensors))
-            for j, (i, size) in enumerate(todo):
-                tips = resize_points(out["tips"][j], self.config.frame_size, size)
+            for j, (i, to_image) in enumerate(todo):
+                tips = to_image(out["tips"][j])
                 pred = TipPrediction(tips, np.clip(out["confidence"][j], 0.0, 1.0), OK)
                 if self.calibration is not None:
                     pred = calibrate_prediction(pred, self.calibration, self.min_frame_confidence)
@@ -303,8 +316,9 @@ class TipDetector:
             if status is not None:
                 results[i] = TipPrediction.no_answer(status)
                 continue
-            todo.append((i, (labels.shape[1], labels.shape[0])))
-            tensors.append(self.parts_tensor(labels))
+            parts, to_image = self.frame_parts(labels)
+            todo.append((i, to_image))
+            tensors.append(parts)
             if len(tensors) >= batch_size:
                 flush()
         flush()

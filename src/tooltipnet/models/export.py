@@ -147,7 +147,7 @@ def export_onnx_int8(detector: TipDetector, path: str | Path, calibration_masks:
     for i, labels in enumerate(calibration_masks):
         labels = check_labels(labels, f"calibration mask {i}")
         if no_answer_status(labels) is None:
-            parts.append(detector.parts_tensor(labels).numpy()[None])
+            parts.append(detector.frame_parts(labels)[0].numpy()[None])
     if len(parts) < 8:
         raise InputError(f"int8 export: {len(parts)} calibration masks with a gripper; give at least 8 (a few "
                          f"dozen like the ones the model will see, e.g. clean and flawed)")

@@ -35,6 +35,7 @@ IN_CHANNELS = 3  # shaft, wrist, gripper
 GRIPPER_CHANNEL = 2
 FUSION_STRIDE = 4
 FUSED_STRIDES = (2, 4, 8, 16)
+FRAMES = ("image", "gripper")
 TIP_HEATMAPS = ("per_tip", "shared")
 
 
@@ -44,6 +45,10 @@ class ModelConfig:
 
     backbone: str = "resnet18"
     frame_size: tuple[int, int] = (640, 512)  # (W, H) the network works in; other sizes are resized to it
+    # "image": the whole mask resized to frame_size; "gripper": a square crop round the gripper, scaled to its size
+    # and turned wrist->gripper up (models/gripper_frame.py), frame_size its side
+    frame: str = "image"
+    gripper_margin: float = 1.4  # "gripper": the crop spans 2 * margin gripper radii
     coarse_downsample: int = 4  # frame -> backbone input by area averaging
     neck_channels: int = 64
     head_channels: int = 64
@@ -69,6 +74,10 @@ class ModelConfig:
         if self.tip_heatmaps == "shared" and self.decode_radius < 1:
             raise InputError("model.decode_radius must be at least 1 cell with tip_heatmaps: shared")
         self.frame_size = tuple(int(v) for v in self.frame_size)
+        if self.frame not in FRAMES:
+            raise InputError(f"model.frame {self.frame!r}: choose one of {', '.join(FRAMES)}")
+        if self.frame == "gripper" and self.frame_size[0] != self.frame_size[1]:
+            raise InputError(f"model.frame_size {self.frame_size}: the gripper frame is square, give [S, S]")
         self.refine_channels = tuple(int(v) for v in self.refine_channels)
         w, h = self.frame_size
         unit = self.coarse_downsample * FUSION_STRIDE * 8  # backbone needs room for stride 16 (and 32)

@@ -26,6 +26,7 @@ class DataConfig:
     scale_p: float = 0.7
     scale_range: tuple[float, float] = (0.8, 1.25)  # about the frame centre
     translate_frac: float = 0.05
+    rotate_deg: float = 0.0  # with the scale/shift: a random turn up to this many degrees either way
     flaw_p: float = 0.0  # share of training masks passed through tooltipnet.sim.flaws.make_realistic
     flaw_strength: float = 1.0
     real_repeat: int = 1  # times each real mask appears per epoch in a sim+real mixture

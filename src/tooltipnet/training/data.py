@@ -31,6 +31,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
 from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
+from tooltipnet.models.gripper_frame import gripper_frame, image_fit_frame
 from tooltipnet.training.config import Config, DataConfig
 
 MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -160,7 +161,7 @@ def build_augmentation(cfg: DataConfig, seed: int | None = None):
     if cfg.flip_p > 0:
         transforms.append(A.HorizontalFlip(p=cfg.flip_p))
     if cfg.scale_p > 0:
-        transforms.append(A.Affine(scale=tuple(cfg.scale_range),
+        transforms.append(A.Affine(scale=tuple(cfg.scale_range), rotate=(-cfg.rotate_deg, cfg.rotate_deg),
                                    translate_percent={"x": (-cfg.translate_frac, cfg.translate_frac),
                                                       "y": (-cfg.translate_frac, cfg.translate_frac)},
                                    interpolation=cv2.INTER_NEAREST, mask_interpolation=cv2.INTER_NEAREST,
@@ -179,9 +180,10 @@ class TipDataset(Dataset):
     """
 
     def __init__(self, samples: Sequence[Sample], frame_size: tuple[int, int], cfg: DataConfig | None = None,
-                 augment: bool = False, seed: int = 0, jaws: bool = False):
+                 augment: bool = False, seed: int = 0, jaws: bool = False, gripper_margin: float | None = None):
         self.samples = list(samples)
         self.jaws = jaws
+        self.gripper_margin = gripper_margin
         self.frame_size = tuple(frame_size)
         self.cfg = cfg or DataConfig()
         self.augment = augment
@@ -221,22 +223,41 @@ class TipDataset(Dataset):
                              f"{s.size[0]}x{s.size[1]}")
         jaws = self._read_jaws(s, labels.shape) if self.jaws else None
         has_jaws = jaws is not None
-        labels, tips = to_frame(labels, s.tips, self.frame_size)
-        if has_jaws:
-            jaws, _ = to_frame(jaws, s.tips, self.frame_size)
-        if self.augment:
-            if s.source == "sim":
+        px_scale = 1.0
+        has_tips = True
+        if self.gripper_margin is None:
+            labels, tips = to_frame(labels, s.tips, self.frame_size)
+            if has_jaws:
+                jaws, _ = to_frame(jaws, s.tips, self.frame_size)
+            if self.augment and s.source == "sim":
                 labels = self.augment_flaws(labels)
+        else:
+            # Flaws first, in the image, so that the gripper frame is found on the flawed mask as at inference.
+            if self.augment and s.source == "sim":
+                labels = self.augment_flaws(labels)
+            frame = gripper_frame(labels, self.frame_size[0], self.gripper_margin)
+            if frame is None:  # a flaw took the gripper: the whole image, no tip to learn
+                frame = image_fit_frame(labels.shape, self.frame_size[0])
+                tips = np.zeros((2, 2))
+                has_tips = False
+            else:
+                tips = frame.to_frame(s.tips)
+            labels = frame.warp(labels)
+            if has_jaws:
+                jaws = frame.warp(jaws)
+            px_scale = 1.0 / frame.scale
+        if self.augment:
             extra = {"mask": jaws} if has_jaws else {}
             out = self.transform(image=labels, keypoints=np.asarray(tips, np.float32), **extra)
             labels = out["image"]
             tips = np.asarray(out["keypoints"], np.float64).reshape(2, 2)
             if has_jaws:
                 jaws = out["mask"]
-        valid = np.isfinite(tips).all(-1)
+        valid = np.isfinite(tips).all(-1) & has_tips
         item = {"labels": torch.from_numpy(np.ascontiguousarray(labels)),
                 "tips": torch.from_numpy(np.asarray(tips, np.float32)),
-                "valid": torch.from_numpy(valid)}
+                "valid": torch.from_numpy(valid),
+                "px_scale": torch.tensor(px_scale, dtype=torch.float32)}
         if self.jaws:
             if jaws is None:
                 jaws = np.zeros_like(labels)
@@ -298,6 +319,7 @@ class TipDataModule(L.LightningDataModule):
             return
         cfg = self.config
         train_parts, val_samples = [], []
+        margin = cfg.model.gripper_margin if cfg.model.frame == "gripper" else None
         for folder in self.folders:
             samples = load_samples(folder, "train")
             if not samples:
@@ -307,10 +329,11 @@ class TipDataModule(L.LightningDataModule):
                 tr = tr[: cfg.data.limit_train]
             repeat = cfg.data.real_repeat if samples[0].source == "real" else 1
             train_parts.append(TipDataset(tr * max(repeat, 1), cfg.model.frame_size, cfg.data, augment=True,
-                                          seed=cfg.seed, jaws=cfg.model.jaw_head))
+                                          seed=cfg.seed, jaws=cfg.model.jaw_head, gripper_margin=margin))
             val_samples += va
         self.train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
-        self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False)
+        self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False,
+                                  gripper_margin=margin)
 
     def _loader(self, ds, shuffle: bool) -> DataLoader:
         workers = self.config.data.num_workers

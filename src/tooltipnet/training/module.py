@@ -104,7 +104,7 @@ def coarse_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, net: ToolTip
     for pairing in ((0, 1), (1, 0)):
         l1 = masked_l1(out["coarse"], tips[:, pairing], valid[:, pairing].float())
         target = net.codec.encode_torch(tips_in[:, pairing])
-        mse = heatmap_mse(out["heatmaps"], target).mean(-1)
+        mse = (heatmap_mse(out["heatmaps"], target) * valid[:, pairing].float()).mean(-1)
         losses.append(coord_weight * l1 + heatmap_weight * mse)
     stacked = torch.stack(losses, 0)
     _, which = stacked.min(0)
@@ -143,7 +143,7 @@ def refine_loss(out: dict, tips: torch.Tensor, valid: torch.Tensor, centres: tor
     l1 = masked_l1(out["tips"], tips, v)
     local = tips - refiner.crop_origin(centres)  # true tips in crop pixels
     target = refiner.codec.encode_torch(local)
-    mse = heatmap_mse(out["refine_heatmaps"], target).mean(-1)
+    mse = (heatmap_mse(out["refine_heatmaps"], target) * valid.float()).mean(-1)
     return coord_weight * l1 + heatmap_weight * mse
 
 
@@ -178,6 +178,7 @@ class TipNetModule(L.LightningModule):
         self._val_pred: list[np.ndarray] = []
         self._val_coarse: list[np.ndarray] = []
         self._val_true: list[np.ndarray] = []
+        self._val_scale: list[np.ndarray] = []  # image pixels per frame pixel, so validation reads in image pixels
         self._epoch_start = time.time()
         self.train_seconds = 0.0  # wall time spent in training (kept across resumes)
         self._last_tick: float | None = None
@@ -239,18 +240,20 @@ class TipNetModule(L.LightningModule):
         self._val_pred.append(out["tips"].float().cpu().numpy())
         self._val_coarse.append(out["coarse"].float().cpu().numpy())
         self._val_true.append(batch["tips"].float().cpu().numpy())
+        self._val_scale.append(batch["px_scale"].float().cpu().numpy())
 
     def on_validation_epoch_end(self) -> None:
         if not self._val_true:
             return
         true = np.concatenate(self._val_true)
-        rmse = frame_rmse(np.concatenate(self._val_pred), true)
-        coarse = frame_rmse(np.concatenate(self._val_coarse), true)
+        scale = np.concatenate(self._val_scale)
+        rmse = frame_rmse(np.concatenate(self._val_pred), true) * scale
+        coarse = frame_rmse(np.concatenate(self._val_coarse), true) * scale
         s = summarize(rmse)
         self.log_dict({"val/rmse": s.rmse_mean, "val/accuracy": s.accuracy, "val/rmse_median": s.rmse_median,
                        "val/rmse_coarse": float(np.nanmean(coarse))}, prog_bar=False)
         self.log("val_rmse", s.rmse_mean, prog_bar=True, logger=False)
-        self._val_pred.clear(), self._val_coarse.clear(), self._val_true.clear()
+        self._val_pred.clear(), self._val_coarse.clear(), self._val_true.clear(), self._val_scale.clear()
 
     # -- schedule: cosine over steps, or over wall time on a machine whose speed is not known in advance --------
     def progress(self) -> float:

@@ -1,0 +1,114 @@
+"""The gripper frame: a square crop of the mask centred on the gripper, scaled to the gripper's size and turned
+so that the wrist->gripper axis points up (``model.frame: gripper``).
+
+Why: the simulator poses the instrument anywhere, so the jaws appear at every scale (a 20 px gripper far away, a
+300 px one in a close-up) and every orientation. In the image frame a network has to learn the jaws' shapes at
+all of them; in the gripper frame it sees one size and one orientation (the way top-down pose estimators crop
+each person before placing keypoints), and every tip lands on the same part of the heatmap at a resolution tied
+to the gripper rather than to the image. The frame is computed from the mask alone, so training and inference
+build it the same way; the tips go in and out by the one affine map, in the pixel-centre convention of
+:mod:`tooltipnet.coords` (OpenCV's ``warpAffine`` maps pixel centres to pixel centres).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from tooltipnet.labels import Part
+
+#: Fewer wrist pixels than this do not define the axis (the shaft's centroid is used instead).
+MIN_AXIS_PIXELS = 10
+#: The frame's centre lies this many gripper radii ahead of the gripper's centroid, along the axis: the tips sit
+#: about 0.8 radii ahead (sim9915, median), so the crop spends its pixels on them rather than on the wrist.
+AHEAD = 0.4
+#: Gripper pieces smaller than this share of the largest one are specks, left out of centre and size.
+SPECK_SHARE = 0.1
+
+
+@dataclass(frozen=True)
+class GripperFrame:
+    """One mask's gripper frame: ``affine (2, 3)`` maps image pixels to frame pixels; ``side`` is the frame's
+    width and height in pixels; ``scale`` frame pixels per image pixel."""
+
+    affine: np.ndarray
+    side: int
+    scale: float
+
+    def to_frame(self, points: np.ndarray) -> np.ndarray:
+        """Image points ``(..., 2)`` -> frame points."""
+        points = np.asarray(points, np.float64)
+        return points @ self.affine[:, :2].T + self.affine[:, 2]
+
+    def to_image(self, points: np.ndarray) -> np.ndarray:
+        """Frame points ``(..., 2)`` -> image points."""
+        inverse = cv2.invertAffineTransform(self.affine)
+        points = np.asarray(points, np.float64)
+        return points @ inverse[:, :2].T + inverse[:, 2]
+
+    def warp(self, labels: np.ndarray) -> np.ndarray:
+        """Labels ``(H, W)`` -> the frame's labels ``(side, side)`` (nearest, so labels stay labels; background
+        past the image's border)."""
+        return cv2.warpAffine(np.ascontiguousarray(labels, np.uint8), self.affine, (self.side, self.side),
+                              flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _gripper_pixels(labels: np.ndarray) -> np.ndarray | None:
+    """``(N, 2)`` x, y of the gripper's pixels without specks; None without a gripper."""
+    gripper = (labels == int(Part.GRIPPER)).astype(np.uint8)
+    count, comp, stats, _ = cv2.connectedComponentsWithStats(gripper, connectivity=8)
+    if count <= 1:
+        return None
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero(areas >= SPECK_SHARE * areas.max()) + 1
+    ys, xs = np.nonzero(np.isin(comp, keep))
+    return np.stack([xs, ys], -1).astype(np.float64)
+
+
+def _centroid(labels: np.ndarray, part: Part) -> np.ndarray | None:
+    ys, xs = np.nonzero(labels == int(part))
+    if len(xs) < MIN_AXIS_PIXELS:
+        return None
+    return np.array([xs.mean(), ys.mean()])
+
+
+def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, min_extent_px: float = 12.0
+                  ) -> GripperFrame | None:
+    """The gripper frame of a label map ``(H, W)``, or None where it has no gripper.
+
+    Centre: ``AHEAD`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the gripper's radius (the 98th
+    percentile of its pixels' distances from the centroid, at least ``min_extent_px``), so the jaws' tips, which lie
+    on the gripper's outline, stay well inside. Up: from the wrist's centroid (else the shaft's) to the gripper's;
+    a gripper alone keeps the image's orientation.
+    """
+    pixels = _gripper_pixels(labels)
+    if pixels is None:
+        return None
+    centre = pixels.mean(0)
+    radius = max(float(np.percentile(np.linalg.norm(pixels - centre, axis=1), 98)), min_extent_px)
+    base = _centroid(labels, Part.WRIST)
+    if base is None:
+        base = _centroid(labels, Part.SHAFT)
+    axis = centre - base if base is not None else np.array([0.0, -1.0])
+    norm = float(np.linalg.norm(axis))
+    ux, uy = axis / norm if norm > 1.0 else (0.0, -1.0)
+    # A rotation (det +1, so left and right stay as they are) that takes the axis to (0, -1), up on screen.
+    rotation = np.array([[-uy, ux], [-ux, -uy]])
+    centre = centre + AHEAD * radius * np.array([ux, uy])
+    scale = side / (2.0 * margin * radius)
+    middle = (side - 1) / 2.0
+    linear = scale * rotation
+    affine = np.concatenate([linear, (np.array([middle, middle]) - linear @ centre)[:, None]], 1)
+    return GripperFrame(affine, int(side), float(scale))
+
+
+def image_fit_frame(shape: tuple[int, int], side: int) -> GripperFrame:
+    """The whole image ``shape = (H, W)`` fitted, centred, into the square frame: the fallback for a mask
+    without a gripper, which has no tip to place."""
+    h, w = shape
+    scale = side / max(h, w)
+    offset = (side - 1) / 2.0 - scale * (np.array([w, h]) - 1) / 2.0
+    affine = np.array([[scale, 0.0, offset[0]], [0.0, scale, offset[1]]])
+    return GripperFrame(affine, int(side), float(scale))

@@ -1,0 +1,108 @@
+"""The gripper frame (``model.frame: gripper``): where it puts the gripper, how tips go in and out, and a model
+trained in it answering in the pixels of the original mask, in PyTorch and in onnxruntime."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from tooltipnet.labels import Part
+from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame
+from tooltipnet.training.config import load_config
+from tooltipnet.training.data import TipDataset, load_samples, read_labels
+from tooltipnet.training.synthetic import synthetic_instrument, write_synthetic_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+GRIPPER_OVERRIDES = ["model.frame=gripper", "model.frame_size=[128,128]"]
+
+
+def _pointing_right(radius: float = 20.0) -> np.ndarray:
+    """A wrist block left of a round gripper centred at (200, 150): the instrument points along +x."""
+    labels = np.zeros((300, 400), np.uint8)
+    cv2.rectangle(labels, (120, 135), (175, 165), int(Part.WRIST), -1)
+    cv2.circle(labels, (200, 150), int(radius), int(Part.GRIPPER), -1)
+    return labels
+
+
+def test_points_go_in_and_out_exactly_and_the_warp_moves_pixels_as_the_points():
+    rng = np.random.default_rng(0)
+    labels, tips = synthetic_instrument(rng, (640, 512))
+    frame = gripper_frame(labels, 256)
+    points = rng.uniform(0, 500, (20, 2))
+    assert np.abs(frame.to_image(frame.to_frame(points)) - points).max() < 1e-9
+    # One marked pixel lands, in the warped labels, round the frame position of its centre (pixel convention).
+    marked = labels.copy()
+    q = np.round(tips[0]).astype(int)
+    marked[q[1], q[0]] = int(Part.SHAFT)
+    warped = frame.warp(marked)
+    expected = frame.to_frame(q.astype(float))
+    diff = (warped == int(Part.SHAFT)) & (frame.warp(labels) != int(Part.SHAFT))
+    ys, xs = np.nonzero(diff)
+    assert len(xs) > 0
+    assert np.hypot(xs.mean() - expected[0], ys.mean() - expected[1]) < 0.75
+
+
+def test_the_axis_points_up_left_and_right_stay_and_the_scale_follows_the_gripper():
+    labels = _pointing_right(radius=20)
+    frame = gripper_frame(labels, 128, margin=1.5)
+    centre = np.array([200.0, 150.0])
+    ahead, right = frame.to_frame([centre + [10, 0], centre + [0, 10]]) - frame.to_frame(centre)
+    assert ahead[1] < -9.0 * frame.scale and abs(ahead[0]) < 1e-6  # along the axis -> up
+    assert right[0] > 9.0 * frame.scale and abs(right[1]) < 1e-6  # right of the axis stays right (y down)
+    # The frame spans 2 * margin radii (98th percentile of a disc's distances: 0.99 r).
+    assert frame.scale == pytest.approx(128 / (2 * 1.5 * 20 * 0.99), rel=0.03)
+    # The centroid sits AHEAD radii below the frame's centre.
+    c = frame.to_frame(centre)
+    assert c[0] == pytest.approx(63.5, abs=0.2) and c[1] == pytest.approx(63.5 + AHEAD * 20 * 0.99 * frame.scale,
+                                                                           abs=0.5)
+
+
+def test_specks_and_missing_grippers():
+    labels = _pointing_right()
+    with_speck = labels.copy()
+    with_speck[10:12, 380:382] = int(Part.GRIPPER)
+    a, b = gripper_frame(labels, 128), gripper_frame(with_speck, 128)
+    assert np.allclose(a.affine, b.affine)
+    no_gripper = labels.copy()
+    no_gripper[no_gripper == int(Part.GRIPPER)] = 0
+    assert gripper_frame(no_gripper, 128) is None
+    fit = image_fit_frame((300, 400), 128)  # the whole image, centred
+    assert np.allclose(fit.to_frame([[-0.5, -0.5], [399.5, 299.5]]), [[-0.5, 15.5], [127.5, 111.5]])
+
+
+def test_training_samples_come_in_the_gripper_frame_with_their_pixel_scale(tmp_path):
+    folder = write_synthetic_dataset(tmp_path / "d", 4, seed=3, size=(256, 256), test_fraction=0.0)
+    samples = load_samples(folder)
+    cfg = load_config(str(ROOT / "configs" / "tiny.yaml"), GRIPPER_OVERRIDES)
+    ds = TipDataset(samples, cfg.model.frame_size, cfg.data, augment=False, gripper_margin=cfg.model.gripper_margin)
+    for i, s in enumerate(samples):
+        item = ds[i]
+        frame = gripper_frame(read_labels(s.path), 128, cfg.model.gripper_margin)
+        assert item["labels"].shape == (128, 128)
+        assert np.allclose(item["tips"].numpy(), frame.to_frame(s.tips), atol=1e-4)
+        assert item["px_scale"].item() == pytest.approx(1 / frame.scale, rel=1e-6)
+        assert bool(item["valid"].all())
+
+
+def test_a_gripper_frame_model_answers_in_image_pixels_in_torch_and_onnx(tmp_path):
+    from tooltipnet.models.detector import TipDetector
+    from tooltipnet.models.export import OnnxTipModel, export_onnx
+    from tooltipnet.training.run import train
+
+    data = write_synthetic_dataset(tmp_path / "data", 16, seed=5, size=(320, 256))
+    best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], tmp_path / "run",
+                 ["train.epochs=1", *GRIPPER_OVERRIDES], progress=False)
+    detector = TipDetector.from_checkpoint(best)
+    assert detector.config.frame == "gripper"
+    rng = np.random.default_rng(9)
+    masks = [synthetic_instrument(rng, (320, 256))[0] for _ in range(3)]
+    frames = [gripper_frame(m, 128, detector.config.gripper_margin) for m in masks]
+    raw = detector.run(torch.stack([detector.frame_parts(m)[0] for m in masks]))
+    preds = detector.predict_batch(masks)
+    for p, f, t in zip(preds, frames, raw["tips"]):
+        assert np.allclose(p.tips, f.to_image(t), atol=1e-4)
+    parts = torch.stack([detector.frame_parts(m)[0] for m in masks])
+    onnx_out = OnnxTipModel(export_onnx(detector, tmp_path / "model.onnx"))(parts.numpy())
+    assert np.abs(onnx_out["tips"] - raw["tips"]).max() < 1e-3

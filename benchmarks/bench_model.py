@@ -72,7 +72,7 @@ def train_step_ms(backbone: str, refine: bool, batch: int = 32, steps: int = 6) 
     rng = np.random.default_rng(0)
     from tooltipnet.training.synthetic import synthetic_instrument
 
-    pairs = [synthetic_instrument(rng) for _ in range(batch)]
+    pairs = [synthetic_instrument(rng, tuple(cfg.model.frame_size)) for _ in range(batch)]  # what the loader gives
     data = {"labels": torch.from_numpy(np.stack([p[0] for p in pairs])),
             "tips": torch.from_numpy(np.stack([p[1] for p in pairs]).astype(np.float32)),
             "valid": torch.ones(batch, 2, dtype=torch.bool)}

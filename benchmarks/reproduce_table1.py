@@ -1,14 +1,14 @@
 """Reproduce the paper's Table 1 on this machine, end to end, and print ours beside the paper's figures.
 
-    python benchmarks/reproduce_table1.py [--data-root data] [--run runs/cpu] [--budget-min 75]
+    python benchmarks/reproduce_table1.py [--data-root data] [--run runs/cpu] [--budget-min 65]
 
 1. simulates the paper-sized dataset (9,915 masks, seed 0: 8,092 train / 1,823 test), the realistic test splits
    (1,000 masks seed 1, 96 masks seed 2) and realistic training supplements (3,000 masks seed 3, 7,000 masks seed
    11) that stand in for the paper's 266 real training masks; every step resumes where a killed run stopped;
-2. trains the CPU preset (configs/cpu.yaml) on the simulated set and the first supplement (stage 1, ~89 min on a
-   quiet 2-core machine), then fine-tunes its best checkpoint for 28 minutes on all three with more flawed masks
-   (stage 2, ``FINETUNE`` below, in ``RUN_finetune``), so that both fit in 2 hours; each stage resumes a run
-   folder that exists;
+2. trains the CPU preset (configs/cpu.yaml, the gripper frame) on the simulated set and both supplements (stage 1,
+   a 65-minute budget), then trains its best checkpoint on for 45 minutes more from a lower learning rate (stage 2,
+   ``FINETUNE`` below, in ``RUN_finetune``), so that both fit in 2 hours; each stage resumes a run folder that
+   exists;
 3. fits the confidence calibration of the best checkpoint on a held-out realistic set (1,000 masks seed 79;
    ``<best>.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
@@ -36,16 +36,15 @@ DATASETS = {  # name: (num, seed, realistic)
     "realistic1000": (1000, 1, True),
     "realistic96": (96, 2, True),
     "realistic_train3000": (3000, 3, True),
-    "realistic_train7000": (7000, 11, True),  # stage 2 only: more flawed masks (tip clip/bleed cost most, bench-model)
+    "realistic_train7000": (7000, 11, True),  # more flawed masks (tip clip/bleed cost most, bench-model)
     "realistic_calib1000": (1000, 79, True),  # held out: fits the confidence calibration shipped with the model
 }
 
 
-#: Stage 2 of the CPU preset: the stage-1 model fine-tuned on a mixture with more flawed masks (configs/cpu.yaml
-#: with these overrides; docs/bench-model.md "Stage 2"). The bundled stage 2 had a 30-minute budget, its first
-#: third beside other work (1,976 steps); 28 quiet minutes make about 2,300 at its last epochs' 0.72 s a step and
-#: leave room for the final validation inside the 2 hours.
-FINETUNE = ["train.lr=3e-4", "train.warmup_epochs=0.05", "train.time_budget_min=28", "train.epochs=8"]
+#: Stage 2 of the CPU preset: the stage-1 model trained on, a warm restart of the cosine schedule from a lower
+#: learning rate on the same mixture (configs/cpu.yaml with these overrides; docs/bench-model.md "The gripper
+#: frame"). 65 + 45 minutes leave room for the validations inside the 2 hours.
+FINETUNE = ["train.lr=3e-4", "train.warmup_epochs=0.05", "train.time_budget_min=45", "train.epochs=20"]
 
 
 def tooltipnet(*args: str) -> None:
@@ -73,10 +72,9 @@ def main() -> None:
     t0 = time.time()
     finetune_run = args.run.with_name(args.run.name + "_finetune")
     if not args.skip_train:
-        data = [str(args.data_root / "sim9915"), str(args.data_root / "realistic_train3000")]
+        data = [str(args.data_root / name) for name in ("sim9915", "realistic_train3000", "realistic_train7000")]
         train(args.config, args.run, data, [f"train.time_budget_min={args.budget_min}"] if args.budget_min else [])
-        train(args.config, finetune_run, data + [str(args.data_root / "realistic_train7000")],
-              [f"train.init_from={best_checkpoint(args.run)}", *FINETUNE])
+        train(args.config, finetune_run, data, [f"train.init_from={best_checkpoint(args.run)}", *FINETUNE])
     train_min = (time.time() - t0) / 60
 
     checkpoint = best_checkpoint(finetune_run)

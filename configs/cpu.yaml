@@ -1,12 +1,16 @@
-# The CPU preset: trains within 2 hours on 2 cores (wall-time schedule below).
-# Two stages: a resnet18 heatmap network on the 640x512 mask averaged down 4x to 160x128 (area averaging keeps
-# every edge's position as a coverage fraction), then a small CNN on a 64x64 full-resolution crop around each
-# coarse tip that places it to sub-pixel precision. See docs/bench-model.md for the comparison behind it.
+# The CPU preset: trains within 2 hours on 2 cores (two stages of wall-time schedule, benchmarks/reproduce_table1.py).
+# Two networks: a resnet18 heatmap network on the gripper frame (a 256x256 crop round the gripper, scaled to the
+# gripper's size and turned wrist->gripper up, models/gripper_frame.py), averaged down 2x to 128x128 (area
+# averaging keeps every edge's position as a coverage fraction), then a small CNN on a 64x64 crop of the frame
+# round each coarse tip that places it to sub-pixel precision. The image-frame preset it replaced:
+# configs/cpu_image.yaml. See docs/bench-model.md for the comparisons behind it.
 seed: 0
 model:
   backbone: resnet18
-  frame_size: [640, 512]
-  coarse_downsample: 4
+  frame: gripper  # a square crop round the gripper, scaled to it, wrist->gripper up (models/gripper_frame.py)
+  frame_size: [256, 256]
+  gripper_margin: 1.4
+  coarse_downsample: 2
   neck_channels: 64
   head_channels: 64
   attention: true
@@ -25,11 +29,12 @@ data:
   scale_p: 0.7
   scale_range: [0.8, 1.25]
   translate_frac: 0.05
+  rotate_deg: 10.0  # the frame's axis comes from centroids, which flaws move by a few degrees
   flaw_p: 0.0  # realistic flaws come from a pre-simulated folder (--data DIR --data REALISTIC_DIR): on the fly they cost ~0.1-0.7 s a mask
   num_workers: 1
 train:
   epochs: 20
-  time_budget_min: 110  # the schedule follows wall time and ends annealed at the budget (machine speed drifts 2x)
+  time_budget_min: 65  # stage 1; the schedule follows wall time and ends annealed at the budget (machine speed drifts 2x)
   batch_size: 32
   lr: 1.0e-3
   min_lr: 1.0e-6

@@ -64,5 +64,5 @@ def test_bundled_model_beats_the_baseline_on_the_samples(demo_run):
     assert np.isfinite(cells[("flawed", MODEL_NAME)]["rmse_mean"])
 
 
-CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.875 (21 of 24) on 2026-12-15 (session 4 bundle; 0.792 before)
-CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 2.68 px (2.73 before)
+CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.875 (21 of 24) on 2026-12-15 (session 6 bundle, gripper frame; session 4 also 0.875)
+CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 1.94 px (session 4 bundle: 2.68)

@@ -169,8 +169,10 @@ def test_bad_checkpoints(trained, tmp_path):
 
 
 def test_pretrained_says_when_no_weights_are_bundled():
-    if (ASSET_DIR / "model.safetensors").is_file():
-        assert TipDetector.pretrained().config.frame_size == (640, 512)
+    if (ASSET_DIR / "model.safetensors").is_file():  # the bundle is the CPU preset's network
+        from tooltipnet.training.config import load_config
+
+        assert TipDetector.pretrained().config == load_config(str(ROOT / "configs" / "cpu.yaml")).model
     else:
         with pytest.raises(TooltipnetError, match="no bundled model weights"):
             TipDetector.pretrained()

@@ -2,8 +2,9 @@
 
 The ONNX graph is the whole pipeline, coarse network and refiner: input ``parts`` ``(B, 3, H, W)`` float32, the
 one-hot shaft/wrist/gripper channels at the model's frame size (``model.json`` gives it; resize other masks by area
-first, as :meth:`TipDetector.parts_tensor` does), outputs ``tips`` ``(B, 2, 2)`` (frame pixels, project
-convention), ``confidence`` ``(B, 2)`` and ``coarse`` ``(B, 2, 2)``. The batch axis is dynamic.
+first, as :meth:`TipDetector.parts_tensor` does, or, for ``model.frame: gripper``, warp them into the gripper frame
+of :mod:`tooltipnet.models.gripper_frame`: :meth:`TipDetector.frame_parts`), outputs ``tips`` ``(B, 2, 2)`` (frame
+pixels, project convention), ``confidence`` ``(B, 2)`` and ``coarse`` ``(B, 2, 2)``. The batch axis is dynamic.
 
 The int8 graph (:func:`export_onnx_int8`) is onnxruntime's static QDQ quantisation of the convolutions, calibrated
 on a few dozen masks; everything after the last convolution (soft-argmax decoding, the crops) stays float32. It
@@ -71,7 +72,9 @@ def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None
     doc = {
         "format_version": FORMAT_VERSION,
         "model": detector.config.to_dict(),
-        "input": "one-hot parts (shaft, wrist, gripper) at frame_size (W, H); tooltipnet.labels",
+        "input": ("one-hot parts (shaft, wrist, gripper) at frame_size (W, H); tooltipnet.labels"
+                  + ("; in the gripper frame, tooltipnet.models.gripper_frame" if detector.config.frame == "gripper"
+                     else "")),
         "pixel_convention": "x right, y down; origin at the centre of the top-left pixel (tooltipnet.coords)",
         "meta": {**detector.meta, **(meta or {})},
     }

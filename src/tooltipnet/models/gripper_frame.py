@@ -57,21 +57,26 @@ class GripperFrame:
 
 def _gripper_pixels(labels: np.ndarray) -> np.ndarray | None:
     """``(N, 2)`` x, y of the gripper's pixels without specks; None without a gripper."""
-    gripper = (labels == int(Part.GRIPPER)).astype(np.uint8)
+    gripper = (labels == int(Part.GRIPPER)).view(np.uint8)
     count, comp, stats, _ = cv2.connectedComponentsWithStats(gripper, connectivity=8)
     if count <= 1:
         return None
     areas = stats[1:, cv2.CC_STAT_AREA]
     keep = np.flatnonzero(areas >= SPECK_SHARE * areas.max()) + 1
-    ys, xs = np.nonzero(np.isin(comp, keep))
-    return np.stack([xs, ys], -1).astype(np.float64)
+    # Only the kept pieces' bounding box is searched: the whole 640x512 image cost 2 ms a mask at batch 1.
+    x0, y0 = stats[keep, cv2.CC_STAT_LEFT].min(), stats[keep, cv2.CC_STAT_TOP].min()
+    x1 = (stats[keep, cv2.CC_STAT_LEFT] + stats[keep, cv2.CC_STAT_WIDTH]).max()
+    y1 = (stats[keep, cv2.CC_STAT_TOP] + stats[keep, cv2.CC_STAT_HEIGHT]).max()
+    box = comp[y0:y1, x0:x1]
+    ys, xs = np.nonzero(box > 0 if len(keep) == count - 1 else np.isin(box, keep))
+    return np.stack([xs + x0, ys + y0], -1).astype(np.float64)
 
 
 def _centroid(labels: np.ndarray, part: Part) -> np.ndarray | None:
-    ys, xs = np.nonzero(labels == int(part))
-    if len(xs) < MIN_AXIS_PIXELS:
+    moments = cv2.moments((labels == int(part)).view(np.uint8), binaryImage=True)
+    if moments["m00"] < MIN_AXIS_PIXELS:
         return None
-    return np.array([xs.mean(), ys.mean()])
+    return np.array([moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]])
 
 
 def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, min_extent_px: float = 12.0

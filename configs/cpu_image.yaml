@@ -1,14 +1,11 @@
-# The CPU preset: trains within 2 hours on 2 cores (wall-time schedule below).
-# Two stages: a resnet18 heatmap network on the 640x512 mask averaged down 4x to 160x128 (area averaging keeps
-# every edge's position as a coverage fraction), then a small CNN on a 64x64 full-resolution crop around each
-# coarse tip that places it to sub-pixel precision. See docs/bench-model.md for the comparison behind it.
+# The CPU preset of sessions 1-5 (the model bundled until session 6): the same two-stage network in the image frame,
+# the whole 640x512 mask averaged down 4x to 160x128. configs/cpu.yaml (the gripper frame) replaced it; kept for
+# the comparisons in docs/bench-model.md.
 seed: 0
 model:
   backbone: resnet18
-  frame: gripper  # a square crop round the gripper, scaled to it, wrist->gripper up (models/gripper_frame.py)
-  frame_size: [256, 256]
-  gripper_margin: 1.4
-  coarse_downsample: 2
+  frame_size: [640, 512]
+  coarse_downsample: 4
   neck_channels: 64
   head_channels: 64
   attention: true
@@ -27,7 +24,6 @@ data:
   scale_p: 0.7
   scale_range: [0.8, 1.25]
   translate_frac: 0.05
-  rotate_deg: 10.0  # the frame's axis comes from centroids, which flaws move by a few degrees
   flaw_p: 0.0  # realistic flaws come from a pre-simulated folder (--data DIR --data REALISTIC_DIR): on the fly they cost ~0.1-0.7 s a mask
   num_workers: 1
 train:

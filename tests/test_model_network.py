@@ -162,9 +162,11 @@ def test_jaw_head_and_its_loss():
 
 
 def test_configs_build(tmp_path):
-    for name in ("tiny", "cpu"):
+    expected = {"tiny": ("image", (128, 128)), "cpu": ("gripper", (256, 256)), "cpu_image": ("image", (640, 512)),
+                "paper": ("image", (640, 512))}
+    for name, (frame, size) in expected.items():
         cfg = load_config(f"configs/{name}.yaml")
-        assert cfg.model.frame_size == ((128, 128) if name == "tiny" else (640, 512))
+        assert (cfg.model.frame, cfg.model.frame_size) == (frame, size)
 
 
 def test_bad_model_configs_are_one_line_errors():
@@ -174,3 +176,7 @@ def test_bad_model_configs_are_one_line_errors():
         ModelConfig(**{**TINY, "frame_size": (130, 128)})
     with pytest.raises(InputError, match="unknown model config key"):
         ModelConfig.from_dict({"backbone": "resnet18", "widht": 3})
+    with pytest.raises(InputError, match="model.frame 'crop'"):
+        ModelConfig(**{**TINY, "frame": "crop"})
+    with pytest.raises(InputError, match="the gripper frame is square"):
+        ModelConfig(**{**TINY, "frame": "gripper", "frame_size": (256, 128)})

@@ -11,9 +11,9 @@ Weights come as safetensors with a JSON config beside them (``model.safetensors`
 A mask of another size is resized to the network's frame by area averaging of its one-hot parts (an edge pixel
 becomes a fractional coverage, not a jagged step), and the tips are mapped back with
 :func:`tooltipnet.coords.resize_points`; a model of ``model.frame: gripper`` takes the mask's gripper frame
-(:mod:`tooltipnet.models.gripper_frame`) instead and maps the tips back by its affine map. A mask without a gripper gets no answer (NaN tips) with a status word
-saying why; a mask that is not a label map at all (an RGB photo, values past the labels) is an
-:class:`~tooltipnet.errors.InputError`.
+(:mod:`tooltipnet.models.gripper_frame`) instead and maps the tips back by its affine map. A mask without a
+gripper gets no answer (NaN tips) with a status word saying why; a mask that is not a label map at all (an RGB
+photo, values past the labels) is an :class:`~tooltipnet.errors.InputError`.
 """
 
 from __future__ import annotations

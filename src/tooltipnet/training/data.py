@@ -6,7 +6,7 @@ keypoint file (``keypoints.{json,csv,yaml}`` or the only such file there) read b
 :func:`tooltipnet.io.keypoints.read_keypoints`; without ``split.json`` all its frames are for training.
 
 Every mask is brought to the model's frame size (nearest-neighbour for labels, :func:`tooltipnet.coords.
-resize_points` for the tips), then augmented: random horizontal flip and random scale/shift about the frame centre
+resize_points` for the tips), or warped into its gripper frame (``model.frame: gripper``), then augmented: random horizontal flip and random scale/shift about the frame centre
 (albumentations), and, with probability ``data.flaw_p``, the real-mask flaws of :mod:`tooltipnet.sim.flaws`.
 
 Albumentations' ``HorizontalFlip`` and ``Affine`` move keypoints exactly as they move pixel centres, which is the
@@ -174,6 +174,10 @@ class TipDataset(Dataset):
     """Samples -> ``{"labels": (H, W) uint8, "tips": (2, 2) float32, "valid": (2,) bool}`` at the frame size,
     plus ``"jaws": (H, W) uint8`` and ``"has_jaws": bool`` when built with ``jaws=True`` (the jaw map moves with
     the labels through resize and augmentation; zeros and ``has_jaws`` False where a sample has none).
+
+    With ``gripper_margin`` (``model.frame: gripper``) each mask is warped into its gripper frame
+    (:mod:`tooltipnet.models.gripper_frame`, side ``frame_size[0]``) instead of resized, the tips with it, and
+    ``"px_scale"`` gives image pixels per frame pixel (1 otherwise) so that validation reads in image pixels.
 
     ``valid`` marks labelled tips. A tip past the frame edge stays valid: the coarse soft-argmax is pulled to the
     nearest edge, and the refiner's crop reaches past the edge (zero padding) to place it.

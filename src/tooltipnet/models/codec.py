@@ -166,9 +166,9 @@ class HeatmapCodec:
           (Chebyshev) from it if it holds at least ``min_ratio`` of the first one's probability; each tip is the
           soft-argmax over the cells within ``radius`` of its mode that lie nearer to it than to the other;
         * one mode (tips closer than the Gaussians' width merge into one blob): the blob's mean and covariance
-          within ``radius`` of its mean (found first round the peak); the tips sit on its long axis at ``mean +- a``, where ``a**2`` is the
-          variance along that axis less that of a single target Gaussian (two Gaussians ``2a`` apart have
-          variance ``a**2 + sigma**2`` along their line). Closed jaws give ``a`` near 0.
+          within ``radius`` of its mean (found first round the peak); the tips sit on its long axis at
+          ``mean +- a``, where ``a**2`` is the variance along that axis less that of a single target Gaussian (two
+          Gaussians ``2a`` apart have variance ``a**2 + sigma**2`` along their line). Closed jaws give ``a`` near 0.
 
         Confidence: the probability mass each tip's window holds (a peak's height would depend on where the tip
         falls inside its cell). A clean two-mode map holds half per tip, so a mode's mass is doubled; a single

@@ -85,8 +85,8 @@ def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, min_extent
 
     Centre: ``AHEAD`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the
     gripper's radius (the 98th percentile of its pixels' distances from the centroid, at least ``min_extent_px``),
-    so the jaws' tips, which lie on the gripper's outline, stay inside. Up: from the wrist's centroid (else the shaft's) to the gripper's;
-    a gripper alone keeps the image's orientation.
+    so the jaws' tips, which lie on the gripper's outline, stay inside. Up: from the wrist's centroid (else the
+    shaft's) to the gripper's; a gripper alone keeps the image's orientation.
     """
     pixels = _gripper_pixels(labels)
     if pixels is None:

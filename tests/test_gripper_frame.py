@@ -57,6 +57,14 @@ def test_the_axis_points_up_left_and_right_stay_and_the_scale_follows_the_grippe
     c = frame.to_frame(centre)
     assert c[0] == pytest.approx(63.5, abs=0.2) and c[1] == pytest.approx(63.5 + AHEAD * 20 * 0.99 * frame.scale,
                                                                            abs=0.5)
+    # ``ahead`` moves the centre along the axis only: at 0 the centroid is the frame's middle, below 0 it is above.
+    assert frame_centroid(labels, 0.0) == pytest.approx([63.5, 63.5], abs=0.2)
+    behind = frame_centroid(labels, -0.5)
+    assert behind[0] == pytest.approx(63.5, abs=0.2) and behind[1] < 63.5 - 0.45 * 20 * frame.scale
+
+
+def frame_centroid(labels: np.ndarray, ahead: float) -> np.ndarray:
+    return gripper_frame(labels, 128, margin=1.5, ahead=ahead).to_frame(np.array([200.0, 150.0]))
 
 
 def test_specks_and_missing_grippers():
@@ -75,11 +83,12 @@ def test_specks_and_missing_grippers():
 def test_training_samples_come_in_the_gripper_frame_with_their_pixel_scale(tmp_path):
     folder = write_synthetic_dataset(tmp_path / "d", 4, seed=3, size=(256, 256), test_fraction=0.0)
     samples = load_samples(folder)
-    cfg = load_config(str(ROOT / "configs" / "tiny.yaml"), GRIPPER_OVERRIDES)
-    ds = TipDataset(samples, cfg.model.frame_size, cfg.data, augment=False, gripper_margin=cfg.model.gripper_margin)
+    cfg = load_config(str(ROOT / "configs" / "tiny.yaml"), [*GRIPPER_OVERRIDES, "model.gripper_ahead=0.1"])
+    ds = TipDataset(samples, cfg.model.frame_size, cfg.data, augment=False, gripper_margin=cfg.model.gripper_margin,
+                    gripper_ahead=cfg.model.gripper_ahead)
     for i, s in enumerate(samples):
         item = ds[i]
-        frame = gripper_frame(read_labels(s.path), 128, cfg.model.gripper_margin)
+        frame = gripper_frame(read_labels(s.path), 128, cfg.model.gripper_margin, cfg.model.gripper_ahead)
         assert item["labels"].shape == (128, 128)
         assert np.allclose(item["tips"].numpy(), frame.to_frame(s.tips), atol=1e-4)
         assert item["px_scale"].item() == pytest.approx(1 / frame.scale, rel=1e-6)
@@ -93,12 +102,13 @@ def test_a_gripper_frame_model_answers_in_image_pixels_in_torch_and_onnx(tmp_pat
 
     data = write_synthetic_dataset(tmp_path / "data", 16, seed=5, size=(320, 256))
     best = train(str(ROOT / "configs" / "tiny.yaml"), [str(data)], tmp_path / "run",
-                 ["train.epochs=1", *GRIPPER_OVERRIDES], progress=False)
+                 ["train.epochs=1", *GRIPPER_OVERRIDES, "model.gripper_ahead=0.0"], progress=False)
     detector = TipDetector.from_checkpoint(best)
     assert detector.config.frame == "gripper"
     rng = np.random.default_rng(9)
     masks = [synthetic_instrument(rng, (320, 256))[0] for _ in range(3)]
-    frames = [gripper_frame(m, 128, detector.config.gripper_margin) for m in masks]
+    assert detector.config.gripper_ahead == 0.0  # the frame's geometry travels with the checkpoint
+    frames = [gripper_frame(m, 128, detector.config.gripper_margin, detector.config.gripper_ahead) for m in masks]
     raw = detector.run(torch.stack([detector.frame_parts(m)[0] for m in masks]))
     preds = detector.predict_batch(masks)
     for p, f, t in zip(preds, frames, raw["tips"]):

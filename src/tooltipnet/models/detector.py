@@ -262,7 +262,8 @@ class TipDetector:
         """Labels ``(H, W)`` with a gripper -> the network's input ``(3, S, S)`` or ``(3, H', W')`` and the map of
         frame points back to the mask's pixels (``model.frame``: the gripper frame or the resized image)."""
         if self.config.frame == "gripper":
-            frame = gripper_frame(labels, self.config.frame_size[0], self.config.gripper_margin)
+            frame = gripper_frame(labels, self.config.frame_size[0], self.config.gripper_margin,
+                                  self.config.gripper_ahead)
             if frame is None:
                 raise InputError("mask has no gripper")  # callers answer such masks with no_answer_status first
             return torch.from_numpy(one_hot(frame.warp(labels))), frame.to_image

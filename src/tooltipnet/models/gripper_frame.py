@@ -21,8 +21,9 @@ from tooltipnet.labels import Part
 
 #: Fewer wrist pixels than this do not define the axis (the shaft's centroid is used instead).
 MIN_AXIS_PIXELS = 10
-#: The frame's centre lies this many gripper radii ahead of the gripper's centroid, along the axis: the tips sit
-#: about 0.8 radii ahead (sim9915, median), so the crop spends its pixels on them rather than on the wrist.
+#: The default of ``model.gripper_ahead``: the frame's centre lies this many gripper radii ahead of the gripper's
+#: centroid, along the axis. The tips sit about 0.8 radii ahead (sim9915, median), so the crop spends its pixels on
+#: them rather than on the wrist; but a tip hidden behind the wrist projects behind the centroid.
 AHEAD = 0.4
 #: Gripper pieces smaller than this share of the largest one are specks, left out of centre and size.
 SPECK_SHARE = 0.1
@@ -79,11 +80,11 @@ def _centroid(labels: np.ndarray, part: Part) -> np.ndarray | None:
     return np.array([moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]])
 
 
-def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, min_extent_px: float = 12.0
-                  ) -> GripperFrame | None:
+def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: float = AHEAD,
+                  min_extent_px: float = 12.0) -> GripperFrame | None:
     """The gripper frame of a label map ``(H, W)``, or None where it has no gripper.
 
-    Centre: ``AHEAD`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the
+    Centre: ``ahead`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the
     gripper's radius (the 98th percentile of its pixels' distances from the centroid, at least ``min_extent_px``),
     so the jaws' tips, which lie on the gripper's outline, stay inside. Up: from the wrist's centroid (else the
     shaft's) to the gripper's; a gripper alone keeps the image's orientation.
@@ -101,7 +102,7 @@ def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, min_extent
     ux, uy = axis / norm if norm > 1.0 else (0.0, -1.0)
     # A rotation (det +1, so left and right stay as they are) that takes the axis to (0, -1), up on screen.
     rotation = np.array([[-uy, ux], [-ux, -uy]])
-    centre = centre + AHEAD * radius * np.array([ux, uy])
+    centre = centre + ahead * radius * np.array([ux, uy])
     scale = side / (2.0 * margin * radius)
     middle = (side - 1) / 2.0
     linear = scale * rotation

@@ -49,6 +49,7 @@ class ModelConfig:
     # and turned wrist->gripper up (models/gripper_frame.py), frame_size its side
     frame: str = "image"
     gripper_margin: float = 1.4  # "gripper": the crop spans 2 * margin gripper radii
+    gripper_ahead: float = 0.4  # "gripper": its centre lies this many radii ahead of the gripper's centroid
     coarse_downsample: int = 4  # frame -> backbone input by area averaging
     neck_channels: int = 64
     head_channels: int = 64

@@ -31,7 +31,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
 from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
-from tooltipnet.models.gripper_frame import gripper_frame, image_fit_frame
+from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame
 from tooltipnet.training.config import Config, DataConfig
 
 MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -184,10 +184,12 @@ class TipDataset(Dataset):
     """
 
     def __init__(self, samples: Sequence[Sample], frame_size: tuple[int, int], cfg: DataConfig | None = None,
-                 augment: bool = False, seed: int = 0, jaws: bool = False, gripper_margin: float | None = None):
+                 augment: bool = False, seed: int = 0, jaws: bool = False, gripper_margin: float | None = None,
+                 gripper_ahead: float = AHEAD):
         self.samples = list(samples)
         self.jaws = jaws
         self.gripper_margin = gripper_margin
+        self.gripper_ahead = gripper_ahead
         self.frame_size = tuple(frame_size)
         self.cfg = cfg or DataConfig()
         self.augment = augment
@@ -239,7 +241,7 @@ class TipDataset(Dataset):
             # Flaws first, in the image, so that the gripper frame is found on the flawed mask as at inference.
             if self.augment and s.source == "sim":
                 labels = self.augment_flaws(labels)
-            frame = gripper_frame(labels, self.frame_size[0], self.gripper_margin)
+            frame = gripper_frame(labels, self.frame_size[0], self.gripper_margin, self.gripper_ahead)
             if frame is None:  # a flaw took the gripper: the whole image, no tip to learn
                 frame = image_fit_frame(labels.shape, self.frame_size[0])
                 tips = np.zeros((2, 2))
@@ -333,11 +335,12 @@ class TipDataModule(L.LightningDataModule):
                 tr = tr[: cfg.data.limit_train]
             repeat = cfg.data.real_repeat if samples[0].source == "real" else 1
             train_parts.append(TipDataset(tr * max(repeat, 1), cfg.model.frame_size, cfg.data, augment=True,
-                                          seed=cfg.seed, jaws=cfg.model.jaw_head, gripper_margin=margin))
+                                          seed=cfg.seed, jaws=cfg.model.jaw_head, gripper_margin=margin,
+                                          gripper_ahead=cfg.model.gripper_ahead))
             val_samples += va
         self.train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
         self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False,
-                                  gripper_margin=margin)
+                                  gripper_margin=margin, gripper_ahead=cfg.model.gripper_ahead)
 
     def _loader(self, ds, shuffle: bool) -> DataLoader:
         workers = self.config.data.num_workers

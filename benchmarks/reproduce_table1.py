@@ -9,8 +9,10 @@
    a 65-minute budget), then trains its best checkpoint on for 45 minutes more from a lower learning rate (stage 2,
    ``FINETUNE`` below, in ``RUN_finetune``), so that both fit in 2 hours; each stage resumes a run folder that
    exists;
-3. fits the confidence calibration of the best checkpoint on a held-out realistic set (1,000 masks seed 79;
-   ``<best>.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
+3. fits the confidence calibration of stage 2's final checkpoint (``last.ckpt``: the schedule anneals to the end of
+   the budget, and the annealed model beat the one picked by validation RMSE on every test split in two runs,
+   docs/bench-model.md) on a held-out realistic set (1,000 masks seed 79; ``last.calibration.json``, which
+   ``make_bundle.py --weights`` ships with the weights);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
 
 The simulated test rows count the frames whose two tips lie inside the image (the paper's frames each show one
@@ -77,7 +79,7 @@ def main() -> None:
         train(args.config, finetune_run, data, [f"train.init_from={best_checkpoint(args.run)}", *FINETUNE])
     train_min = (time.time() - t0) / 60
 
-    checkpoint = best_checkpoint(finetune_run)
+    checkpoint = final_checkpoint(finetune_run)
     tooltipnet("calibrate-confidence", "--checkpoint", str(checkpoint), "--dataset",
                str(args.data_root / "realistic_calib1000"), "--split", "all")
     tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
@@ -108,6 +110,13 @@ def best_checkpoint(run: Path) -> Path:
     if not best:
         sys.exit(f"no checkpoint in {run}")
     return best[-1]
+
+
+def final_checkpoint(run: Path) -> Path:
+    last = run / "checkpoints" / "last.ckpt"
+    if not last.exists():
+        sys.exit(f"no last.ckpt in {run}")
+    return last
 
 
 def _cell(report: dict, dataset: str, method: str) -> tuple[float, float] | None:

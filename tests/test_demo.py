@@ -57,12 +57,12 @@ def test_bundled_model_beats_the_baseline_on_the_samples(demo_run):
         assert model["accuracy"] > svd["accuracy"]
         assert model["rmse_median"] < svd["rmse_median"]
         assert model["coverage"] >= svd["coverage"]
-    # Floors a little under what the bundled weights measured on these samples (docs/benchmarks.md): a
+    # Floors a little under what the bundled weights measured on these samples (beside the constants below): a
     # regression in the weights, the decoder or the pixel convention falls below them.
     assert cells[("clean", MODEL_NAME)]["accuracy"] >= CLEAN_ACCURACY_FLOOR
     assert cells[("clean", MODEL_NAME)]["rmse_median"] <= CLEAN_MEDIAN_CEILING_PX
     assert np.isfinite(cells[("flawed", MODEL_NAME)]["rmse_mean"])
 
 
-CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.875 (21 of 24) on 2026-12-15 (session 6 bundle, gripper frame; session 4 also 0.875)
-CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 1.94 px (session 4 bundle: 2.68)
+CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.833 (20 of 24) with the session 7 bundle (session 6: 0.875; session 4: 0.875)
+CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 1.63 px with the session 7 bundle (session 6: 1.94; session 4: 2.68)

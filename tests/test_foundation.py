@@ -133,12 +133,19 @@ def test_atomic_write_has_ordinary_permissions(tmp_path):
 
     from tooltipnet.io.atomic import write_text_atomic
 
+    from tooltipnet.io.atomic import atomic_path
+
     umask = os.umask(0o022)
     try:
         write_text_atomic(tmp_path / "a.txt", "x")
+        with atomic_path(tmp_path / "b.bin") as tmp:  # a writer that replaces the file, as safetensors does
+            tmp.unlink()
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o600)
+            os.close(fd)
     finally:
         os.umask(umask)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "b.bin").stat().st_mode & 0o777 == 0o644
 
 
 def test_ray_exit_distance_reaches_the_pixel_edges():

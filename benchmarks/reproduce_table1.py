@@ -10,8 +10,8 @@
    ``FINETUNE`` below, in ``RUN_finetune``), so that both fit in 2 hours; each stage resumes a run folder that
    exists;
 3. fits the confidence calibration of stage 2's final checkpoint (``last.ckpt``: the schedule anneals to the end of
-   the budget, and the annealed model beat the one picked by validation RMSE on every test split in two runs,
-   docs/bench-model.md) on a held-out realistic set (1,000 masks seed 79; ``last.calibration.json``, which
+   the budget, and in three runs the annealed model was as good as or better than the one picked by validation
+   RMSE on the test splits, docs/bench-model.md "Session 7") on a held-out realistic set (1,000 masks seed 79; ``last.calibration.json``, which
    ``make_bundle.py --weights`` ships with the weights);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
 
@@ -81,7 +81,7 @@ def main() -> None:
 
     checkpoint = final_checkpoint(finetune_run)
     tooltipnet("calibrate-confidence", "--checkpoint", str(checkpoint), "--dataset",
-               str(args.data_root / "realistic_calib1000"), "--split", "all")
+               str(args.data_root / "realistic_calib1000"), "--split", "all", "--no-progress")
     tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
                "--dataset", f"sim={args.data_root / 'sim9915'}", "--split", "test", "--tips-inside",
                "--no-progress")

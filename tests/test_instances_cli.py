@@ -69,8 +69,9 @@ def test_calibrate_confidence_on_a_folder_of_masks_with_their_truth(tmp_path):
     data = write_synthetic_dataset(tmp_path / "d", 12, seed=5, size=(128, 128))
     out = tmp_path / "svd.calibration.json"
     r = runner.invoke(app, ["calibrate-confidence", "--masks", str(data / "masks"), "--truth",
-                            str(data / "annotations.json"), "--out", str(out)])
+                            str(data / "annotations.json"), "--out", str(out), "--no-progress"])
     assert r.exit_code == 0, r.output
+    assert "calibrate:" not in r.output  # no progress bar in logs
     calib = TipCalibration.load(out)
     assert calib.tip.n > 0 and (tmp_path / "svd.calibration.png").is_file()
     p = calib.tip(np.linspace(0, 1, 11))

@@ -124,6 +124,7 @@ def calibrate(
                                    "(its jaws' elongation and balance) or consistency (stability under mild "
                                    "flaws, slower). A checkpoint brings its own."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Use the first N frames only."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Fit the confidence calibration (P(tip within 10 px)) on held-out masks; write it and its reliability plot."""
     # Imports of heavy modules stay inside the command so `tooltipnet --help` is fast.
@@ -159,7 +160,7 @@ def calibrate(
     if not held_out.frames:
         raise InputError(where)
     preds, trues, confs = [], [], []
-    for k, frame in enumerate(tqdm(held_out.frames, desc="calibrate", unit="mask")):
+    for k, frame in enumerate(tqdm(held_out.frames, desc="calibrate", unit="mask", disable=not progress)):
         labels, _ = held_out.read_labels(frame)
         p = detector(labels)
         if checkpoint is None and p.answered:

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 
 from tooltipnet.errors import InputError
 from tooltipnet.models.codec import HeatmapCodec
+from tooltipnet.models.gripper_frame import AHEAD
 
 NUM_TIPS = 2
 IN_CHANNELS = 3  # shaft, wrist, gripper
@@ -49,7 +50,7 @@ class ModelConfig:
     # and turned wrist->gripper up (models/gripper_frame.py), frame_size its side
     frame: str = "image"
     gripper_margin: float = 1.4  # "gripper": the crop spans 2 * margin gripper radii
-    gripper_ahead: float = 0.4  # "gripper": its centre lies this many radii ahead of the gripper's centroid
+    gripper_ahead: float = AHEAD  # "gripper": its centre lies this many radii ahead of the gripper's centroid
     coarse_downsample: int = 4  # frame -> backbone input by area averaging
     neck_channels: int = 64
     head_channels: int = 64

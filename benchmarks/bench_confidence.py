@@ -19,9 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tooltipnet.eval.calibration import (auroc, expected_calibration_error, frame_raw_confidence, plot_reliability,
-                                         selective_curve, tip_hits)
-from tooltipnet.eval.metrics import frame_rmse
+from tooltipnet.eval.calibration import HeldOutCalibration, measure_calibration, plot_reliability
 from tooltipnet.eval.truth import load_dataset_dir
 from tooltipnet.models.detector import TipDetector
 
@@ -29,9 +27,9 @@ DEFAULT_SETS = ("clean=clean77", "realistic=real78")
 THRESHOLDS = (0.0, 0.3, 0.5, 0.7, 0.8)
 
 
-def measure(detector: TipDetector, folder: Path, split: str, tips_inside: bool) -> dict:
-    """Raw and calibrated confidences of one dataset folder's frames (with ``tips_inside``, only those whose two
-    tips lie inside the image)."""
+def measure(detector: TipDetector, folder: Path, split: str, tips_inside: bool) -> tuple[int, HeldOutCalibration]:
+    """The number of frames of one dataset folder (with ``tips_inside``, only those whose two tips lie inside the
+    image) and the detector's calibration measured on them."""
     truth = load_dataset_dir(folder, split=split, tips_inside=tips_inside)
     labels = [truth.read_labels(f)[0] for f in truth.frames]
     true = np.stack([f.tips for f in truth.frames])
@@ -42,14 +40,7 @@ def measure(detector: TipDetector, folder: Path, split: str, tips_inside: bool) 
         detector.calibration = calibration
     tips = np.stack([p.tips for p in preds])
     raw = np.stack([p.confidence for p in preds])
-    answered = np.isfinite(tips).all(axis=(1, 2))
-    hits = tip_hits(tips[answered], true[answered])
-    raw_a = raw[answered]
-    frame_conf = np.full(len(preds), np.nan)
-    frame_conf[answered] = calibration.frame(frame_raw_confidence(raw_a))
-    return {"frames": len(preds), "answered": int(answered.sum()), "tip_hits": hits, "raw": raw_a,
-            "calibrated": calibration.tip(raw_a.ravel()).reshape(raw_a.shape),
-            "frame_conf": frame_conf, "rmse": frame_rmse(tips, true)}
+    return len(preds), measure_calibration(calibration, raw, tips, true, thresholds=np.array(THRESHOLDS))
 
 
 def main() -> None:
@@ -74,26 +65,21 @@ def main() -> None:
           f"{detector.meta.get('calibration')}\n")
     print("| set | frames | tips | hit rate (< 10 px) | tip ECE raw -> calibrated | AUROC |")
     print("|---|---:|---:|---:|---:|---:|")
-    for name, r in results.items():
-        hits = r["tip_hits"].ravel()
-        print(f"| {name} | {r['frames']} | {hits.size} | {hits.mean():.3f} | "
-              f"{expected_calibration_error(r['raw'].ravel(), hits):.3f} -> "
-              f"{expected_calibration_error(r['calibrated'].ravel(), hits):.3f} | "
-              f"{auroc(r['raw'].ravel(), hits):.2f} |")
+    for name, (frames, m) in results.items():
+        metrics = m.metrics()
+        print(f"| {name} | {frames} | {m.tip_hit.size} | {m.tip_hit.mean():.3f} | {metrics['tip_ece_raw']:.3f} -> "
+              f"{metrics['tip_ece_calibrated']:.3f} | {metrics['tip_auroc']:.2f} |")
     print("\nAnswering only where the calibrated frame confidence reaches T (coverage / accuracy of the answered):\n")
     print("| T | " + " | ".join(results) + " |")
     print("|---|" + "---|" * len(results))
-    curves = {name: selective_curve(r["frame_conf"], r["rmse"], thresholds=np.array(THRESHOLDS))
-              for name, r in results.items()}
     for i, t in enumerate(THRESHOLDS):
-        cells = [f"{c.coverage[i]:.3f} / {c.accuracy_answered[i]:.3f}" for c in curves.values()]
+        cells = [f"{m.selective.coverage[i]:.3f} / {m.selective.accuracy_answered[i]:.3f}" for _, m in results.values()]
         print(f"| {'none' if t == 0 else t} | " + " | ".join(cells) + " |")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        for name, r in results.items():
-            hits = r["tip_hits"].ravel()
+        for name, (_, m) in results.items():
             path = plot_reliability(args.out / f"calibration-heldout-{name}.png",
-                                    {"raw": (r["raw"].ravel(), hits), "calibrated": (r["calibrated"].ravel(), hits)},
+                                    {"raw": (m.tip_raw, m.tip_hit), "calibrated": (m.tip_calibrated, m.tip_hit)},
                                     title=f"Tip confidence on held-out {name} masks")
             print(f"wrote {path}")
 

@@ -26,15 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tooltipnet.baseline.svd import detect_tips_svd
-from tooltipnet.eval.calibration import (
-    expected_calibration_error,
-    fit_tip_calibration,
-    frame_hits,
-    frame_raw_confidence,
-    plot_reliability,
-    selective_curve,
-    tip_hits,
-)
+from tooltipnet.eval.calibration import fit_tip_calibration, frame_hits, measure_calibration, plot_reliability
 from tooltipnet.eval.metrics import frame_rmse, summarize
 from tooltipnet.eval.truth import load_dataset_dir
 from tooltipnet.instances import detect_instances, match_instances
@@ -217,22 +209,11 @@ def _held_out_calibration(label: str, raw: np.ndarray, pred: np.ndarray, true: n
     """Fit a calibration of ``raw`` confidences ``(N, 2)`` on the ``fit`` frames, measure it on the ``held`` ones
     (``answered``: which held frames count) and print the row. Returns the calibration, the row, and the curves
     of its reliability plot."""
-    from tooltipnet.eval.calibration import auroc
-
     calib = fit_tip_calibration(raw[fit], pred[fit], true[fit], source=source)
-    hit_t = tip_hits(pred[held], true[held])[answered].ravel()
-    hit_f = frame_hits(pred[held], true[held])[answered]
-    raw_t, raw_f = raw[held][answered].ravel(), frame_raw_confidence(raw[held][answered])
-    cal_t, cal_f = calib.tip(raw_t), calib.frame(raw_f)
-    frame_conf_held = np.full(held.sum(), np.nan)
-    frame_conf_held[answered] = cal_f
-    curve = selective_curve(frame_conf_held, frame_rmse(pred[held], true[held]), thresholds=np.array(thresholds))
+    measured = measure_calibration(calib, raw[held], pred[held], true[held], answered, np.array(thresholds))
+    curve = measured.selective
     row = {
-        "tip_auroc": auroc(raw_t, hit_t), "frame_auroc": auroc(raw_f, hit_f),
-        "tip_ece_raw": expected_calibration_error(raw_t, hit_t),
-        "tip_ece_calibrated": expected_calibration_error(cal_t, hit_t),
-        "frame_ece_raw": expected_calibration_error(raw_f, hit_f),
-        "frame_ece_calibrated": expected_calibration_error(cal_f, hit_f),
+        **measured.metrics(),
         "selective": {f"{t:{key_format}}": {"coverage": float(c), "accuracy_answered": float(a)}
                       for t, c, a in zip(curve.threshold, curve.coverage, curve.accuracy_answered)},
     }
@@ -243,7 +224,9 @@ def _held_out_calibration(label: str, raw: np.ndarray, pred: np.ndarray, true: n
     for t, sel in row["selective"].items():
         print(f"  answer if calibrated frame conf >= {t}: coverage {sel['coverage']:.3f} "
               f"accuracy(answered) {sel['accuracy_answered']:.3f}")
-    curves = {"raw (tip)": (raw_t, hit_t), "calibrated (tip)": (cal_t, hit_t), "calibrated (frame)": (cal_f, hit_f)}
+    curves = {"raw (tip)": (measured.tip_raw, measured.tip_hit),
+              "calibrated (tip)": (measured.tip_calibrated, measured.tip_hit),
+              "calibrated (frame)": (measured.frame_calibrated, measured.frame_hit)}
     return calib, row, curves
 
 

@@ -11,8 +11,8 @@
    exists;
 3. fits the confidence calibration of stage 2's final checkpoint (``last.ckpt``: the schedule anneals to the end of
    the budget, and in three runs the annealed model was as good as or better than the one picked by validation
-   RMSE on the test splits, docs/bench-model.md "Session 7") on a held-out realistic set (1,000 masks seed 79; ``last.calibration.json``, which
-   ``make_bundle.py --weights`` ships with the weights);
+   RMSE on the test splits, docs/bench-model.md "Session 7") on a held-out realistic set (1,000 masks seed 79;
+   ``last.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
 
 The simulated test rows count the frames whose two tips lie inside the image (the paper's frames each show one

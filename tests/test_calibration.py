@@ -22,6 +22,7 @@ from tooltipnet.eval.calibration import (
     fit_tip_calibration,
     frame_hits,
     isotonic_fit,
+    measure_calibration,
     plot_reliability,
     reliability_bins,
     selective_curve,
@@ -135,6 +136,21 @@ def test_selective_curve_trades_coverage_for_accuracy():
     answered = curve.accuracy_answered[np.isfinite(curve.accuracy_answered)]
     assert answered[-2] > answered[0] + 0.3
     assert np.all(curve.accuracy_all <= curve.coverage + 1e-12)
+
+
+def test_a_calibration_measured_on_held_out_frames_counts_only_answers_and_improves_the_ece():
+    rng = np.random.default_rng(3)
+    true = rng.uniform(0, 500, (800, 2, 2))
+    pred = true + rng.normal(0, 8, (800, 2, 2)) * rng.uniform(0.2, 2.5, (800, 1, 1))
+    raw = np.clip(1 - np.linalg.norm(pred - true, axis=-1) / 30 + rng.normal(0, 0.1, (800, 2)), 0, 1) ** 0.3
+    pred[:40] = np.nan  # no answer
+    calib = fit_tip_calibration(raw[::2], pred[::2], true[::2])
+    held = measure_calibration(calib, raw[1::2], pred[1::2], true[1::2])
+    assert held.tip_hit.size == 2 * 380 and held.frame_hit.size == 380
+    assert held.selective.coverage[0] == pytest.approx(380 / 400)  # unanswered frames never answer
+    m = held.metrics()
+    assert m["tip_ece_calibrated"] < m["tip_ece_raw"] - 0.1  # raw ** 0.3 is over-confident
+    assert m["tip_auroc"] > 0.8
 
 
 def test_reliability_plot_is_written(tmp_path):

@@ -394,6 +394,54 @@ def selective_curve(frame_conf: np.ndarray, rmse: np.ndarray, threshold_px: floa
     return SelectiveCurve(thresholds, np.array(cov), np.array(acc_a), np.array(acc_all))
 
 
+@dataclass
+class HeldOutCalibration:
+    """A calibration measured on frames it was not fitted on: over the answered frames, each tip's hit, raw and
+    calibrated confidence ``(M,)`` (two per frame), each frame's ``(F,)``; and the selective curve over all frames
+    (unanswered ones never answer)."""
+
+    tip_hit: np.ndarray
+    tip_raw: np.ndarray
+    tip_calibrated: np.ndarray
+    frame_hit: np.ndarray
+    frame_raw: np.ndarray
+    frame_calibrated: np.ndarray
+    selective: SelectiveCurve
+
+    def metrics(self) -> dict:
+        """AUROC of the raw confidence and ECE raw / calibrated, per tip and per frame."""
+        return {
+            "tip_auroc": auroc(self.tip_raw, self.tip_hit), "frame_auroc": auroc(self.frame_raw, self.frame_hit),
+            "tip_ece_raw": expected_calibration_error(self.tip_raw, self.tip_hit),
+            "tip_ece_calibrated": expected_calibration_error(self.tip_calibrated, self.tip_hit),
+            "frame_ece_raw": expected_calibration_error(self.frame_raw, self.frame_hit),
+            "frame_ece_calibrated": expected_calibration_error(self.frame_calibrated, self.frame_hit),
+        }
+
+
+def measure_calibration(calibration: TipCalibration, raw_tips: np.ndarray, pred: np.ndarray, true: np.ndarray,
+                        answered: np.ndarray | None = None, thresholds: np.ndarray | None = None
+                        ) -> HeldOutCalibration:
+    """Measure ``calibration`` on held-out frames: raw tip confidences ``(N, 2)``, predicted and true tips
+    ``(N, 2, 2)``; ``answered`` ``(N,)`` says which frames count (default: finite tips); ``thresholds`` of the
+    selective curve (default: :func:`selective_curve`'s)."""
+    raw_tips = np.asarray(raw_tips, float).reshape(-1, 2)
+    pred = np.asarray(pred, float).reshape(-1, 2, 2)
+    true = np.asarray(true, float).reshape(-1, 2, 2)
+    if answered is None:
+        answered = np.isfinite(pred).all(axis=(1, 2))
+    threshold = calibration.threshold_px
+    tip_hit = tip_hits(pred, true, threshold)[answered].ravel()
+    frame_hit = frame_hits(pred, true, threshold)[answered]
+    tip_raw, frame_raw = raw_tips[answered].ravel(), frame_raw_confidence(raw_tips[answered])
+    frame_calibrated = calibration.frame(frame_raw)
+    frame_conf = np.full(len(pred), np.nan)
+    frame_conf[answered] = frame_calibrated
+    curve = selective_curve(frame_conf, frame_rmse(pred, true), threshold, thresholds)
+    return HeldOutCalibration(tip_hit, tip_raw, calibration.tip(tip_raw), frame_hit, frame_raw, frame_calibrated,
+                              curve)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # A raw confidence for detectors that have none
 

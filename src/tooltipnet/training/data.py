@@ -7,7 +7,8 @@ keypoint file (``keypoints.{json,csv,yaml}`` or the only such file there) read b
 
 Every mask is brought to the model's frame size (nearest-neighbour for labels, :func:`tooltipnet.coords.
 resize_points` for the tips), or warped into its gripper frame (``model.frame: gripper``), then augmented:
-random horizontal flip and random scale/shift about the frame centre (albumentations), and, with probability ``data.flaw_p``, the real-mask flaws of :mod:`tooltipnet.sim.flaws`.
+random horizontal flip and random scale/shift about the frame centre (albumentations), and, with probability
+``data.flaw_p``, the real-mask flaws of :mod:`tooltipnet.sim.flaws`.
 
 Albumentations' ``HorizontalFlip`` and ``Affine`` move keypoints exactly as they move pixel centres, which is the
 project convention; its ``Resize`` scales keypoints as ``x * s`` (pixel-edge convention) and is therefore not used

@@ -287,3 +287,51 @@ def test_frames_with_a_hidden_tip_are_reported_apart(tmp_path):
                         {"mem": ground_truth_from_arrays("mem", {"a": labels}, {"a": tips})}, progress=False)
     assert plain.cell("mem", "m").summary_by_visibility() is None
     assert "By tip visibility" not in plain.markdown()
+
+
+def test_tip_depth_is_measured_from_the_outline_in_gripper_radii():
+    """A 41x21 px gripper block: a tip on its outline pixel is 0.5 px in, its centre 10.5 px in, a pixel two
+    beyond its edge 1.5 px out, all divided by the gripper's radius; the image border is no outline."""
+    from tooltipnet.eval.depth import depth_class, frame_depth, tip_depths
+    from tooltipnet.models.gripper_frame import gripper_extent
+
+    lab = np.zeros((64, 96), np.uint8)
+    lab[20:41, 0:30] = Part.WRIST
+    lab[20:41, 30:71] = Part.GRIPPER
+    _, radius = gripper_extent(lab)
+    tips = np.array([[70.0, 30.0], [50.0, 30.0], [72.0, 30.0], [0.0, 30.0], [100.0, 30.0]])
+    depths = tip_depths(lab, tips) * radius
+    np.testing.assert_allclose(depths[:4], [0.5, 10.5, -1.5, 10.5], atol=1e-3)
+    assert np.isnan(depths[4])  # past the border
+    assert depth_class(frame_depth(tip_depths(lab, tips[[0, 0]]))) == "on the outline (|d| < 0.1 r)"
+    assert depth_class(frame_depth(tip_depths(lab, tips[[0, 1]]))) == "deep inside (>= 0.2 r)"
+    assert frame_depth(tip_depths(lab, tips[[1, 2]])) == pytest.approx(10.5 / radius, abs=1e-3)
+    assert depth_class(frame_depth(tip_depths(lab, tips[[0, 4]]))) == "a tip past the border"
+    assert np.isnan(tip_depths(np.zeros_like(lab), tips)).all()  # no gripper
+
+
+def test_frames_are_reported_by_how_plainly_the_mask_shows_their_tips(tmp_path):
+    """The jaws' true tips lie on the outline; a ground truth whose second tip sits in the middle of the wrist
+    lands the frame in another class, and a method that misses exactly those frames scores 1.0 and 0.0."""
+    labels, tips = instrument()
+    deep = tips.copy()
+    deep[1] = [36.0, 32.0]  # the middle of the wrist block
+    frames = {f"f{i}": labels for i in range(4)}
+    truth = ground_truth_from_arrays("mem", frames, {f"f{i}": deep if i % 2 else tips for i in range(4)})
+    by_tips = {i: (deep if i % 2 else tips) for i in range(4)}
+    calls = iter(range(4))
+
+    def shown_only(lab):
+        i = next(calls)
+        return TipPrediction(by_tips[i] + (20.0 if i % 2 else 0.0))
+
+    report, _ = evaluate({"m": shown_only}, {"mem": truth}, split="all", progress=False)
+    rows = dict(report.cell("mem", "m").summary_by_depth())
+    outline = rows["on the outline (|d| < 0.1 r)"]
+    hidden = [s for k, s in rows.items() if k != "on the outline (|d| < 0.1 r)"]
+    assert (outline.n_frames, outline.accuracy) == (2, 1.0)
+    assert len(hidden) == 1 and (hidden[0].n_frames, hidden[0].accuracy) == (2, 0.0)
+    doc = report.to_dict()["results"]["mem"]["m"]
+    assert doc["summary_by_tip_depth"]["on the outline (|d| < 0.1 r)"]["n_frames"] == 2
+    assert all(f["tip_depth"] is not None for f in doc["frames"])
+    assert "## By how plainly the mask shows the tips" in report.markdown()

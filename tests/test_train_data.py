@@ -167,3 +167,39 @@ def test_jaw_map_moves_with_the_labels(tmp_path):
     item = TipDataset(load_samples(tmp_path), (128, 96), jaws=True)[0]
     assert not item["has_jaws"] and not item["jaws"].any()
     assert "jaws" not in TipDataset(load_samples(tmp_path), (128, 96))[0]
+
+
+def test_masks_with_hard_tips_are_drawn_more_often(tmp_path):
+    """data.hard_tip_weight: masks whose true tip lies inside the silhouette get that sampling weight, the loader
+    draws them by it, and a weight of 1 keeps the plain shuffle."""
+    from torch.utils.data import WeightedRandomSampler
+
+    from tooltipnet.eval.depth import frame_depth, tip_depths
+    from tooltipnet.training.data import hard_tip_weights, read_labels
+
+    folder = write_synthetic_dataset(tmp_path / "sim", 20, size=(128, 128))
+    samples = load_samples(folder)
+    # Move tip 2 of every other mask to the deepest pixel of the instrument's silhouette.
+    moved = []
+    for i, s in enumerate(samples):
+        tips = s.tips.copy()
+        if i % 2:
+            inside = cv2.distanceTransform((read_labels(s.path) > 0).astype(np.uint8), cv2.DIST_L2, 5)
+            row, col = np.unravel_index(np.argmax(inside), inside.shape)
+            tips[1] = [col, row]
+        moved.append(type(s)(s.path, tips, s.size, s.source, s.jaws))
+    depths = np.array([abs(frame_depth(tip_depths(read_labels(s.path), s.tips))) for s in moved])
+    weights = hard_tip_weights(moved, 4.0, 0.1)
+    np.testing.assert_array_equal(weights, np.where(depths >= 0.1, 4.0, 1.0))
+    assert (weights[1::2] == 4.0).all()
+
+    cfg = load_config("configs/tiny.yaml", ["data.hard_tip_weight=3.0", "data.val_fraction=0.0"])
+    dm = TipDataModule(cfg, [folder])
+    dm.setup("fit")
+    assert dm.sample_weights is not None and len(dm.sample_weights) == len(dm.train_set)
+    assert isinstance(dm.train_dataloader().sampler, WeightedRandomSampler)
+    plain = TipDataModule(load_config("configs/tiny.yaml", ["data.val_fraction=0.0"]), [folder])
+    plain.setup("fit")
+    assert plain.sample_weights is None and not isinstance(plain.train_dataloader().sampler, WeightedRandomSampler)
+    with pytest.raises(InputError, match="hard_tip_weight"):
+        load_config("configs/tiny.yaml", ["data.hard_tip_weight=0"])

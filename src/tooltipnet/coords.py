@@ -39,6 +39,12 @@ def inside_image(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
 
 
+def pixel_index(points: np.ndarray) -> np.ndarray:
+    """The column and row ``(..., 2)`` (int) of the pixel that holds each point (a point on an edge between two
+    pixels goes to the right or lower one)."""
+    return np.floor(np.asarray(points, dtype=np.float64) + 0.5).astype(np.int64)
+
+
 def pixel_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Coordinates of every pixel centre of an image of ``size = (W, H)``: two (H, W) arrays ``x, y``."""
     w, h = size

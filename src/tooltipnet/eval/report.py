@@ -40,6 +40,7 @@ from tooltipnet.eval.metrics import (
     pck,
     summarize,
 )
+from tooltipnet.eval.depth import DEPTH_LABELS, depth_class, frame_depth, tip_depths
 from tooltipnet.eval.truth import GroundTruth, load_dataset_dir
 from tooltipnet.io.keypoints import FrameIssue, Keypoints, frame_key, read_keypoints
 from tooltipnet.labels import Part
@@ -93,11 +94,16 @@ class Cell:
     ms_per_frame: float | None = None
     #: Per frame (N,), True where the annotation calls every tip visible; None where it has no such flags.
     all_visible: np.ndarray | None = None
+    #: Per frame (N,), the signed depth of its less plainly shown true tip in the mask (:mod:`.depth`); None where
+    #: the evaluation did not measure it.
+    tip_depth: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.frames)
         if self.all_visible is not None:
             self.all_visible = np.asarray(self.all_visible, dtype=bool).reshape(n)
+        if self.tip_depth is not None:
+            self.tip_depth = np.asarray(self.tip_depth, dtype=np.float64).reshape(n)
         self.true = np.asarray(self.true, dtype=np.float64).reshape(n, 2, 2)
         self.pred = np.asarray(self.pred, dtype=np.float64).reshape(n, 2, 2)
         self.rmse = frame_rmse(self.pred, self.true) if n else np.zeros(0)
@@ -120,6 +126,15 @@ class Cell:
             return None
         v = self.all_visible
         return summarize(self.rmse[v], self.threshold_px), summarize(self.rmse[~v], self.threshold_px)
+
+    def summary_by_depth(self) -> list[tuple[str, Summary]] | None:
+        """Per class of :data:`.depth.DEPTH_LABELS` that holds frames, their summary: how a method does on the tips
+        the mask puts on its outline, on those it hides inside the silhouette, and on those a flaw cut off."""
+        if self.tip_depth is None:
+            return None
+        classes = np.array([depth_class(d) for d in self.tip_depth])
+        return [(label, summarize(self.rmse[classes == label], self.threshold_px))
+                for label in DEPTH_LABELS if (classes == label).any()]
 
     def pck(self, identity: bool = False) -> np.ndarray:
         return pck(self.rmse_identity if identity else self.rmse, PCK_THRESHOLDS_PX)
@@ -234,6 +249,21 @@ class Report:
             for d, m, (vis, hid) in by_vis:
                 out.append(f"| {d} | {m} | {vis.n_frames} | {_f(vis.rmse_mean, 2)} | {_f(vis.accuracy, 3)} | "
                            f"{hid.n_frames} | {_f(hid.rmse_mean, 2)} | {_f(hid.accuracy, 3)} |")
+        by_depth = [(d, m, c.summary_by_depth()) for d in self.datasets for m in self.methods
+                    if (c := self.cell(d, m)) is not None and c.tip_depth is not None]
+        if by_depth:
+            labels = [k for k in DEPTH_LABELS if any(k in dict(rows) for _, _, rows in by_depth)]
+            out += ["", "## By how plainly the mask shows the tips", "",
+                    "Frames by the depth of their less plainly shown true tip inside the instrument's silhouette, in "
+                    "gripper radii r: on the outline, inside (a jaw pointing at or away from the camera puts its tip "
+                    "where no edge marks it), off the mask (a flaw cut it off), or past the image's border. "
+                    "Frames / RMSE (px) / accuracy.",
+                    "", "| Dataset | Method | " + " | ".join(labels) + " |", "|---|---|" + "---:|" * len(labels)]
+            for d, m, rows in by_depth:
+                got = dict(rows)
+                cells = [f"{got[k].n_frames} / {_f(got[k].rmse_mean, 2)} / {_f(got[k].accuracy, 3)}" if k in got
+                         else "0" for k in labels]
+                out.append(f"| {d} | {m} | " + " | ".join(cells) + " |")
         out += ["", "## Skipped and problem frames", ""]
         any_issue = False
         for d in self.datasets:
@@ -274,11 +304,13 @@ class Report:
         for (d, m), c in self.cells.items():
             si = c.summary_identity
             by_vis = c.summary_by_visibility()
+            by_depth = c.summary_by_depth()
             results.setdefault(d, {})[m] = {
                 "summary": _num(c.summary.to_dict()),
                 "summary_identity": None if si is None else _num(si.to_dict()),
                 "summary_tips_visible": None if by_vis is None else _num(by_vis[0].to_dict()),
                 "summary_tip_hidden": None if by_vis is None else _num(by_vis[1].to_dict()),
+                "summary_by_tip_depth": None if by_depth is None else {k: _num(v.to_dict()) for k, v in by_depth},
                 "pck": _num(c.pck()),
                 "pck_identity": None if c.rmse_identity is None else _num(c.pck(identity=True)),
                 "ms_per_frame": _num(c.ms_per_frame),
@@ -288,7 +320,8 @@ class Report:
                     {"frame": f, "rmse": _num(c.rmse[i]),
                      "rmse_identity": None if c.rmse_identity is None else _num(c.rmse_identity[i]),
                      "status": c.status[i], "pred": _num(c.pred[i]), "true": _num(c.true[i]),
-                     "tips_visible": None if c.all_visible is None else bool(c.all_visible[i])}
+                     "tips_visible": None if c.all_visible is None else bool(c.all_visible[i]),
+                     "tip_depth": None if c.tip_depth is None else _num(c.tip_depth[i])}
                     for i, f in enumerate(c.frames)
                 ],
             }
@@ -426,7 +459,7 @@ def evaluate(
                 if kps is not None:
                     active[m] = (kind, kps)
         rows: dict[str, dict] = {m: {"frames": [], "true": [], "pred": [], "status": [], "issues": [], "ms": [],
-                                     "visible": []} for m in active}
+                                     "visible": [], "depth": []} for m in active}
         for m, (kind, kps) in active.items():
             if kind == "file":
                 rows[m]["issues"] += list(kps.issues)
@@ -455,6 +488,7 @@ def evaluate(
                     raise InputError(str(issue))
                 issues.append(issue)
                 continue
+            depth = frame_depth(tip_depths(labels, frame.tips))
             for m, (kind, obj) in active.items():
                 r = rows[m]
                 if kind == "run":
@@ -486,6 +520,7 @@ def evaluate(
                                                                           else "no_answer")
                 r["frames"].append(frame.name)
                 r["visible"].append(frame.visible)
+                r["depth"].append(depth)
                 r["true"].append(frame.tips)
                 r["pred"].append(tips)
                 r["status"].append(status)
@@ -495,7 +530,7 @@ def evaluate(
             cells[(d, m)] = Cell(d, m, r["frames"], np.array(r["true"]).reshape(-1, 2, 2),
                                  np.array(r["pred"]).reshape(-1, 2, 2), r["status"], threshold_px, truth.identity,
                                  r["issues"], float(np.mean(r["ms"])) if r["ms"] else None,
-                                 _all_visible(r["visible"]))
+                                 _all_visible(r["visible"]), np.array(r["depth"]))
     report = Report(list(truths), list(methods), cells, skipped, {d: t.source for d, t in truths.items()},
                     threshold_px, snapped)
     return report, truths

@@ -80,20 +80,30 @@ def _centroid(labels: np.ndarray, part: Part) -> np.ndarray | None:
     return np.array([moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]])
 
 
+def gripper_extent(labels: np.ndarray, min_extent_px: float = 12.0) -> tuple[np.ndarray, float] | None:
+    """The gripper's centroid ``(2,)`` (x, y) and radius in pixels: the 98th percentile of its pixels' distances
+    from the centroid, at least ``min_extent_px``, specks left out. None without a gripper. The unit of size of
+    everything measured relative to the gripper (the frame, the evaluation's tip depth)."""
+    pixels = _gripper_pixels(labels)
+    if pixels is None:
+        return None
+    centre = pixels.mean(0)
+    return centre, max(float(np.percentile(np.linalg.norm(pixels - centre, axis=1), 98)), min_extent_px)
+
+
 def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: float = AHEAD,
                   min_extent_px: float = 12.0) -> GripperFrame | None:
     """The gripper frame of a label map ``(H, W)``, or None where it has no gripper.
 
     Centre: ``ahead`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the
-    gripper's radius (the 98th percentile of its pixels' distances from the centroid, at least ``min_extent_px``),
-    so the jaws' tips, which lie on the gripper's outline, stay inside. Up: from the wrist's centroid (else the
-    shaft's) to the gripper's; a gripper alone keeps the image's orientation.
+    gripper's radius (:func:`gripper_extent`), so the jaws' tips, which lie on the gripper's outline, stay inside.
+    Up: from the wrist's centroid (else the shaft's) to the gripper's; a gripper alone keeps the image's
+    orientation.
     """
-    pixels = _gripper_pixels(labels)
-    if pixels is None:
+    extent = gripper_extent(labels, min_extent_px)
+    if extent is None:
         return None
-    centre = pixels.mean(0)
-    radius = max(float(np.percentile(np.linalg.norm(pixels - centre, axis=1), 98)), min_extent_px)
+    centre, radius = extent
     base = _centroid(labels, Part.WRIST)
     if base is None:
         base = _centroid(labels, Part.SHAFT)

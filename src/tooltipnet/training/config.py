@@ -32,6 +32,10 @@ class DataConfig:
     real_repeat: int = 1  # times each real mask appears per epoch in a sim+real mixture
     num_workers: int = 1
     limit_train: int = 0  # 0: all; else the first N training masks (tests, pilots)
+    # Sampling weight of training masks whose less plainly shown tip lies hard_tip_depth gripper radii or more from
+    # the silhouette's outline (inside it, or off a flawed mask: eval/depth.py); 1: a plain shuffle.
+    hard_tip_weight: float = 1.0
+    hard_tip_depth: float = 0.1
 
 
 TIP_ORDERS = ("axis", "axis_along", "best")
@@ -141,6 +145,9 @@ def config_from_dict(raw: dict, where: str = "config") -> Config:
     if parts["train"].tip_order not in TIP_ORDERS:
         raise InputError(f"{where}: train.tip_order {parts['train'].tip_order!r}: choose one of "
                          f"{', '.join(TIP_ORDERS)}")
+    if not parts["data"].hard_tip_weight > 0:
+        raise InputError(f"{where}: data.hard_tip_weight must be a positive sampling weight, not "
+                         f"{parts['data'].hard_tip_weight!r}")
     return Config(parts["model"], parts["data"], parts["train"], seed)
 
 

@@ -18,6 +18,7 @@ project convention; its ``Resize`` scales keypoints as ``x * s`` (pixel-edge con
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ import cv2
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomSampler
 
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
@@ -309,6 +310,26 @@ def split_train_val(samples: list[Sample], cfg: DataConfig, seed: int) -> tuple[
     return train, val
 
 
+def hard_tip_weights(samples: Sequence[Sample], weight: float, min_depth: float) -> np.ndarray:
+    """Per sample, ``weight`` where its less plainly shown tip lies ``min_depth`` gripper radii or more from the
+    silhouette's outline (:mod:`tooltipnet.eval.depth`: inside it, or off a flawed mask), else 1. Every mask is read
+    once (about 5 ms each)."""
+    from tqdm import tqdm
+
+    from tooltipnet.eval.depth import frame_depth, tip_depths
+
+    weights = np.ones(len(samples))
+    hard = 0
+    for i, sample in enumerate(tqdm(samples, desc="tip depth of the training masks", unit="mask", leave=False,
+                                    disable=None)):
+        if abs(frame_depth(tip_depths(read_labels(sample.path), sample.tips))) >= min_depth:  # NaN (a tip past the border) compares False
+            weights[i] = weight
+            hard += 1
+    logging.getLogger("tooltipnet.train").info("hard tips: %d of %d training masks sampled at weight %g", hard,
+                                               len(samples), weight)
+    return weights
+
+
 class TipDataModule(L.LightningDataModule):
     """Training and validation loaders for ``folders`` (sim, real, or both, mixed by concatenation)."""
 
@@ -340,17 +361,27 @@ class TipDataModule(L.LightningDataModule):
                                           gripper_ahead=cfg.model.gripper_ahead))
             val_samples += va
         self.train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
+        self.sample_weights = None
+        if cfg.data.hard_tip_weight != 1.0:
+            samples = [s for part in train_parts for s in part.samples]
+            self.sample_weights = hard_tip_weights(samples, cfg.data.hard_tip_weight, cfg.data.hard_tip_depth)
         self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False,
                                   gripper_margin=margin, gripper_ahead=cfg.model.gripper_ahead)
 
-    def _loader(self, ds, shuffle: bool) -> DataLoader:
+    def _loader(self, ds, shuffle: bool, weights: np.ndarray | None = None) -> DataLoader:
         workers = self.config.data.num_workers
-        return DataLoader(ds, batch_size=self.config.train.batch_size, shuffle=shuffle, num_workers=workers,
-                          persistent_workers=workers > 0, worker_init_fn=_worker_init if workers else None,
+        sampler = None
+        if shuffle and weights is not None:
+            generator = torch.Generator().manual_seed(self.config.seed)
+            sampler = WeightedRandomSampler(torch.as_tensor(weights, dtype=torch.double), len(ds), replacement=True,
+                                            generator=generator)
+        return DataLoader(ds, batch_size=self.config.train.batch_size, shuffle=shuffle and sampler is None,
+                          sampler=sampler, num_workers=workers, persistent_workers=workers > 0,
+                          worker_init_fn=_worker_init if workers else None,
                           drop_last=shuffle and len(ds) > self.config.train.batch_size)
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, True)
+        return self._loader(self.train_set, True, self.sample_weights)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, False)

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from tooltipnet.errors import InputError
 from tooltipnet.labels import Part
 from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame
+from tooltipnet.models.network import ModelConfig
 from tooltipnet.training.config import load_config
 from tooltipnet.training.data import TipDataset, load_samples, read_labels
 from tooltipnet.training.synthetic import synthetic_instrument, write_synthetic_dataset
@@ -84,8 +86,7 @@ def test_training_samples_come_in_the_gripper_frame_with_their_pixel_scale(tmp_p
     folder = write_synthetic_dataset(tmp_path / "d", 4, seed=3, size=(256, 256), test_fraction=0.0)
     samples = load_samples(folder)
     cfg = load_config(str(ROOT / "configs" / "tiny.yaml"), [*GRIPPER_OVERRIDES, "model.gripper_ahead=0.1"])
-    ds = TipDataset(samples, cfg.model.frame_size, cfg.data, augment=False, gripper_margin=cfg.model.gripper_margin,
-                    gripper_ahead=cfg.model.gripper_ahead)
+    ds = TipDataset.for_model(samples, cfg.model, cfg.data)
     for i, s in enumerate(samples):
         item = ds[i]
         frame = gripper_frame(read_labels(s.path), 128, cfg.model.gripper_margin, cfg.model.gripper_ahead)
@@ -116,3 +117,29 @@ def test_a_gripper_frame_model_answers_in_image_pixels_in_torch_and_onnx(tmp_pat
     parts = torch.stack([detector.frame_parts(m)[0] for m in masks])
     onnx_out = OnnxTipModel(export_onnx(detector, tmp_path / "model.onnx"))(parts.numpy())
     assert np.abs(onnx_out["tips"] - raw["tips"]).max() < 1e-3
+
+
+def test_a_lone_gripper_turns_away_from_the_border_it_enters_from():
+    """A close-up with neither wrist nor shaft: ``lone_axis="border"`` points the frame's up away from where the
+    gripper touches the image border (the rest of the instrument lies past it); "image" keeps the image's
+    orientation, as every earlier model was trained; a gripper that touches no border keeps it too."""
+    labels = np.zeros((300, 400), np.uint8)
+    cv2.rectangle(labels, (0, 130), (60, 170), int(Part.GRIPPER), -1)  # enters from the left border
+    border_point = np.array([0.0, 150.0])
+    turned = gripper_frame(labels, 128, lone_axis="border")
+    kept = gripper_frame(labels, 128, lone_axis="image")
+    centre = turned.to_frame(np.array([30.0, 150.0]))
+    below = turned.to_frame(border_point) - centre
+    assert below[1] > 20 and abs(below[0]) < 1e-6  # the border lies straight below: the instrument points up
+    assert np.allclose(kept.affine[:, :2], kept.scale * np.eye(2))  # no turn
+    floating = np.zeros((300, 400), np.uint8)
+    cv2.circle(floating, (200, 150), 20, int(Part.GRIPPER), -1)
+    assert np.allclose(gripper_frame(floating, 128, lone_axis="border").affine,
+                       gripper_frame(floating, 128, lone_axis="image").affine)
+    # A wrist in view decides the axis whatever the option says.
+    with_wrist = _pointing_right()
+    assert np.allclose(gripper_frame(with_wrist, 128, lone_axis="border").affine, gripper_frame(with_wrist, 128).affine)
+    cfg = ModelConfig(frame="gripper", frame_size=(128, 128), lone_gripper_axis="border")
+    assert np.allclose(cfg.gripper_frame(labels).affine, turned.affine)
+    with pytest.raises(InputError, match="lone_gripper_axis"):
+        ModelConfig(lone_gripper_axis="left")

@@ -180,3 +180,20 @@ def test_bad_model_configs_are_one_line_errors():
         ModelConfig(**{**TINY, "frame": "crop"})
     with pytest.raises(InputError, match="the gripper frame is square"):
         ModelConfig(**{**TINY, "frame": "gripper", "frame_size": (256, 128)})
+
+
+def test_axis_order_of_a_lone_gripper_uses_the_frames_up_with_lone_up():
+    """No wrist or shaft in the frame: with ``lone_up`` the axis points up, so the tip right of it on screen (the
+    larger x) is map 0; the two orders of the truth give the same choice."""
+    parts, _ = _instrument()
+    lone = parts.clone()
+    lone[:, :2] = 0
+    tips = torch.tensor([[[40.0, 30.0], [80.0, 30.0]]])  # tip 1 lies right of the up axis
+    swap, decided = axis_order(lone, tips, margin_px=4.0, lone_up=True)
+    assert decided.item() and swap.item()
+    swap_r, decided_r = axis_order(lone, tips.flip(1), margin_px=4.0, lone_up=True)
+    assert decided_r.item() and not swap_r.item()
+    # With a wrist in view, lone_up changes nothing.
+    _, full_tips = _instrument()
+    assert [t.item() for t in axis_order(parts, full_tips, 4.0, lone_up=True)] == \
+        [t.item() for t in axis_order(parts, full_tips, 4.0)]

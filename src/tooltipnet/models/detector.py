@@ -30,7 +30,6 @@ from tooltipnet.coords import resize_points
 from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, calibration_path
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
-from tooltipnet.models.gripper_frame import gripper_frame
 from tooltipnet.models.network import ModelConfig, ToolTipNet
 from tooltipnet.models.weights import CONFIG_NAME, INT8_ONNX_NAME, ONNX_NAME, WEIGHTS_NAME, read_state_dict
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
@@ -262,8 +261,7 @@ class TipDetector:
         """Labels ``(H, W)`` with a gripper -> the network's input ``(3, S, S)`` or ``(3, H', W')`` and the map of
         frame points back to the mask's pixels (``model.frame``: the gripper frame or the resized image)."""
         if self.config.frame == "gripper":
-            frame = gripper_frame(labels, self.config.frame_size[0], self.config.gripper_margin,
-                                  self.config.gripper_ahead)
+            frame = self.config.gripper_frame(labels)
             if frame is None:
                 raise InputError("mask has no gripper")  # callers answer such masks with no_answer_status first
             return torch.from_numpy(one_hot(frame.warp(labels))), frame.to_image

@@ -27,6 +27,12 @@ MIN_AXIS_PIXELS = 10
 AHEAD = 0.4
 #: Gripper pieces smaller than this share of the largest one are specks, left out of centre and size.
 SPECK_SHARE = 0.1
+#: Where a mask shows neither wrist nor shaft (a close-up whose gripper enters from the border), the frame keeps
+#: the image's orientation ("image", every model until session 8) or turns away from the gripper's pixels on the
+#: image border ("border"), where the rest of the instrument must be.
+LONE_AXES = ("image", "border")
+#: Fewer gripper pixels on the border than this do not define the axis.
+MIN_BORDER_PIXELS = 3
 
 
 @dataclass(frozen=True)
@@ -91,14 +97,24 @@ def gripper_extent(labels: np.ndarray, min_extent_px: float = 12.0) -> tuple[np.
     return centre, max(float(np.percentile(np.linalg.norm(pixels - centre, axis=1), 98)), min_extent_px)
 
 
+def _border_contact(labels: np.ndarray) -> np.ndarray | None:
+    """x, y ``(2,)``: the mean of the gripper's pixels on the image's outermost rows and columns; None if fewer
+    than :data:`MIN_BORDER_PIXELS`."""
+    on_border = np.zeros(labels.shape, bool)
+    on_border[[0, -1], :] = True
+    on_border[:, [0, -1]] = True
+    ys, xs = np.nonzero(on_border & (labels == int(Part.GRIPPER)))
+    return np.array([xs.mean(), ys.mean()]) if len(xs) >= MIN_BORDER_PIXELS else None
+
+
 def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: float = AHEAD,
-                  min_extent_px: float = 12.0) -> GripperFrame | None:
+                  min_extent_px: float = 12.0, lone_axis: str = "image") -> GripperFrame | None:
     """The gripper frame of a label map ``(H, W)``, or None where it has no gripper.
 
     Centre: ``ahead`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the
     gripper's radius (:func:`gripper_extent`), so the jaws' tips, which lie on the gripper's outline, stay inside.
     Up: from the wrist's centroid (else the shaft's) to the gripper's; a gripper alone keeps the image's
-    orientation.
+    orientation, or with ``lone_axis="border"`` points away from where it touches the image's border.
     """
     extent = gripper_extent(labels, min_extent_px)
     if extent is None:
@@ -107,6 +123,8 @@ def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: flo
     base = _centroid(labels, Part.WRIST)
     if base is None:
         base = _centroid(labels, Part.SHAFT)
+    if base is None and lone_axis == "border":
+        base = _border_contact(labels)
     axis = centre - base if base is not None else np.array([0.0, -1.0])
     norm = float(np.linalg.norm(axis))
     ux, uy = axis / norm if norm > 1.0 else (0.0, -1.0)

@@ -23,13 +23,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from tooltipnet.errors import InputError
 from tooltipnet.models.codec import HeatmapCodec
-from tooltipnet.models.gripper_frame import AHEAD
+from tooltipnet.models.gripper_frame import AHEAD, LONE_AXES, GripperFrame, gripper_frame
 
 NUM_TIPS = 2
 IN_CHANNELS = 3  # shaft, wrist, gripper
@@ -51,6 +52,9 @@ class ModelConfig:
     frame: str = "image"
     gripper_margin: float = 1.4  # "gripper": the crop spans 2 * margin gripper radii
     gripper_ahead: float = AHEAD  # "gripper": its centre lies this many radii ahead of the gripper's centroid
+    # "gripper", a mask with no wrist or shaft: "image" keeps the image's orientation, "border" turns the frame
+    # away from where the gripper touches the image border (gripper_frame.LONE_AXES)
+    lone_gripper_axis: str = "image"
     coarse_downsample: int = 4  # frame -> backbone input by area averaging
     neck_channels: int = 64
     head_channels: int = 64
@@ -78,6 +82,9 @@ class ModelConfig:
         self.frame_size = tuple(int(v) for v in self.frame_size)
         if self.frame not in FRAMES:
             raise InputError(f"model.frame {self.frame!r}: choose one of {', '.join(FRAMES)}")
+        if self.lone_gripper_axis not in LONE_AXES:
+            raise InputError(f"model.lone_gripper_axis {self.lone_gripper_axis!r}: choose one of "
+                             f"{', '.join(LONE_AXES)}")
         if self.frame == "gripper" and self.frame_size[0] != self.frame_size[1]:
             raise InputError(f"model.frame_size {self.frame_size}: the gripper frame is square, give [S, S]")
         self.refine_channels = tuple(int(v) for v in self.refine_channels)
@@ -89,6 +96,11 @@ class ModelConfig:
         if self.refine_crop % (2 ** (len(self.refine_channels) - 1)) or self.refine_crop % self.refine_stride:
             raise InputError(f"model.refine_crop {self.refine_crop} must be divisible by "
                              f"{2 ** (len(self.refine_channels) - 1)}")
+
+    def gripper_frame(self, labels: np.ndarray) -> GripperFrame | None:
+        """This model's gripper frame of a label map (:func:`tooltipnet.models.gripper_frame.gripper_frame`)."""
+        return gripper_frame(labels, self.frame_size[0], self.gripper_margin, self.gripper_ahead,
+                             lone_axis=self.lone_gripper_axis)
 
     @property
     def input_size(self) -> tuple[int, int]:

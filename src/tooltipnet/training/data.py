@@ -17,6 +17,7 @@ project convention; its ``Resize`` scales keypoints as ``x * s`` (pixel-edge con
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -34,6 +35,7 @@ from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
 from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
 from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame
+from tooltipnet.models.network import ModelConfig
 from tooltipnet.training.config import Config, DataConfig
 
 MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -187,17 +189,27 @@ class TipDataset(Dataset):
 
     def __init__(self, samples: Sequence[Sample], frame_size: tuple[int, int], cfg: DataConfig | None = None,
                  augment: bool = False, seed: int = 0, jaws: bool = False, gripper_margin: float | None = None,
-                 gripper_ahead: float = AHEAD):
+                 gripper_ahead: float = AHEAD, lone_axis: str = "image"):
         self.samples = list(samples)
         self.jaws = jaws
         self.gripper_margin = gripper_margin
         self.gripper_ahead = gripper_ahead
+        self.lone_axis = lone_axis
         self.frame_size = tuple(frame_size)
         self.cfg = cfg or DataConfig()
         self.augment = augment
         self.seed = seed
         self.transform = build_augmentation(self.cfg, seed) if augment else None
         self._rng: np.random.Generator | None = None
+
+    @classmethod
+    def for_model(cls, samples: Sequence[Sample], model: ModelConfig, cfg: DataConfig, augment: bool = False,
+                  seed: int = 0) -> "TipDataset":
+        """The dataset a model of config ``model`` trains on: its frame (gripper or image) and size, and jaw maps
+        where it has the jaw head."""
+        margin = model.gripper_margin if model.frame == "gripper" else None
+        return cls(samples, model.frame_size, cfg, augment=augment, seed=seed, jaws=model.jaw_head,
+                   gripper_margin=margin, gripper_ahead=model.gripper_ahead, lone_axis=model.lone_gripper_axis)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -243,7 +255,8 @@ class TipDataset(Dataset):
             # Flaws first, in the image, so that the gripper frame is found on the flawed mask as at inference.
             if self.augment and s.source == "sim":
                 labels = self.augment_flaws(labels)
-            frame = gripper_frame(labels, self.frame_size[0], self.gripper_margin, self.gripper_ahead)
+            frame = gripper_frame(labels, self.frame_size[0], self.gripper_margin, self.gripper_ahead,
+                                  lone_axis=self.lone_axis)
             if frame is None:  # a flaw took the gripper: the whole image, no tip to learn
                 frame = image_fit_frame(labels.shape, self.frame_size[0])
                 tips = np.zeros((2, 2))
@@ -322,7 +335,8 @@ def hard_tip_weights(samples: Sequence[Sample], weight: float, min_depth: float)
     hard = 0
     for i, sample in enumerate(tqdm(samples, desc="tip depth of the training masks", unit="mask", leave=False,
                                     disable=None)):
-        if abs(frame_depth(tip_depths(read_labels(sample.path), sample.tips))) >= min_depth:  # NaN (a tip past the border) compares False
+        # NaN (a tip past the border) compares False: such masks keep weight 1.
+        if abs(frame_depth(tip_depths(read_labels(sample.path), sample.tips))) >= min_depth:
             weights[i] = weight
             hard += 1
     logging.getLogger("tooltipnet.train").info("hard tips: %d of %d training masks sampled at weight %g", hard,
@@ -347,7 +361,6 @@ class TipDataModule(L.LightningDataModule):
             return
         cfg = self.config
         train_parts, val_samples = [], []
-        margin = cfg.model.gripper_margin if cfg.model.frame == "gripper" else None
         for folder in self.folders:
             samples = load_samples(folder, "train")
             if not samples:
@@ -356,17 +369,16 @@ class TipDataModule(L.LightningDataModule):
             if cfg.data.limit_train:
                 tr = tr[: cfg.data.limit_train]
             repeat = cfg.data.real_repeat if samples[0].source == "real" else 1
-            train_parts.append(TipDataset(tr * max(repeat, 1), cfg.model.frame_size, cfg.data, augment=True,
-                                          seed=cfg.seed, jaws=cfg.model.jaw_head, gripper_margin=margin,
-                                          gripper_ahead=cfg.model.gripper_ahead))
+            train_parts.append(TipDataset.for_model(tr * max(repeat, 1), cfg.model, cfg.data, augment=True,
+                                                    seed=cfg.seed))
             val_samples += va
         self.train_set = train_parts[0] if len(train_parts) == 1 else ConcatDataset(train_parts)
         self.sample_weights = None
         if cfg.data.hard_tip_weight != 1.0:
             samples = [s for part in train_parts for s in part.samples]
             self.sample_weights = hard_tip_weights(samples, cfg.data.hard_tip_weight, cfg.data.hard_tip_depth)
-        self.val_set = TipDataset(val_samples, cfg.model.frame_size, cfg.data, augment=False,
-                                  gripper_margin=margin, gripper_ahead=cfg.model.gripper_ahead)
+        # Validation reads no jaw maps: the jaw head's loss is for training only.
+        self.val_set = TipDataset.for_model(val_samples, dataclasses.replace(cfg.model, jaw_head=False), cfg.data)
 
     def _loader(self, ds, shuffle: bool, weights: np.ndarray | None = None) -> DataLoader:
         workers = self.config.data.num_workers

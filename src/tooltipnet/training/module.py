@@ -46,11 +46,15 @@ from tooltipnet.training.config import Config, config_from_dict
 from tooltipnet.training.data import labels_to_parts
 
 
-def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float, along: bool = False
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float, along: bool = False,
+               lone_up: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``axis`` tip order of :mod:`this module <tooltipnet.training.module>`: ``parts (B, 3, H, W)``, ``tips
     (B, 2, 2)`` frame pixels -> ``swap (B,)`` (True: tip 1 is the right one) and ``decided (B,)`` (False: the
-    rule does not apply, no gripper or wrist/shaft to give the axis, or the tips within ``margin_px`` across it).
+    rule does not apply, no gripper, or the tips within ``margin_px`` across the axis).
+
+    Where neither wrist nor shaft shows, the axis runs from the frame's top-left corner to the gripper (what
+    every model until session 8 trained with), or with ``lone_up`` points up: in a gripper frame built with
+    ``model.lone_gripper_axis: border`` that is away from the image border the gripper enters from.
 
     ``along`` (``train.tip_order: axis_along``): where the tips lie within the margin across the axis but not
     along it, map 0 is the tip further along it (the distal one). Those are mostly a jaw pointing towards or away
@@ -69,9 +73,12 @@ def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float, along:
 
     gripper, g_mass = centroid(p[:, GRIPPER_CHANNEL])
     wrist, w_mass = centroid(p[:, INSTRUMENT_PARTS.index(Part.WRIST)])
-    shaft, _ = centroid(p[:, INSTRUMENT_PARTS.index(Part.SHAFT)])
+    shaft, s_mass = centroid(p[:, INSTRUMENT_PARTS.index(Part.SHAFT)])
     base = torch.where((w_mass > 0)[:, None], wrist, shaft)
     axis = gripper - base
+    if lone_up:
+        up = torch.tensor([0.0, -1.0], dtype=p.dtype, device=p.device).expand_as(axis)
+        axis = torch.where(((w_mass > 0) | (s_mass > 0))[:, None], axis, up * 2.0)  # length 2 > the 1 px floor
     length = axis.norm(dim=-1)
     unit = axis / length.clamp_min(1e-6)[:, None]
     rel = tips.float() - gripper[:, None, :]
@@ -205,7 +212,8 @@ class TipNetModule(L.LightningModule):
             order = None
             loss_c = shared_coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight)
         else:
-            order = (axis_order(parts, tips, t.order_margin_px, along=t.tip_order == "axis_along")
+            lone_up = self.net.cfg.frame == "gripper" and self.net.cfg.lone_gripper_axis == "border"
+            order = (axis_order(parts, tips, t.order_margin_px, along=t.tip_order == "axis_along", lone_up=lone_up)
                      if t.tip_order in ("axis", "axis_along") else None)
             loss_c, _ = coarse_loss(out, tips, valid, self.net, t.coord_weight, t.heatmap_weight, order)
         loss = loss_c.mean()

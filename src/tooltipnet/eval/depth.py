@@ -27,12 +27,8 @@ DEPTH_CLASSES: tuple[tuple[str, float, float], ...] = (
     ("inside (0.1-0.2 r)", 0.1, 0.2),
     ("deep inside (>= 0.2 r)", 0.2, np.inf),
 )
-
-
 #: The class of a frame with a tip past the image's border (or no gripper), which has no depth.
 NO_DEPTH = "a tip past the border"
-
-
 #: Every class a frame can fall in, in the order reports list them.
 DEPTH_LABELS: tuple[str, ...] = tuple(label for label, _, _ in DEPTH_CLASSES) + (NO_DEPTH,)
 

@@ -31,6 +31,7 @@ from typing import Callable, Mapping, Sequence, Union
 import numpy as np
 
 from tooltipnet.errors import InputError, TooltipnetError
+from tooltipnet.eval.depth import DEPTH_LABELS, depth_class, frame_depth, tip_depths
 from tooltipnet.eval.metrics import (
     DEFAULT_THRESHOLD_PX,
     PCK_THRESHOLDS_PX,
@@ -40,7 +41,6 @@ from tooltipnet.eval.metrics import (
     pck,
     summarize,
 )
-from tooltipnet.eval.depth import DEPTH_LABELS, depth_class, frame_depth, tip_depths
 from tooltipnet.eval.truth import GroundTruth, load_dataset_dir
 from tooltipnet.io.keypoints import FrameIssue, Keypoints, frame_key, read_keypoints
 from tooltipnet.labels import Part

@@ -10,7 +10,7 @@ model:
   frame: gripper  # a square crop round the gripper, scaled to it, wrist->gripper up (models/gripper_frame.py)
   frame_size: [256, 256]
   gripper_margin: 1.4
-  lone_gripper_axis: border  # no wrist or shaft in view: the frame turns away from the border (val 0.747 -> 0.771, session 8)
+  lone_gripper_axis: border  # no wrist or shaft in view: turn away from the border (sim test 0.891 -> 0.904)
   coarse_downsample: 2
   neck_channels: 64
   head_channels: 64

@@ -131,9 +131,7 @@ def test_cli_turns_library_errors_into_one_line():
 def test_atomic_write_has_ordinary_permissions(tmp_path):
     import os
 
-    from tooltipnet.io.atomic import write_text_atomic
-
-    from tooltipnet.io.atomic import atomic_path
+    from tooltipnet.io.atomic import atomic_path, write_text_atomic
 
     umask = os.umask(0o022)
     try:

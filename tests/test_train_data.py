@@ -1,5 +1,6 @@
 """Training data: coordinates survive resize and augmentation exactly; sim, real and mixed folders; the flaw hook."""
 
+import dataclasses
 import json
 
 import albumentations as A
@@ -187,7 +188,7 @@ def test_masks_with_hard_tips_are_drawn_more_often(tmp_path):
             inside = cv2.distanceTransform((read_labels(s.path) > 0).astype(np.uint8), cv2.DIST_L2, 5)
             row, col = np.unravel_index(np.argmax(inside), inside.shape)
             tips[1] = [col, row]
-        moved.append(type(s)(s.path, tips, s.size, s.source, s.jaws))
+        moved.append(dataclasses.replace(s, tips=tips))
     depths = np.array([abs(frame_depth(tip_depths(read_labels(s.path), s.tips))) for s in moved])
     weights = hard_tip_weights(moved, 4.0, 0.1)
     np.testing.assert_array_equal(weights, np.where(depths >= 0.1, 4.0, 1.0))

@@ -23,7 +23,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import cv2
 import lightning as L
@@ -34,7 +34,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomS
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
 from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
-from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame
+from tooltipnet.models.gripper_frame import GripperFrame, image_fit_frame
 from tooltipnet.models.network import ModelConfig
 from tooltipnet.training.config import Config, DataConfig
 
@@ -179,7 +179,8 @@ class TipDataset(Dataset):
     plus ``"jaws": (H, W) uint8`` and ``"has_jaws": bool`` when built with ``jaws=True`` (the jaw map moves with
     the labels through resize and augmentation; zeros and ``has_jaws`` False where a sample has none).
 
-    With ``gripper_margin`` (``model.frame: gripper``) each mask is warped into its gripper frame
+    With ``gripper_frame`` (``model.frame: gripper``: the model's :meth:`ModelConfig.gripper_frame`, so that
+    training and inference find one frame) each mask is warped into its gripper frame
     (:mod:`tooltipnet.models.gripper_frame`, side ``frame_size[0]``) instead of resized, the tips with it, and
     ``"px_scale"`` gives image pixels per frame pixel (1 otherwise) so that validation reads in image pixels.
 
@@ -188,13 +189,11 @@ class TipDataset(Dataset):
     """
 
     def __init__(self, samples: Sequence[Sample], frame_size: tuple[int, int], cfg: DataConfig | None = None,
-                 augment: bool = False, seed: int = 0, jaws: bool = False, gripper_margin: float | None = None,
-                 gripper_ahead: float = AHEAD, lone_axis: str = "image"):
+                 augment: bool = False, seed: int = 0, jaws: bool = False,
+                 gripper_frame: Callable[[np.ndarray], GripperFrame | None] | None = None):
         self.samples = list(samples)
         self.jaws = jaws
-        self.gripper_margin = gripper_margin
-        self.gripper_ahead = gripper_ahead
-        self.lone_axis = lone_axis
+        self.gripper_frame = gripper_frame
         self.frame_size = tuple(frame_size)
         self.cfg = cfg or DataConfig()
         self.augment = augment
@@ -207,9 +206,9 @@ class TipDataset(Dataset):
                   seed: int = 0) -> "TipDataset":
         """The dataset a model of config ``model`` trains on: its frame (gripper or image) and size, and jaw maps
         where it has the jaw head."""
-        margin = model.gripper_margin if model.frame == "gripper" else None
+        frame = model.gripper_frame if model.frame == "gripper" else None
         return cls(samples, model.frame_size, cfg, augment=augment, seed=seed, jaws=model.jaw_head,
-                   gripper_margin=margin, gripper_ahead=model.gripper_ahead, lone_axis=model.lone_gripper_axis)
+                   gripper_frame=frame)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -245,7 +244,7 @@ class TipDataset(Dataset):
         has_jaws = jaws is not None
         px_scale = 1.0
         has_tips = True
-        if self.gripper_margin is None:
+        if self.gripper_frame is None:
             labels, tips = to_frame(labels, s.tips, self.frame_size)
             if has_jaws:
                 jaws, _ = to_frame(jaws, s.tips, self.frame_size)
@@ -255,8 +254,7 @@ class TipDataset(Dataset):
             # Flaws first, in the image, so that the gripper frame is found on the flawed mask as at inference.
             if self.augment and s.source == "sim":
                 labels = self.augment_flaws(labels)
-            frame = gripper_frame(labels, self.frame_size[0], self.gripper_margin, self.gripper_ahead,
-                                  lone_axis=self.lone_axis)
+            frame = self.gripper_frame(labels)
             if frame is None:  # a flaw took the gripper: the whole image, no tip to learn
                 frame = image_fit_frame(labels.shape, self.frame_size[0])
                 tips = np.zeros((2, 2))

@@ -76,16 +76,16 @@ def axis_order(parts: torch.Tensor, tips: torch.Tensor, margin_px: float, along:
     shaft, s_mass = centroid(p[:, INSTRUMENT_PARTS.index(Part.SHAFT)])
     base = torch.where((w_mass > 0)[:, None], wrist, shaft)
     axis = gripper - base
-    if lone_up:
-        up = torch.tensor([0.0, -1.0], dtype=p.dtype, device=p.device).expand_as(axis)
-        axis = torch.where(((w_mass > 0) | (s_mass > 0))[:, None], axis, up * 2.0)  # length 2 > the 1 px floor
+    lone = (w_mass == 0) & (s_mass == 0) & lone_up
+    up = torch.tensor([0.0, -1.0], dtype=p.dtype, device=p.device).expand_as(axis)
+    axis = torch.where(lone[:, None], up, axis)
     length = axis.norm(dim=-1)
     unit = axis / length.clamp_min(1e-6)[:, None]
     rel = tips.float() - gripper[:, None, :]
     # z of axis x (tip - gripper centroid): with y pointing down, positive is to the right of the axis on screen.
     right = unit[:, None, 0] * rel[..., 1] - unit[:, None, 1] * rel[..., 0]  # (B, 2)
     swap = right[:, 1] > right[:, 0]
-    has_axis = (g_mass > 0) & (length > 1.0)
+    has_axis = (g_mass > 0) & ((length > 1.0) | lone)
     decided = has_axis & ((right[:, 0] - right[:, 1]).abs() >= margin_px)
     if along:
         ahead = (unit[:, None, :] * rel).sum(-1)  # (B, 2) distance along the axis from the gripper centroid

@@ -5,8 +5,9 @@
     .venv/bin/python benchmarks/bench_model.py --checkpoint runs/cpu/export --batch 1 32
     .venv/bin/python benchmarks/bench_model.py --train --backbone resnet18 hrnet_w18_small --no-onnx --batch 1
 
-``--train`` also times a training step (forward, loss, backward, Adam; batch 32, bf16 autocast, channels_last, the
-median of steps 3-6) for the CPU preset with each ``--backbone`` and with the refiner switched off.
+``--train`` also times a training step (forward, loss, backward, Adam; batch 32, channels_last, the median of steps
+3-6) for the CPU preset with each ``--backbone``, with the refiner switched off, and in each ``--precision`` (float32
+``32``, bfloat16 autocast ``bf16``; ``train.precision: auto`` picks bf16 only on CPUs with bf16 units).
 
 Latency does not depend on the weights' values, so without --checkpoint the presets are built from their configs.
 Timed: ``TipDetector.predict_batch`` on label maps (one-hot, network, refiner, mapping back), median over repeats
@@ -59,7 +60,7 @@ def _detector(preset: str, checkpoint: str | None, threads: int):
     return TipDetector(ToolTipNet(cfg.model), {"preset": preset}, threads)
 
 
-def train_step_ms(backbone: str, refine: bool, batch: int = 32, steps: int = 6) -> float:
+def train_step_ms(backbone: str, refine: bool, batch: int = 32, steps: int = 6, precision: str = "bf16") -> float:
     import torch
 
     from tooltipnet.training.config import load_config
@@ -80,7 +81,7 @@ def train_step_ms(backbone: str, refine: bool, batch: int = 32, steps: int = 6) 
     times = []
     for _ in range(steps):
         t = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             loss = module.training_step(data, 0)
         opt.zero_grad()
         loss.backward()
@@ -99,6 +100,7 @@ def main() -> None:
     ap.add_argument("--no-onnx", action="store_true")
     ap.add_argument("--train", action="store_true", help="also time training steps")
     ap.add_argument("--backbone", nargs="+", default=["resnet18"], help="backbones for --train")
+    ap.add_argument("--precision", nargs="+", default=["bf16"], choices=["32", "bf16"], help="arithmetic for --train")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import torch
@@ -130,10 +132,15 @@ def main() -> None:
                     print(f"{preset:6s} onnxruntime  batch {b:3d}: {ms:8.2f} ms/mask (network on the one-hot input)",
                           flush=True)
     if args.train:
+        from tooltipnet.hardware import cpu_has_fast_bf16
+
+        print(f"CPU bf16 units (AMX or AVX-512 BF16): {'yes' if cpu_has_fast_bf16() else 'no'}")
         for backbone in args.backbone:
             for refine in (True, False):
-                ms = train_step_ms(backbone, refine)
-                print(f"train  {backbone:22s} refiner {str(refine):5s}: {ms:8.2f} ms/mask (batch 32)", flush=True)
+                for precision in args.precision:
+                    ms = train_step_ms(backbone, refine, precision=precision)
+                    print(f"train  {backbone:22s} refiner {str(refine):5s} {precision:4s}: {ms:8.2f} ms/mask "
+                          f"(batch 32)", flush=True)
     print()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {args.threads} threads; "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")

@@ -40,7 +40,7 @@ train:
   lr: 1.0e-3
   min_lr: 1.0e-6
   warmup_epochs: 0.5
-  precision: bf16-mixed
+  precision: auto  # bf16-mixed where the CPU has bf16 units (AMX: 3-4x faster steps), else 32 (AVX2: bf16 was 15x slower)
   channels_last: true
   threads: 2
   tip_order: axis  # map 0 = the tip right of the wrist->gripper axis (training/module.py); 'best' let open jaws collapse; 'axis_along' no gain

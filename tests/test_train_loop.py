@@ -78,6 +78,28 @@ def test_config_errors_name_the_key(tmp_path):
     assert cfg.train.lr == 1e-4 and cfg.model.refine is False and cfg.seed == 3
 
 
+def test_precision_auto_follows_the_cpu_and_a_slow_bf16_is_named(monkeypatch, caplog):
+    """auto trains in bf16 only where the CPU has bf16 units; an unknown precision is a config error; bf16 asked for
+    on a CPU without them is kept but warned about (it ran 15x slower than float32 on an AVX2 CPU)."""
+    from tooltipnet import hardware
+    from tooltipnet.training.run import training_precision
+
+    flags = Path("/proc/cpuinfo").read_text().split() if Path("/proc/cpuinfo").is_file() else None
+    if flags is not None:  # the probe agrees with what the kernel says the CPU has
+        assert hardware.cpu_has_fast_bf16() == bool({"amx_tile", "avx512_bf16"} & set(flags))
+    assert load_config(TINY, ["train.precision=auto"]).train.precision == "auto"
+    with pytest.raises(InputError, match="train.precision 'half': choose one of auto, 32"):
+        load_config(TINY, ["train.precision=half"])
+    for fast, expected in ((True, "bf16-mixed"), (False, "32")):
+        monkeypatch.setattr(hardware, "cpu_has_fast_bf16", lambda fast=fast: fast)
+        assert training_precision("auto", "cpu") == expected
+        caplog.clear()
+        assert training_precision("bf16-mixed", "cpu") == "bf16-mixed"
+        warned = [r for r in caplog.records if "no bf16 units" in r.getMessage()]
+        assert len(warned) == (0 if fast else 1)
+        assert training_precision("32", "cpu") == "32"
+
+
 def _cli(*args, **kw):
     return subprocess.Popen([sys.executable, "-c", "from tooltipnet.cli import main; main()", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, **kw)

@@ -140,7 +140,8 @@ class TipDetector:
     @property
     def precision(self) -> str:
         """The arithmetic of :meth:`run`: ``"32"``, or ``"bf16"`` (the convolutions under bfloat16 autocast, for
-        AMX/AVX512-BF16 CPUs; decoding stays float32). Checked on every assignment."""
+        AMX/AVX512-BF16 CPUs, where it is faster; slower elsewhere: :func:`tooltipnet.hardware.cpu_has_fast_bf16`;
+        decoding stays float32). Checked on every assignment."""
         return self._precision
 
     @precision.setter

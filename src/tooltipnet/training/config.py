@@ -39,6 +39,8 @@ class DataConfig:
 
 
 TIP_ORDERS = ("axis", "axis_along", "best")
+#: ``train.precision``: "auto" (tooltipnet.hardware.auto_precision) or one of Lightning's.
+PRECISIONS = ("auto", "32", "32-true", "bf16-mixed", "bf16-true", "16-mixed", "16-true", "64", "64-true")
 
 
 @dataclass
@@ -49,7 +51,8 @@ class TrainConfig:
     min_lr: float = 1e-6
     weight_decay: float = 0.0
     warmup_epochs: float = 0.5
-    precision: str = "bf16-mixed"  # Lightning precision: "32", "bf16-mixed"
+    # Lightning's precision, or "auto": bf16-mixed where the CPU (or GPU) has bf16 units, else 32 (hardware.py)
+    precision: str = "auto"
     channels_last: bool = True
     threads: int = 2
     coord_weight: float = 0.1  # paper: 0.1 * L1(coordinates in frame pixels)
@@ -145,6 +148,9 @@ def config_from_dict(raw: dict, where: str = "config") -> Config:
     if parts["train"].tip_order not in TIP_ORDERS:
         raise InputError(f"{where}: train.tip_order {parts['train'].tip_order!r}: choose one of "
                          f"{', '.join(TIP_ORDERS)}")
+    if parts["train"].precision not in PRECISIONS:
+        raise InputError(f"{where}: train.precision {parts['train'].precision!r}: choose one of "
+                         f"{', '.join(PRECISIONS)}")
     if not parts["data"].hard_tip_weight > 0:
         raise InputError(f"{where}: data.hard_tip_weight must be a positive sampling weight, not "
                          f"{parts['data'].hard_tip_weight!r}")

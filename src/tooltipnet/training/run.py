@@ -86,6 +86,23 @@ def init_from_model(net, source: str) -> str:
     return str(path)
 
 
+def training_precision(precision: str, accelerator: str) -> str:
+    """The Lightning precision a run trains in: ``auto`` resolved by the machine
+    (:func:`tooltipnet.hardware.auto_precision`), logged; a bf16 precision on a CPU without bf16 units is kept, with
+    a warning that it is slower than float32 there."""
+    from tooltipnet.hardware import AUTO_PRECISION, BF16_PRECISIONS, auto_precision, slow_bf16_warning
+
+    if precision == AUTO_PRECISION:
+        chosen = auto_precision(accelerator)
+        log.info("train.precision auto: %s on this machine", chosen)
+        return chosen
+    if precision in BF16_PRECISIONS and accelerator == "cpu":
+        warning = slow_bf16_warning(f"train.precision {precision}")
+        if warning:
+            log.warning(warning)
+    return precision
+
+
 def resolve_config(out: Path, config_path: str | None, overrides: Sequence[str], resume: bool) -> Config:
     """The run's config: read back from ``RUN/config.yaml`` on ``--resume``, else from the file and overrides."""
     stored = out / "config.yaml"
@@ -152,6 +169,7 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
     callbacks = [best, LastCheckpoint(last, CHECKPOINT_EVERY_STEPS), LearningRateMonitor(logging_interval="step")]
     if progress:
         callbacks.append(TQDMProgressBar(refresh_rate=10))
+    precision = training_precision(t.precision, t.accelerator)
     multi = t.devices * t.num_nodes > 1
     trainer = L.Trainer(
         default_root_dir=out,
@@ -159,7 +177,7 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
         devices=t.devices,
         num_nodes=t.num_nodes,
         strategy="ddp" if multi else "auto",
-        precision=t.precision,
+        precision=precision,
         max_epochs=t.epochs,
         max_steps=t.max_steps,
         check_val_every_n_epoch=t.val_every,

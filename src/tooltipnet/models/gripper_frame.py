@@ -65,18 +65,21 @@ class GripperFrame:
 def _gripper_pixels(labels: np.ndarray) -> np.ndarray | None:
     """``(N, 2)`` x, y of the gripper's pixels without specks; None without a gripper."""
     gripper = (labels == int(Part.GRIPPER)).view(np.uint8)
-    count, comp, stats, _ = cv2.connectedComponentsWithStats(gripper, connectivity=8)
-    if count <= 1:
+    # The pieces are labelled inside the gripper's bounding box only: over the whole 640x512 image the labelling
+    # took 3 of the 4.4 ms the frame cost a mask on an AVX2 CPU, and every piece lies in the box anyway.
+    bx, by, bw, bh = cv2.boundingRect(gripper)
+    if bw == 0:
         return None
+    count, comp, stats, _ = cv2.connectedComponentsWithStats(gripper[by:by + bh, bx:bx + bw], connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
     keep = np.flatnonzero(areas >= SPECK_SHARE * areas.max()) + 1
-    # Only the kept pieces' bounding box is searched: the whole 640x512 image cost 2 ms a mask at batch 1.
+    # Only the kept pieces' bounding box is searched for their pixels.
     x0, y0 = stats[keep, cv2.CC_STAT_LEFT].min(), stats[keep, cv2.CC_STAT_TOP].min()
     x1 = (stats[keep, cv2.CC_STAT_LEFT] + stats[keep, cv2.CC_STAT_WIDTH]).max()
     y1 = (stats[keep, cv2.CC_STAT_TOP] + stats[keep, cv2.CC_STAT_HEIGHT]).max()
     box = comp[y0:y1, x0:x1]
     ys, xs = np.nonzero(box > 0 if len(keep) == count - 1 else np.isin(box, keep))
-    return np.stack([xs + x0, ys + y0], -1).astype(np.float64)
+    return np.stack([xs + x0 + bx, ys + y0 + by], -1).astype(np.float64)
 
 
 def _centroid(labels: np.ndarray, part: Part) -> np.ndarray | None:

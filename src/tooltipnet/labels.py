@@ -58,8 +58,8 @@ def colourize(labels: np.ndarray) -> np.ndarray:
 def one_hot(labels: np.ndarray) -> np.ndarray:
     """Label map (H, W) -> float32 channels (3, H, W): shaft, wrist, gripper."""
     labels = np.asarray(labels)
-    # Compared straight into the float32 channels: building a bool map per part and converting it cost ten times
-    # as long (1.3 against 0.12 ms for a 256x256 frame, a tenth of a batch-1 prediction).
+    # Compared straight into the float32 channels, without a bool map per part to convert: 0.63 against 0.79 ms
+    # for the 256x256 frames of the sample masks (AVX2 CPU, one run).
     channels = np.empty((len(INSTRUMENT_PARTS),) + labels.shape, np.float32)
     for channel, part in zip(channels, INSTRUMENT_PARTS):
         np.equal(labels, int(part), out=channel, casting="unsafe")

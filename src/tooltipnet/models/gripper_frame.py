@@ -65,8 +65,8 @@ class GripperFrame:
 def _gripper_pixels(labels: np.ndarray) -> np.ndarray | None:
     """``(N, 2)`` x, y of the gripper's pixels without specks; None without a gripper."""
     gripper = (labels == int(Part.GRIPPER)).view(np.uint8)
-    # The pieces are labelled inside the gripper's bounding box only: over the whole 640x512 image the labelling
-    # took 3 of the 4.4 ms the frame cost a mask on an AVX2 CPU, and every piece lies in the box anyway.
+    # The pieces are labelled inside the gripper's bounding box only, where every piece lies: labelling the whole
+    # 640x512 image made the frame cost 2.8 ms a mask instead of 1.3 (the sample masks, AVX2 CPU, one run).
     bx, by, bw, bh = cv2.boundingRect(gripper)
     if bw == 0:
         return None

@@ -2,6 +2,7 @@
 
     python benchmarks/make_bundle.py --samples                  # tooltipnet/assets/samples/{clean,flawed}
     python benchmarks/make_bundle.py --weights runs/cpu/best.ckpt   # tooltipnet/assets/model/
+    python benchmarks/make_bundle.py --int8                     # re-export only the int8 pipeline of the bundle
 
 The samples are simulated with fixed seeds (disjoint from the training seed 0) and kept only where both tips lie
 inside the image, so every sample has an answer to compare with; the flawed set passes the same kind of masks
@@ -52,14 +53,23 @@ def build_samples(out_root: Path = SAMPLES_DIR, per_set: int = SAMPLES_PER_SET) 
 
 
 def bundle_weights(checkpoint: Path) -> None:
-    import cv2
-
     from tooltipnet.models.detector import ASSET_DIR, TipDetector
-    from tooltipnet.models.export import INT8_ONNX_NAME, export_onnx_int8, export_weights
+    from tooltipnet.models.export import export_weights
 
     detector = TipDetector.from_checkpoint(checkpoint)
     path = export_weights(detector, ASSET_DIR, meta={"source_checkpoint": checkpoint.name})
     print(f"{path}: {path.stat().st_size / 1e6:.1f} MB")
+    bundle_int8(detector)
+
+
+def bundle_int8(detector=None) -> None:
+    """The int8 ONNX pipeline beside the bundled weights, its ranges calibrated on the bundled samples."""
+    import cv2
+
+    from tooltipnet.models.detector import ASSET_DIR, TipDetector
+    from tooltipnet.models.export import INT8_ONNX_NAME, export_onnx_int8
+
+    detector = detector or TipDetector.pretrained(calibrated=False)
     masks = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for name in SAMPLE_SEEDS
              for f in sorted((SAMPLES_DIR / name / "masks").glob("*.png"))]
     int8 = export_onnx_int8(detector, ASSET_DIR / INT8_ONNX_NAME, masks)
@@ -70,13 +80,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", action="store_true", help="regenerate the bundled sample masks")
     parser.add_argument("--weights", type=Path, help="export this checkpoint as the bundled model")
+    parser.add_argument("--int8", action="store_true", help="re-export only the int8 pipeline of the bundled weights")
     args = parser.parse_args()
-    if not (args.samples or args.weights):
-        parser.error("give --samples and/or --weights CKPT")
+    if not (args.samples or args.weights or args.int8):
+        parser.error("give --samples, --weights CKPT and/or --int8")
     if args.samples:
         build_samples()
     if args.weights:
         bundle_weights(args.weights)
+    elif args.int8:
+        bundle_int8()
 
 
 if __name__ == "__main__":

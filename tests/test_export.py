@@ -12,6 +12,7 @@ import torch
 
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError, TooltipnetError
+from tooltipnet.eval.metrics import frame_rmse
 from tooltipnet.models.detector import ASSET_DIR, TipDetector
 from tooltipnet.models.export import OnnxTipModel, export_onnx, export_onnx_int8, export_weights
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY
@@ -99,17 +100,28 @@ def test_int8_pipeline_quantises_all_but_the_stem_and_runs_in_the_detector(train
     int8 = [c for c in convs if c.input[1] in dequantised]  # weights that come out of an int8 tensor
     stem = next(c for c in convs if "/backbone/" in c.name)
     assert stem not in int8 and len(int8) == len(convs) - 1
-    ours = detector.predict_batch(masks)
     detector.use_onnx(path, "onnx-int8")
     assert detector.runtime == "onnx-int8"
     theirs = detector.predict_batch(masks)
-    shift = np.array([np.linalg.norm(p.tips - q.tips, axis=-1).max() for p, q in zip(ours, theirs)])
-    # Most answers stay put (the bundled model's tips move 0.3 px median, test_predict_in_bf16_and_int8_...); a
-    # barely trained model's flat heatmaps let int8 flip the odd peak (2 of these 6 masks), hence the median.
+    # Whether int8 keeps the answers is asked of a trained model below: this one's heatmaps are flat, and int8 moved
+    # 2 of these 6 peaks on a CPU with VNNI and 3-4 on one without.
     assert all(q.status == OK and np.isfinite(q.tips).all() for q in theirs)
-    assert np.median(shift) < 3.0, shift
     with pytest.raises(InputError, match="at least 8"):
         export_onnx_int8(detector, tmp_path / "few.onnx", calibration[:3])
+
+
+def test_int8_export_of_a_trained_model_keeps_its_answers(tmp_path):
+    """The int8 export as it stands (7-bit weights) of the bundled weights, calibrated on a third of the samples,
+    answers the other masks within half a pixel of float32 (median, the better pairing), on any x86 CPU."""
+    samples = sorted((ASSET_DIR.parent / "samples").glob("*/masks/*.png"))
+    masks = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in samples]
+    detector = TipDetector.pretrained(calibrated=False)
+    ours = np.stack([p.tips for p in detector.predict_batch(masks[1::3])])
+    path = export_onnx_int8(detector, tmp_path / "model.int8.onnx", masks[::3])
+    detector.use_onnx(path, "onnx-int8")
+    theirs = np.stack([p.tips for p in detector.predict_batch(masks[1::3])])
+    shift = frame_rmse(theirs, ours)
+    assert np.isfinite(shift).all() and np.median(shift) < 0.5, shift
 
 
 def test_an_onnx_file_of_other_weights_is_refused(trained, masks, tmp_path):

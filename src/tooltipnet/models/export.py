@@ -129,10 +129,17 @@ def float_convolutions(conv_names: Sequence[str]) -> list[str]:
     return [name for name in conv_names if "/backbone/" in name][:1]
 
 
-def export_onnx_int8(detector: TipDetector, path: str | Path, calibration_masks: Sequence[np.ndarray]) -> Path:
+def export_onnx_int8(detector: TipDetector, path: str | Path, calibration_masks: Sequence[np.ndarray],
+                     reduce_range: bool = True) -> Path:
     """Write the pipeline as ONNX with int8 convolutions (static, per-channel weights, QDQ format), the activation
     ranges measured on ``calibration_masks`` (label maps of any size; those without a gripper are skipped). The
-    first backbone convolution stays float32 (:func:`float_convolutions`)."""
+    first backbone convolution stays float32 (:func:`float_convolutions`).
+
+    ``reduce_range`` (default): weights in 7 bits, so that the file gives the same answers on every x86 CPU. On a
+    CPU without VNNI, onnxruntime multiplies uint8 by int8 in pairs summed into int16, which saturates with full
+    8-bit weights: on an AVX2 AMD EPYC the bundled model's tips moved 0.26 px median from float32 with 8 bits and
+    0.11 px with 7 (sim test, 600 frames, the same accuracy and speed), and a barely trained model's flat heatmaps
+    flipped 4 of 6 peaks (docs/benchmarks.md, "A CPU without bf16 units")."""
     import onnx
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
@@ -165,7 +172,7 @@ def export_onnx_int8(detector: TipDetector, path: str | Path, calibration_masks:
             quantize_static(str(prepared), str(out), Feeds(parts), quant_format=QuantFormat.QDQ,
                             op_types_to_quantize=["Conv"], nodes_to_quantize=[c for c in convs if c not in keep],
                             per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            calibrate_method=CalibrationMethod.MinMax)
+                            calibrate_method=CalibrationMethod.MinMax, reduce_range=reduce_range)
             onnx.checker.check_model(str(out))
             _stamp(out, detector)
     return path

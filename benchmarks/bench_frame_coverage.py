@@ -29,12 +29,6 @@ from tooltipnet.models.detector import TipDetector
 from tooltipnet.models.gripper_frame import gripper_frame
 
 
-def outside_px(frame, tips: np.ndarray) -> float:
-    """How far ``tips (2, 2)`` (image pixels) reach past the crop of ``frame``, in frame pixels (0: inside)."""
-    points = frame.to_frame(tips)
-    return float(max(0.0, (-points).max(), (points - (frame.side - 1)).max()))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=None, help="model folder or checkpoint (default: the bundled model)")
@@ -61,10 +55,10 @@ def main() -> None:
         true.append(f.tips)
         classes.append(depth_class(frame_depth(tip_depths(lab, f.tips))))
         own = cfg.gripper_frame(lab)
-        outside.append(own is not None and outside_px(own, f.tips) > 0)
+        outside.append(own is not None and own.outside_px(f.tips) > 0)
         for j, (margin, ahead) in enumerate(candidates):
             frame = gripper_frame(lab, cfg.frame_size[0], margin, ahead, lone_axis=cfg.lone_gripper_axis)
-            still_outside[j, i] = frame is not None and outside_px(frame, f.tips) > 0
+            still_outside[j, i] = frame is not None and frame.outside_px(f.tips) > 0
     preds = detector.predict_batch(labels, batch_size=32)
     rmse = frame_rmse(np.stack([p.tips for p in preds]), np.stack(true))
     outside, classes = np.array(outside), np.array(classes)

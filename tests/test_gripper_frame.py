@@ -65,6 +65,19 @@ def test_the_axis_points_up_left_and_right_stay_and_the_scale_follows_the_grippe
     assert behind[0] == pytest.approx(63.5, abs=0.2) and behind[1] < 63.5 - 0.45 * 20 * frame.scale
 
 
+def test_a_point_behind_the_wrist_lies_outside_the_frame_by_its_distance_past_the_edge():
+    labels = _pointing_right(radius=20)
+    frame = gripper_frame(labels, 128, margin=1.5)
+    assert frame.outside_px(np.array([[200.0, 150.0], [215.0, 145.0]])) == 0.0  # on the gripper: inside
+    corners = frame.to_image(np.array([[0.0, 0.0], [127.0, 127.0]]))
+    assert frame.outside_px(corners) == pytest.approx(0.0, abs=1e-9)  # the square's own corner pixels
+    # The frame's bottom edge runs across the axis behind the gripper; 10 frame pixels further back is 10 outside.
+    edge = frame.to_image(np.array([63.5, 127.0]))
+    back = frame.to_image(np.array([63.5, 137.0]))
+    assert back[0] < edge[0]  # behind the gripper, towards the wrist
+    assert frame.outside_px(np.stack([np.array([200.0, 150.0]), back])) == pytest.approx(10.0, abs=1e-9)
+
+
 def frame_centroid(labels: np.ndarray, ahead: float) -> np.ndarray:
     return gripper_frame(labels, 128, margin=1.5, ahead=ahead).to_frame(np.array([200.0, 150.0]))
 

@@ -55,6 +55,13 @@ class GripperFrame:
         points = np.asarray(points, np.float64)
         return points @ inverse[:, :2].T + inverse[:, 2]
 
+    def outside_px(self, points: np.ndarray) -> float:
+        """How far image points ``(..., 2)`` reach past the frame's square, in frame pixels (0 where every point
+        lies on it, the square running from pixel centre 0 to ``side - 1``). A model working in the frame cannot
+        place a tip that lies outside: its heatmaps cover the square only."""
+        frame = self.to_frame(points).reshape(-1, 2)
+        return float(max(0.0, (-frame).max(initial=0.0), (frame - (self.side - 1)).max(initial=0.0)))
+
     def warp(self, labels: np.ndarray) -> np.ndarray:
         """Labels ``(H, W)`` -> the frame's labels ``(side, side)`` (nearest, so labels stay labels; background
         past the image's border)."""

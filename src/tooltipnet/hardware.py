@@ -1,9 +1,9 @@
 """What the machine's CPU can do fast, for choosing the arithmetic of training and inference.
 
 bfloat16 autocast pays only where the CPU has bf16 units (Intel AMX or AVX-512 BF16). Elsewhere oneDNN emulates
-it, and a training step of the CPU preset took 15x as long as in float32 (AMD EPYC, AVX2: 25.0 s against 1.6 s per
-batch of 32, 2026-12-18), while on the Xeon with AMX that the preset was tuned on it was 3-4x faster than float32
-(docs/benchmarks.md, "Training on a CPU without bf16 units"). ``train.precision: auto`` and the warnings of
+it, and a training step of the CPU preset took 15x as long as in float32 (AMD EPYC, AVX2: 749 against 51 ms a mask
+at batch 32, 2026-12-18), while on the Xeon with AMX that the preset was tuned on it was 3-4x faster than float32
+(docs/benchmarks.md, "A CPU without bf16 units"). ``train.precision: auto`` and the warnings of
 ``--precision bf16`` read this module.
 """
 
@@ -14,7 +14,7 @@ from functools import lru_cache
 #: ``train.precision`` values besides Lightning's own: ``auto`` picks by :func:`auto_precision`.
 AUTO_PRECISION = "auto"
 #: Lightning precision strings that run bfloat16 arithmetic.
-BF16_PRECISIONS = ("bf16-mixed", "bf16-true", "bf16")
+BF16_PRECISIONS = ("bf16-mixed", "bf16-true")
 
 
 @lru_cache(maxsize=1)

@@ -139,7 +139,7 @@ def export_onnx_int8(detector: TipDetector, path: str | Path, calibration_masks:
     CPU without VNNI, onnxruntime multiplies uint8 by int8 in pairs summed into int16, which saturates with full
     8-bit weights: on an AVX2 AMD EPYC the bundled model's tips moved 0.26 px median from float32 with 8 bits and
     0.11 px with 7 (sim test, 600 frames, the same accuracy and speed), and a barely trained model's flat heatmaps
-    flipped 4 of 6 peaks (docs/benchmarks.md, "A CPU without bf16 units")."""
+    flipped 4 of 6 peaks (docs/bench-model.md, "int8 inference")."""
     import onnx
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)

@@ -53,11 +53,11 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
     (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
-    CPUs with bf16 units (``TipDetector.precision``) and slower elsewhere (a warning says so). ``runtime``: ``torch``, or ``onnx`` / ``onnx-int8`` for the
-    exported pipeline beside the weights in onnxruntime. Returns a one-line summary."""
-    from tooltipnet.models.detector import check_precision, check_runtime
-
+    CPUs with bf16 units (``TipDetector.precision``) and slower elsewhere (a warning says so). ``runtime``:
+    ``torch``, or ``onnx`` / ``onnx-int8`` for the exported pipeline beside the weights in onnxruntime. Returns a
+    one-line summary."""
     from tooltipnet.hardware import slow_bf16_warning
+    from tooltipnet.models.detector import check_precision, check_runtime
 
     check_precision(precision, "--precision")  # before the model loads
     check_runtime(runtime, "--runtime")

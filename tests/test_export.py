@@ -295,3 +295,22 @@ def test_predict_in_bf16_and_int8_agrees_with_float32(trained, tmp_path):
     with pytest.raises(InputError, match="precision 'fp8': choose one of 32, bf16"):
         detector.precision = "fp8"  # checked on assignment too, not only in the constructor
     assert detector.precision == "32"
+
+
+def test_bf16_on_a_cpu_without_bf16_units_warns_in_the_python_api(monkeypatch):
+    """Where bf16 autocast is emulated (6x slower than float32 at inference on an AVX2 CPU), asking for it warns;
+    where the CPU has bf16 units it does not."""
+    import warnings
+
+    from tooltipnet import hardware
+
+    detector = TipDetector.pretrained(calibrated=False)
+    monkeypatch.setattr(hardware, "cpu_has_fast_bf16", lambda: False)
+    with pytest.warns(RuntimeWarning, match="no bf16 units"):
+        detector.precision = "bf16"
+    monkeypatch.setattr(hardware, "cpu_has_fast_bf16", lambda: True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        detector.precision = "bf16"
+        detector.precision = "32"
+    assert detector.precision == "32"

@@ -19,6 +19,7 @@ photo, values past the labels) is an :class:`~tooltipnet.errors.InputError`.
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -147,6 +148,12 @@ class TipDetector:
     @precision.setter
     def precision(self, value: str) -> None:
         self._precision = check_precision(value)
+        if value == "bf16":
+            from tooltipnet.hardware import slow_bf16_warning
+
+            slow = slow_bf16_warning("TipDetector.precision 'bf16'")
+            if slow:
+                warnings.warn(slow, RuntimeWarning, stacklevel=2)
 
     def use_onnx(self, path: str | Path, runtime: str = "onnx") -> "TipDetector":
         """Run the network in onnxruntime from ``path``, an ONNX pipeline exported from these same weights

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from warnings import catch_warnings, simplefilter
 from typing import Sequence
 
 import cv2
@@ -80,7 +81,9 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
             raise InputError("--min-confidence needs a calibrated model (no <name>.calibration.json beside the "
                              "weights; fit one with 'tooltipnet calibrate-confidence')")
         detector.min_frame_confidence = float(min_confidence)
-    detector.precision = precision
+    with catch_warnings():  # the slow-bf16 warning was printed above, as one line
+        simplefilter("ignore", RuntimeWarning)
+        detector.precision = precision
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictions: list[TipPrediction] = []

@@ -60,7 +60,7 @@ class GripperFrame:
         lies on it, the square running from pixel centre 0 to ``side - 1``). A model working in the frame cannot
         place a tip that lies outside: its heatmaps cover the square only."""
         frame = self.to_frame(points).reshape(-1, 2)
-        return float(max(0.0, (-frame).max(initial=0.0), (frame - (self.side - 1)).max(initial=0.0)))
+        return float(max((-frame).max(initial=0.0), (frame - (self.side - 1)).max(initial=0.0)))
 
     def warp(self, labels: np.ndarray) -> np.ndarray:
         """Labels ``(H, W)`` -> the frame's labels ``(side, side)`` (nearest, so labels stay labels; background

@@ -174,6 +174,99 @@ def _anchor_pixel(rng: np.random.Generator, camera: PinholeCamera, config: Scene
     return np.array([rng.uniform(m, 1 - m) * w - 0.5, rng.uniform(m, 1 - m) * h - 0.5])
 
 
+def sample_anchor(rng: np.random.Generator, camera: PinholeCamera, config: SceneConfig) -> np.ndarray:
+    """Where the tips' midpoint goes, (3,) camera frame metres: a pixel, then a distance along its ray."""
+    ray = _unit(camera.ray(_anchor_pixel(rng, camera, config))[0])
+    lo, hi = config.tip_distance
+    dist = np.exp(rng.uniform(np.log(lo), np.log(hi))) if config.tip_distance_log else rng.uniform(lo, hi)
+    return ray * float(dist)
+
+
+def sample_shaft_direction(rng: np.random.Generator, ray: np.ndarray, config: SceneConfig) -> np.ndarray:
+    """The shaft's unit direction (3,): any direction, or, at ``along_shaft_rate``, close to ``ray``."""
+    if rng.uniform() < config.along_shaft_rate:
+        # the shaft comes from behind the camera's shoulder: its direction is close to the line of sight
+        angle = rng.uniform(*config.along_shaft_angle)
+        side = _unit(np.cross(ray, _random_unit(rng)))
+        return np.cos(angle) * ray + np.sin(angle) * side
+    return _random_unit(rng)
+
+
+# The sampler's densities, for reasoning about what a mask leaves open (tooltipnet.eval.ambiguity): each mirrors
+# one draw above, and tests/test_scene_density.py checks each against the draws themselves.
+
+def pixel_density(pixels: np.ndarray, camera: PinholeCamera, config: SceneConfig) -> np.ndarray:
+    """Density (per square pixel) of :func:`_anchor_pixel`'s draw at ``pixels`` (N, 2)."""
+    px = np.asarray(pixels, np.float64).reshape(-1, 2)
+    w, h = camera.size
+    x, y = px[:, 0] + 0.5, px[:, 1] + 0.5  # as fractions of the size below, like the draw's
+    m = config.inner_margin
+    inner = ((x >= m * w) & (x <= (1 - m) * w) & (y >= m * h) & (y <= (1 - m) * h)) / ((1 - 2 * m) ** 2 * w * h)
+    b0, b1 = config.border_band
+    band = b1 - b0
+
+    def strip(depth_frac, along_frac, size_depth, size_along):
+        ok = (depth_frac >= b0) & (depth_frac <= b1) & (along_frac >= 0) & (along_frac <= 1)
+        return ok / (band * size_depth * size_along)
+
+    edges = (strip(x / w, y / h, w, h) + strip(1 - x / w, y / h, w, h)
+             + strip(y / h, x / w, h, w) + strip(1 - y / h, x / w, h, w))
+    return (1 - config.border_rate) * inner + config.border_rate / 4 * edges
+
+
+def anchor_density(points: np.ndarray, camera: PinholeCamera, config: SceneConfig) -> np.ndarray:
+    """Density (per cubic metre) of :func:`sample_anchor`'s draw at camera-frame ``points`` (N, 3).
+
+    A pixel drawn with :func:`pixel_density`, then a distance r along its ray: a volume element is
+    r^2 dr dOmega, and a pixel covers dOmega = cos^3(theta) / (fx fy) of solid angle.
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    r = np.linalg.norm(p, axis=1)
+    out = np.zeros(len(p))
+    front = p[:, 2] > 0
+    if not front.any():
+        return out
+    pf, rf = p[front], r[front]
+    pixels = camera.project(pf)
+    cos_theta = pf[:, 2] / rf
+    lo, hi = config.tip_distance
+    inside = (rf >= lo) & (rf <= hi)
+    p_r = inside / (rf * np.log(hi / lo)) if config.tip_distance_log else inside / (hi - lo)
+    per_pixel = camera.fx * camera.fy / cos_theta ** 3
+    out[front] = pixel_density(pixels, camera, config) * p_r * per_pixel / rf ** 2
+    return out
+
+
+def shaft_direction_density(directions: np.ndarray, rays: np.ndarray, config: SceneConfig) -> np.ndarray:
+    """Density (per steradian) of :func:`sample_shaft_direction`'s draw of unit ``directions`` (N, 3) given unit
+    ``rays`` (N, 3): uniform on the sphere, mixed with a cone whose half-angle is drawn uniform."""
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    ray = np.asarray(rays, np.float64).reshape(-1, 3)
+    angle = np.arccos(np.clip(np.sum(d * ray, axis=1), -1.0, 1.0))
+    a0, a1 = config.along_shaft_angle
+    cone = np.zeros(len(d))
+    if a1 > a0:
+        ok = (angle >= a0) & (angle <= a1) & (angle > 0)
+        cone[ok] = 1.0 / ((a1 - a0) * 2 * np.pi * np.sin(angle[ok]))
+    return (1 - config.along_shaft_rate) / (4 * np.pi) + config.along_shaft_rate * cone
+
+
+def yaw_opening_prior(q3: np.ndarray, q4: np.ndarray, limits: kin.JointLimits,
+                      config: SceneConfig) -> tuple[np.ndarray, float]:
+    """:func:`sample_joints`' draw of (yaw q3, opening q4): the density (per rad^2) of its continuous part at the
+    given angles, and the probability of the closed jaws (q4 exactly at its lowest, >= 0)."""
+    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    q3, q4 = np.asarray(q3, np.float64), np.asarray(q4, np.float64)
+    yaw = ((q3 >= lo[2]) & (q3 <= hi[2])) / (hi[2] - lo[2]) if hi[2] > lo[2] else np.zeros_like(q3)
+    open_lo = max(lo[3], 0.0)
+    if not hi[3] > open_lo:
+        return np.zeros_like(q3 + q4), 1.0
+    near_hi = min(hi[3], open_lo + config.nearly_closed_max)
+    nearly = config.nearly_closed_rate * ((q4 >= open_lo) & (q4 <= near_hi)) / max(near_hi - open_lo, 1e-12)
+    wide = (1 - config.closed_rate - config.nearly_closed_rate) * ((q4 >= open_lo) & (q4 <= hi[3])) / (hi[3] - open_lo)
+    return yaw * (nearly + wide), config.closed_rate
+
+
 def _segment_distance_to_origin(a: np.ndarray, b: np.ndarray) -> float:
     ab = b - a
     t = np.clip(-(a @ ab) / (ab @ ab), 0.0, 1.0)
@@ -188,17 +281,8 @@ def sample_placement(rng: np.random.Generator, camera: PinholeCamera, config: Sc
     for _ in range(config.max_tries):
         q = sample_joints(rng, instrument.limits, config)
         anchor_inst = instrument.tip_positions(q).mean(axis=0)
-        ray = _unit(camera.ray(_anchor_pixel(rng, camera, config))[0])
-        lo, hi = config.tip_distance
-        dist = np.exp(rng.uniform(np.log(lo), np.log(hi))) if config.tip_distance_log else rng.uniform(lo, hi)
-        anchor_cam = ray * float(dist)
-        if rng.uniform() < config.along_shaft_rate:
-            # the shaft comes from behind the camera's shoulder: its direction is close to the line of sight
-            angle = rng.uniform(*config.along_shaft_angle)
-            side = _unit(np.cross(ray, _random_unit(rng)))
-            shaft_dir = np.cos(angle) * ray + np.sin(angle) * side
-        else:
-            shaft_dir = _random_unit(rng)
+        anchor_cam = sample_anchor(rng, camera, config)
+        shaft_dir = sample_shaft_direction(rng, _unit(anchor_cam), config)
         R = _frame_with_z(shaft_dir, rng) @ _frame_rotation(instrument.shaft_axis)
         t = anchor_cam - R @ anchor_inst
         origin = t

@@ -159,13 +159,15 @@ class Renderer:
             self._meshes[key] = (instrument, vaos)  # holding the instrument keeps id() from being reused
         return self._meshes[key][1]
 
-    def render(self, scene: Scene) -> RenderResult:
+    def _draw(self, scene: Scene, region: tuple[int, int, int, int] | None = None):
+        """Rasterise ``scene`` into the framebuffer (within ``region`` only, if given); returns the framebuffer and
+        the projection matrix."""
         import moderngl
 
         camera = scene.camera
-        size = camera.size
-        fbo = self._framebuffer(size)
+        fbo = self._framebuffer(camera.size)
         fbo.use()
+        fbo.scissor = region
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
@@ -180,6 +182,26 @@ class Renderer:
                 self.program["ids"].value = (int(visual.part) / 255.0, int(visual.jaw) / 255.0,
                                              placed.instance_id / 255.0, 1.0)
                 vao.render(moderngl.TRIANGLES)
+        fbo.scissor = None
+        return fbo, P
+
+    def render_labels(self, scene: Scene, region: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Only the label map, (H, W) uint8, or its ``region = (x0, y0, x1, y1)`` (columns x0..x1-1, rows y0..y1-1)
+        as an (y1 - y0, x1 - x0) array. Rasterising and reading back a small region is what makes sweeping many
+        poses cheap (:mod:`tooltipnet.eval.ambiguity`: about 4x faster for a quarter of the image)."""
+        w, h = scene.camera.size
+        x0, y0, x1, y1 = region if region is not None else (0, 0, w, h)
+        if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+            raise TooltipnetError(f"render region {region} is empty or leaves the {w}x{h} image")
+        viewport = (int(x0), int(y0), int(x1 - x0), int(y1 - y0))
+        fbo, _ = self._draw(scene, viewport)
+        raw = fbo.read(viewport=viewport, components=1, dtype="f1")
+        return np.frombuffer(raw, np.uint8).reshape(y1 - y0, x1 - x0).copy()
+
+    def render(self, scene: Scene) -> RenderResult:
+        camera = scene.camera
+        size = camera.size
+        fbo, P = self._draw(scene)
         w, h = size
         rgba = np.frombuffer(fbo.read(components=4, dtype="f1"), np.uint8).reshape(h, w, 4)
         labels, jaws, instances = (np.ascontiguousarray(rgba[..., c]) for c in range(3))

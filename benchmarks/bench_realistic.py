@@ -129,34 +129,15 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
     """Two instruments per frame vs the same instruments alone (same camera, same poses). The second pose is
     drawn again until the two bodies keep 2 mm apart (``sim.multi.instruments_clear``): independent random poses
     pass one instrument through the other, which no real view shows (``independent=True`` keeps them)."""
-    from tooltipnet.sim.camera import sample_camera
-    from tooltipnet.sim.render import Scene, default_renderer
-    from tooltipnet.sim.multi import instruments_clear
-    from tooltipnet.sim.scene import SceneConfig, sample_placement
+    from tooltipnet.sim.multi import clear_pair_frames
 
-    config = SceneConfig()
-    renderer = default_renderer()
-    rng = np.random.default_rng(seed)
+    frames = clear_pair_frames(np.random.default_rng(seed), independent=independent)
     alone_hits, alone_pipeline_hits, pair_hits, cases, statuses, visible_flags = [], [], [], {}, {}, []
     done = redrawn = 0
     bar = tqdm(total=n_pairs, desc=desc, unit="frame", leave=False)
     while done < n_pairs:
-        camera = sample_camera(rng, config.camera)
-        placed = [sample_placement(rng, camera, config, instance_id=k + 1) for k in range(2)]
-        if not independent:
-            for _ in range(100):
-                if instruments_clear(placed[0], placed[1]):
-                    break
-                redrawn += 1
-                placed[1] = sample_placement(rng, camera, config, instance_id=2)
-            else:
-                continue  # no clear second pose in this camera: draw another camera
-        pair = renderer.render(Scene(camera, placed))
-        alone = [renderer.render(Scene(camera, [p])) for p in placed]
-        # Keep frames where each instrument, alone, shows a gripper and both tips on the image.
-        if not all((a.labels == Part.GRIPPER).sum() >= config.min_gripper_pixels and a.tips_inside[0].all()
-                   for a in alone):
-            continue
+        frame = next(frames)
+        pair, alone, redrawn = frame.pair, frame.alone, frame.redrawn
         flaw_rng = np.random.default_rng([seed, done, 1])
         pair_labels = make_realistic(pair.labels, flaw_rng) if realistic else pair.labels
         true = pair.tips  # (2, 2, 2)

@@ -224,3 +224,47 @@ def instruments_clear(a, b, clearance_m: float = 0.002) -> bool:
     reach = a.instrument.shaft_radius + b.instrument.shaft_radius + clearance_m
     segments_a, segments_b = body_segments(a), body_segments(b)
     return all(_segment_distance(p0, p1, q0, q1) >= reach for p0, p1 in segments_a for q0, q1 in segments_b)
+
+
+@dataclass
+class PairFrame:
+    """One frame of two simulated instruments: the camera, both posed instruments (instance ids 1 and 2), the
+    frame's render, each instrument's render alone, and how many second poses were drawn again so far."""
+
+    camera: object
+    placed: list
+    pair: object
+    alone: list
+    redrawn: int
+
+
+def clear_pair_frames(rng: np.random.Generator, config=None, renderer=None, independent: bool = False):
+    """Yield two-instrument frames without end: a camera, two poses from the one-instrument sampler, the second
+    drawn again (up to 100 times, else a new camera) until the bodies keep 2 mm apart (:func:`instruments_clear`;
+    ``independent=True`` keeps any pair), and only frames where each instrument, alone, shows a gripper and both
+    tips on the image. The two-instrument benchmark and the mask-bound benchmark draw the same frames from the
+    same seed."""
+    from tooltipnet.labels import Part
+    from tooltipnet.sim.camera import sample_camera
+    from tooltipnet.sim.render import Scene, default_renderer
+    from tooltipnet.sim.scene import SceneConfig, sample_placement
+
+    config = config if config is not None else SceneConfig()
+    renderer = renderer if renderer is not None else default_renderer()
+    redrawn = 0
+    while True:
+        camera = sample_camera(rng, config.camera)
+        placed = [sample_placement(rng, camera, config, instance_id=k + 1) for k in range(2)]
+        if not independent:
+            for _ in range(100):
+                if instruments_clear(placed[0], placed[1]):
+                    break
+                redrawn += 1
+                placed[1] = sample_placement(rng, camera, config, instance_id=2)
+            else:
+                continue  # no clear second pose in this camera: draw another camera
+        pair = renderer.render(Scene(camera, placed))
+        alone = [renderer.render(Scene(camera, [p])) for p in placed]
+        if all((a.labels == Part.GRIPPER).sum() >= config.min_gripper_pixels and a.tips_inside[0].all()
+               for a in alone):
+            yield PairFrame(camera, placed, pair, alone, redrawn)

@@ -122,3 +122,28 @@ def test_a_split_of_tips_inside_keeps_only_settings_with_both_tips_on_the_image(
     # the same settings, fewer of them: every kept pair is one of the unrestricted posterior's
     gap = np.linalg.norm(inside.tips[:, None] - every.tips[None], axis=-1).max(-1).min(-1)
     assert gap.max() < 1e-9
+
+
+def test_another_instrument_in_front_of_the_jaws_leaves_them_open_and_a_selection_closes_them(renderer):
+    import trimesh
+
+    from tooltipnet.labels import Part
+    from tooltipnet.sim.instrument import Instrument, TipPoint, Visual
+
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.004)
+    sphere = Instrument("sphere", kin.lnd_chain(), [Visual("shaft", ball, Part.SHAFT)],
+                        (TipPoint("shaft", np.zeros(3)), TipPoint("shaft", np.zeros(3))))
+    plain = side_view()
+    # halfway to the camera, a 4 mm ball covers the jaws of the plain side view
+    blocker = PlacedInstrument(sphere, np.zeros(4), kin.transform(translation=plain.tips_in_camera().mean(0) / 2), 2)
+    hidden = jaw_posterior(plain, CAM, renderer=renderer, others=[blocker], px_step=1.5)
+    assert not hidden.determined and hidden.spread_px > 20
+    truth = renderer.render(Scene(CAM, [plain, blocker])).labels
+    far = int(np.argmax(np.linalg.norm(hidden.tips - hidden.tips[0], axis=-1).max(-1)))
+    moved = PlacedInstrument(plain.instrument, hidden.joints[far], plain.cam_T_instrument)
+    np.testing.assert_array_equal(renderer.render(Scene(CAM, [moved, blocker])).labels, truth)
+    # a frame selection that admits only closed-ish jaws keeps only those
+    narrow = jaw_posterior(plain, CAM, renderer=renderer, others=[blocker], px_step=1.5,
+                           allowed=lambda p: p.joints[3] < 0.5)
+    assert 0 < len(narrow.tips) < len(hidden.tips)
+    assert np.sum(narrow.joints[:, 3] >= 0.5) == 1  # the true setting (opening 1.0), whose frame it is

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -97,8 +98,9 @@ def jaw_region(placed: PlacedInstrument, camera: PinholeCamera) -> tuple[int, in
 
 
 def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: SceneConfig = SceneConfig(),
-                  renderer: Renderer | None = None, px_step: float = 0.5, max_renders: int = 20_000,
-                  tips_inside: bool = False) -> JawPosterior:
+                  renderer: Renderer | None = None, px_step: float = 0.5, max_renders: int = 6_000,
+                  tips_inside: bool = False, others: Sequence[PlacedInstrument] = (),
+                  allowed: Callable[[PlacedInstrument], bool] | None = None) -> JawPosterior:
     """The jaw settings (yaw q3, opening q4; everything else as ``placed``) that render the label map of the true
     setting, with their prior weights.
 
@@ -110,6 +112,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     Closed jaws are a point mass of the prior (:func:`tooltipnet.sim.scene.yaw_opening_prior`); settings on
     that line carry it. ``tips_inside=True`` keeps only settings whose two tips fall on the image: the posterior
     of a split that was chosen so (``--tips-inside``), where no method need consider a tip past the border.
+    ``others`` are more instruments in the frame, held where they are (they hide what they cover); ``allowed``
+    keeps only the settings (the instrument posed so) for which it returns True, as a frame's selection did.
     """
     renderer = renderer if renderer is not None else default_renderer()
     inst = placed.instrument
@@ -119,7 +123,7 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     T = placed.cam_T_instrument
     shaft_dir = T[:3, :3] @ (inst.shaft_axis / np.linalg.norm(inst.shaft_axis))
     probe = PlacedInstrument(inst, q_true.copy(), T, placed.instance_id)
-    scene = Scene(camera, [probe])
+    scene = Scene(camera, [probe, *others])
 
     region = jaw_region(placed, camera)
     w, h = camera.size
@@ -191,6 +195,10 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
         keep = np.all(inside_image(camera.project(tips_3d.reshape(-1, 3)).reshape(-1, 2, 2), camera.size)
                       & (tips_3d[..., 2] > 0), axis=1)
         keep[0] = True  # the true setting, whose split it is
+        phis, on_closed, qs = phis[keep], on_closed[keep], qs[keep]
+    if allowed is not None:
+        keep = np.array([k == 0 or allowed(PlacedInstrument(inst, q, T, placed.instance_id))
+                         for k, q in enumerate(qs)])
         phis, on_closed, qs = phis[keep], on_closed[keep], qs[keep]
     density, closed_mass = yaw_opening_prior(qs[:, 2], qs[:, 3], inst.limits, config)
     yaw_density = ((qs[:, 2] >= lo[2]) & (qs[:, 2] <= hi[2])) / max(hi[2] - lo[2], 1e-12)

@@ -95,7 +95,11 @@ def overlay_tile(labels: np.ndarray, true: np.ndarray, pred: np.ndarray, caption
     return np.concatenate([tile, strip], axis=0)
 
 
-def contact_sheet(tiles: Sequence[np.ndarray], path: str | Path, title: str, columns: int = 4) -> None:
+TIPS_LEGEND = "true tips: rings (white jaw 1, yellow jaw 2)   predicted: crosses (cyan, magenta)"
+
+
+def contact_sheet(tiles: Sequence[np.ndarray], path: str | Path, title: str, columns: int = 4,
+                  legend: str = TIPS_LEGEND) -> None:
     """Lay tiles out in a grid under a title and a legend; write a PNG atomically."""
     columns = max(1, min(columns, len(tiles) or 1))
     rows = max(1, -(-len(tiles) // columns))
@@ -104,7 +108,6 @@ def contact_sheet(tiles: Sequence[np.ndarray], path: str | Path, title: str, col
     head = 40
     sheet = np.full((head + rows * (th + gap), columns * (tw + gap) + gap, 3), 255, np.uint8)
     cv2.putText(sheet, title[:110], (gap, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    legend = "true tips: rings (white jaw 1, yellow jaw 2)   predicted: crosses (cyan, magenta)"
     cv2.putText(sheet, legend, (gap, 33), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
     if not tiles:
         cv2.putText(sheet, "no answered frames", (gap, head + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)

@@ -4,7 +4,8 @@ against the bundled model's.
     python benchmarks/bench_mask_bound.py [--dataset data/sim9915] [--split test] [--all-tips]
         [--out runs/mask_bound] [--limit N] [--no-model] [--sheet docs/figures/mask-bound-sim.png]
 
-For each frame the simulator's record gives the camera, the pose and the joints; :mod:`tooltipnet.eval.ambiguity`
+For each frame the simulator's record gives the camera, the pose and the joints (of the instrument the dataset
+was simulated with: the built-in LND or a user's instrument file); :mod:`tooltipnet.eval.ambiguity`
 sweeps the two jaw angles, keeps every setting that renders the frame's clean mask pixel for pixel, weights them by
 the simulator's prior and finds the largest share of them that one answer puts within r px. Its mean over the
 split bounds the accuracy of every method that sees the mask (and more than bounds one that sees a flawed mask);
@@ -28,7 +29,7 @@ from tooltipnet.eval.depth import DEPTH_LABELS, depth_class, frame_depth, tip_de
 from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse, summarize
 from tooltipnet.eval.truth import load_dataset_dir
 from tooltipnet.sim.camera import PinholeCamera
-from tooltipnet.sim.instrument import builtin_lnd
+from tooltipnet.sim.instrument import builtin_lnd, load_instrument
 from tooltipnet.sim.render import PlacedInstrument
 from tooltipnet.sim.scene import SceneConfig
 
@@ -63,10 +64,12 @@ def main() -> None:
         return
 
     spec = json.loads((args.dataset / "dataset.json").read_text())
-    if spec.get("instrument") not in (None, "builtin:lnd"):
-        raise SystemExit(f"{args.dataset}: made with instrument {spec['instrument']!r}; this benchmark knows the LND")
     config = SceneConfig.from_dict(spec["scene_config"])
-    instrument = builtin_lnd()
+    made_with = spec.get("instrument")
+    instrument = builtin_lnd() if made_with in (None, "builtin:lnd") else load_instrument(made_with)
+    if spec.get("instrument_fingerprint") not in (None, instrument.fingerprint):
+        raise SystemExit(f"{args.dataset}: its instrument {made_with!r} has changed since the masks were made "
+                         f"(fingerprint {spec['instrument_fingerprint']} -> {instrument.fingerprint}); simulate again")
     truth = load_dataset_dir(args.dataset, split=args.split, tips_inside=not args.all_tips, limit=args.limit)
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / f"{args.dataset.name}_{args.split}{'_all' if args.all_tips else ''}.jsonl"

@@ -140,9 +140,12 @@ def main() -> None:
           f"Renders: {sum(r['renders'] for r in rows)}.")
     if model_rmse is not None:
         miss = model_rmse >= DEFAULT_THRESHOLD_PX
+        determined = bound >= 0.999
         print(f"Model misses: {miss.sum()}; on frames whose bound is below 0.5: {(miss & (bound < 0.5)).sum()} "
               f"of {(bound < 0.5).sum()}; misses on frames the mask determines (bound 1): "
-              f"{(miss & (bound >= 0.999)).sum()}.")
+              f"{(miss & determined).sum()} of {determined.sum()} (model accuracy there "
+              f"{1 - miss[determined].mean():.3f}; on the rest {1 - miss[~determined].mean():.3f}, "
+              f"bound {bound[~determined].mean():.3f}).")
         if outside_crop.any():
             print(f"Frames with a true tip outside the model's crop: {outside_crop.sum()}, best accuracy there "
                   f"{bound[outside_crop].mean():.3f} (model {1 - miss[outside_crop].mean():.3f}); of them determined "

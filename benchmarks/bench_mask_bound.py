@@ -139,7 +139,7 @@ def main() -> None:
           f"the best posterior pair, tooltipnet.eval.ambiguity.best_hit_probability). "
           f"Renders: {sum(r['renders'] for r in rows)}.")
     if model_rmse is not None:
-        miss = model_rmse >= DEFAULT_THRESHOLD_PX
+        miss = ~(model_rmse < DEFAULT_THRESHOLD_PX)  # no answer (NaN) is a miss
         determined = bound >= 0.999
         print(f"Model misses: {miss.sum()}; on frames whose bound is below 0.5: {(miss & (bound < 0.5)).sum()} "
               f"of {(bound < 0.5).sum()}; misses on frames the mask determines (bound 1): "

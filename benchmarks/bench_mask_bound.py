@@ -94,8 +94,7 @@ def main() -> None:
                    "floor_px": round(float(mean_error_floor(hit)), 4),
                    "hit_guaranteed": [round(float(v), 5) for v in hit_guaranteed],
                    "floor_guaranteed_px": round(float(mean_error_floor(hit_guaranteed)), 4),
-                   "far_tips": post.tips[int(np.argmax(np.linalg.norm(post.tips - post.tips[:1], axis=-1).max(-1)))]
-                   .round(3).tolist()}
+                   "far_tips": post.farthest.round(3).tolist()}
             sink.write(json.dumps(row) + "\n")
             sink.flush()
             done[f.name] = row

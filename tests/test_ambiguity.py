@@ -70,7 +70,9 @@ def test_a_jaw_behind_the_shaft_leaves_its_tip_open(renderer):
     for k in {0, far, len(post.tips) // 2, len(post.tips) - 1}:
         other = PlacedInstrument(placed.instrument, post.joints[k], placed.cam_T_instrument)
         np.testing.assert_array_equal(renderer.render(Scene(CAM, [other])).labels, truth.labels)
-    assert np.linalg.norm(post.tips - truth.tips[0], axis=-1).max(-1).min() < 1e-6  # the truth is one of them
+    np.testing.assert_allclose(post.tips[post.true_index], truth.tips[0], atol=1e-9)  # the truth is one of them
+    assert post.spread_px == pytest.approx(np.linalg.norm(post.tips - truth.tips[0], axis=-1).max())
+    np.testing.assert_allclose(post.farthest, post.tips[far])
     hit = best_hit_probability(post)
     assert np.all(np.diff(hit) >= 0) and hit.max() <= 1.0
     at10 = hit[np.argmin(np.abs(DEFAULT_RADII_PX - 10.0))]
@@ -78,11 +80,19 @@ def test_a_jaw_behind_the_shaft_leaves_its_tip_open(renderer):
     assert mean_error_floor(hit) > 1.0
 
 
-def test_a_plain_side_view_pins_both_jaws(renderer):
+def test_a_plain_side_view_pins_both_jaws_and_an_instrument_without_jaws_is_refused(renderer):
+    from tooltipnet.errors import TooltipnetError
+
     post = jaw_posterior(side_view(), CAM, renderer=renderer)
     assert post.determined and len(post.tips) == 1
     hit = best_hit_probability(post)
     assert np.all(hit == 1.0) and mean_error_floor(hit) == 0.0
+    import copy
+
+    rigid = copy.deepcopy(builtin_lnd())  # the built-in instrument is shared: change a copy
+    rigid.chain.coupling = {"roll": {"roll": 1.0}, "pitch": {"pitch": 1.0}, "jaw1": {}, "jaw2": {}}
+    with pytest.raises(TooltipnetError, match="no jaws to sweep"):
+        jaw_posterior(PlacedInstrument(rigid, side_view().joints, side_view().cam_T_instrument), CAM, renderer=renderer)
 
 
 def test_the_best_answer_on_two_clusters_and_no_answer_beats_it():

@@ -15,8 +15,9 @@ the pose, so the clean masks' bound holds for them too.
 The lattice is set per frame so that one step moves a tip by about ``px_step`` pixels, and runs through the true
 setting. Where a jaw's pixels pin its angle finer than a step, the sweep holds that angle and moves the other jaw
 only: the posterior of an oracle that is also told the pinned angle, again at least as good as any mask-only
-method. Where both are pinned, the frame counts as determined (bound 1). So the approximations err towards a
-higher bound.
+method. Where both are pinned, the frame counts as determined (bound 1). So these approximations err towards a
+higher bound; the lattice's own error was checked by halving its step (``docs/benchmarks.md``), and the search for
+the best answer has a variant that cannot fall below it (:func:`best_hit_probability`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from tooltipnet.coords import inside_image
+from tooltipnet.errors import TooltipnetError
 from tooltipnet.eval.metrics import frame_rmse
 from tooltipnet.sim import kinematics as kin
 from tooltipnet.sim.camera import PinholeCamera
@@ -41,9 +43,9 @@ DEFAULT_RADII_PX = np.arange(0.5, 120.01, 0.5)
 @dataclass
 class JawPosterior:
     """The jaw settings that render a frame's mask: their joints (M, 4), tips (M, 2, 2) px, jaw 1 then jaw 2, and
-    prior weights (M,) summing to 1, heaviest first. ``step_rad`` is the lattice step; ``renders`` how many settings
-    were rendered; ``determined`` is True where the mask pinned both jaws finer than the lattice (the posterior is
-    the truth alone)."""
+    prior weights (M,) summing to 1, heaviest first; ``true_index`` is the true setting's row. ``step_rad`` is the
+    lattice step; ``renders`` how many settings were rendered; ``determined`` is True where the mask pinned both
+    jaws finer than the lattice (the posterior is the truth alone)."""
 
     joints: np.ndarray
     tips: np.ndarray
@@ -51,11 +53,19 @@ class JawPosterior:
     step_rad: float
     renders: int
     determined: bool
+    true_index: int = 0
 
     @property
     def spread_px(self) -> float:
         """The largest distance of a posterior tip from the true one's, over both jaws (px)."""
-        return float(np.nanmax(np.linalg.norm(self.tips - self.tips[:1], axis=-1))) if len(self.tips) else 0.0
+        true = self.tips[self.true_index]
+        return float(np.nanmax(np.linalg.norm(self.tips - true, axis=-1))) if len(self.tips) else 0.0
+
+    @property
+    def farthest(self) -> np.ndarray:
+        """The tips (2, 2) of the setting whose tips lie farthest from the true ones."""
+        true = self.tips[self.true_index]
+        return self.tips[int(np.nanargmax(np.linalg.norm(self.tips - true, axis=-1).max(axis=-1)))]
 
 
 def _moving_links(placed: PlacedInstrument) -> list[str]:
@@ -117,6 +127,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     """
     renderer = renderer if renderer is not None else default_renderer()
     inst = placed.instrument
+    if not _moving_links(placed):
+        raise TooltipnetError(f"instrument {inst.name!r}: no link moves with yaw and opening, so it has no jaws to sweep")
     lo, hi = np.asarray(inst.limits.lower), np.asarray(inst.limits.upper)
     open_lo = max(lo[3], 0.0)
     q_true = placed.joints.copy()
@@ -217,7 +229,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     if len(tips) == 1 or not total > 0:
         return JawPosterior(q_true[None], _tips_px(camera, T, inst, q_true)[None], np.ones(1), step, renders, True)
     order = np.argsort(-weight, kind="stable")
-    return JawPosterior(qs[order], tips[order], weight[order] / total, step, renders, False)
+    true_index = int(np.flatnonzero(order == 0)[0])  # row 0 was the true setting
+    return JawPosterior(qs[order], tips[order], weight[order] / total, step, renders, False, true_index)
 
 
 def _tips_px(camera: PinholeCamera, T: np.ndarray, inst, q: np.ndarray) -> np.ndarray:

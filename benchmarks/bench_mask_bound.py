@@ -4,7 +4,7 @@ against the bundled model's.
     python benchmarks/bench_mask_bound.py [--dataset data/sim9915] [--split test] [--all-tips]
         [--out runs/mask_bound] [--limit N] [--no-model] [--sheet docs/figures/mask-bound-sim.png]
 
-For each frame the simulator's record gives the camera, the pose and the joints (of the instrument the dataset
+For each frame the simulator's annotation gives the camera, the pose and the joints (of the instrument the dataset
 was simulated with: the built-in LND or a user's instrument file); :mod:`tooltipnet.eval.ambiguity`
 sweeps the two jaw angles, keeps every setting that renders the frame's clean mask pixel for pixel, weights them by
 the simulator's prior and finds the largest share of them that one answer puts within r px. Its mean over the
@@ -13,6 +13,8 @@ the integral of its complement bounds the mean frame RMSE from below. Prints Mar
 (:mod:`tooltipnet.eval.depth`, on the dataset's own masks) with the bundled model's figures beside the bound's.
 
 Per-frame results go to ``OUT/<dataset>_<split>.jsonl`` as they are made; a rerun skips the frames it holds.
+A first look in seconds, on the 24 clean masks that ship with the package:
+``python benchmarks/bench_mask_bound.py --dataset src/tooltipnet/assets/samples/clean --split all --out /tmp/bound``.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ assert abs(DEFAULT_RADII_PX[THRESHOLD_INDEX] - DEFAULT_THRESHOLD_PX) < 1e-9
 
 def placed_from_record(meta: dict, instrument) -> tuple[PlacedInstrument, PinholeCamera]:
     q = np.array([meta["joints"][f"q{i}"] for i in range(1, 5)])
-    return PlacedInstrument(instrument, q, np.array(meta["cam_T_instrument"]), 1), PinholeCamera.from_dict(meta["camera"])
+    placed = PlacedInstrument(instrument, q, np.array(meta["cam_T_instrument"]), 1)
+    return placed, PinholeCamera.from_dict(meta["camera"])
 
 
 def main() -> None:
@@ -63,6 +66,9 @@ def main() -> None:
         pair_bounds(args)
         return
 
+    if not (args.dataset / "dataset.json").is_file():
+        raise SystemExit(f"{args.dataset}: not a dataset of tooltipnet's simulator (no dataset.json); the bound "
+                         f"needs the camera, pose and joints its annotations hold")
     spec = json.loads((args.dataset / "dataset.json").read_text())
     config = SceneConfig.from_dict(spec["scene_config"])
     made_with = spec.get("instrument")
@@ -71,6 +77,12 @@ def main() -> None:
         raise SystemExit(f"{args.dataset}: its instrument {made_with!r} has changed since the masks were made "
                          f"(fingerprint {spec['instrument_fingerprint']} -> {instrument.fingerprint}); simulate again")
     truth = load_dataset_dir(args.dataset, split=args.split, tips_inside=not args.all_tips, limit=args.limit)
+    images = json.loads((args.dataset / "annotations.json").read_text())["images"]
+    meta_of = {im["file_name"]: im.get("tooltipnet") for im in images}
+    lacking = [f.name for f in truth.frames if not (meta_of.get(f.name) or {}).get("joints")]
+    if lacking:
+        raise SystemExit(f"{args.dataset}: {len(lacking)} frames (first {lacking[0]}) carry no simulator pose in "
+                         f"annotations.json; the bound needs the camera, pose and joints")
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / f"{args.dataset.name}_{args.split}{'_all' if args.all_tips else ''}.jsonl"
     done = {}
@@ -82,8 +94,7 @@ def main() -> None:
         for f in tqdm(truth.frames, unit="mask", desc="jaw sweeps", leave=False):
             if f.name in done:
                 continue
-            meta = json.loads((args.dataset / "records" / f"{f.mask_path.stem}.json").read_text())["meta"]
-            placed, camera = placed_from_record(meta, instrument)
+            placed, camera = placed_from_record(meta_of[f.name], instrument)
             post = jaw_posterior(placed, camera, config, px_step=args.px_step, tips_inside=not args.all_tips)
             hit = best_hit_probability(post)
             hit_guaranteed = best_hit_probability(post, guaranteed=True)
@@ -140,11 +151,15 @@ def main() -> None:
     if model_rmse is not None:
         miss = ~(model_rmse < DEFAULT_THRESHOLD_PX)  # no answer (NaN) is a miss
         determined = bound >= 0.999
+
+        def share(values: np.ndarray) -> str:
+            return f"{values.mean():.3f}" if values.size else "-"
+
         print(f"Model misses: {miss.sum()}; on frames whose bound is below 0.5: {(miss & (bound < 0.5)).sum()} "
               f"of {(bound < 0.5).sum()}; misses on frames the mask determines (bound 1): "
               f"{(miss & determined).sum()} of {determined.sum()} (model accuracy there "
-              f"{1 - miss[determined].mean():.3f}; on the rest {1 - miss[~determined].mean():.3f}, "
-              f"bound {bound[~determined].mean():.3f}).")
+              f"{share(~miss[determined])}; on the rest {share(~miss[~determined])}, "
+              f"bound {share(bound[~determined])}).")
         if outside_crop.any():
             print(f"Frames with a true tip outside the model's crop: {outside_crop.sum()}, best accuracy there "
                   f"{bound[outside_crop].mean():.3f} (model {1 - miss[outside_crop].mean():.3f}); of them determined "

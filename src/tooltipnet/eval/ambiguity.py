@@ -128,7 +128,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     renderer = renderer if renderer is not None else default_renderer()
     inst = placed.instrument
     if not _moving_links(placed):
-        raise TooltipnetError(f"instrument {inst.name!r}: no link moves with yaw and opening, so it has no jaws to sweep")
+        raise TooltipnetError(f"instrument {inst.name!r}: no link moves with yaw and opening, so it has no jaws "
+                              "to sweep")
     lo, hi = np.asarray(inst.limits.lower), np.asarray(inst.limits.upper)
     open_lo = max(lo[3], 0.0)
     q_true = placed.joints.copy()

@@ -15,12 +15,17 @@ project's pixel convention (origin at the centre of the top-left pixel).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from tooltipnet.coords import ray_exit_distance
 from tooltipnet.labels import Part
+
+if TYPE_CHECKING:  # the renderer is imported only where a function needs it
+    from tooltipnet.sim.camera import PinholeCamera
+    from tooltipnet.sim.render import PlacedInstrument, RenderResult
 
 # Part proportions relative to the shaft diameter (8.36 mm), from the LND reference sheet.
 _WRIST_LENGTH = 13.0 / 8.36
@@ -231,10 +236,10 @@ class PairFrame:
     """One frame of two simulated instruments: the camera, both posed instruments (instance ids 1 and 2), the
     frame's render, each instrument's render alone, and how many second poses were drawn again so far."""
 
-    camera: object
-    placed: list
-    pair: object
-    alone: list
+    camera: PinholeCamera
+    placed: list[PlacedInstrument]
+    pair: RenderResult
+    alone: list[RenderResult]
     redrawn: int
 
 

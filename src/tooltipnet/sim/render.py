@@ -159,15 +159,15 @@ class Renderer:
             self._meshes[key] = (instrument, vaos)  # holding the instrument keeps id() from being reused
         return self._meshes[key][1]
 
-    def _draw(self, scene: Scene, region: tuple[int, int, int, int] | None = None):
-        """Rasterise ``scene`` into the framebuffer (within ``region`` only, if given); returns the framebuffer and
-        the projection matrix."""
+    def _draw(self, scene: Scene, scissor: tuple[int, int, int, int] | None = None):
+        """Rasterise ``scene`` into the framebuffer, only inside ``scissor = (x, y, width, height)`` if given;
+        returns the framebuffer and the projection matrix."""
         import moderngl
 
         camera = scene.camera
         fbo = self._framebuffer(camera.size)
         fbo.use()
-        fbo.scissor = region
+        fbo.scissor = scissor
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)

@@ -34,7 +34,8 @@ from tooltipnet.eval.metrics import frame_rmse
 from tooltipnet.sim import kinematics as kin
 from tooltipnet.sim.camera import PinholeCamera
 from tooltipnet.sim.render import NEAR, PlacedInstrument, Renderer, Scene, default_renderer
-from tooltipnet.sim.scene import SceneConfig, anchor_density, shaft_direction_density, yaw_opening_prior
+from tooltipnet.sim.scene import (SceneConfig, anchor_density, shaft_direction_density, yaw_density,
+                                  yaw_opening_prior)
 
 #: Radii (px) at which :func:`best_hit_probability` is evaluated by default: fine enough to integrate a mean error.
 DEFAULT_RADII_PX = np.arange(0.5, 120.01, 0.5)
@@ -78,11 +79,12 @@ def _moving_links(placed: PlacedInstrument) -> list[str]:
     return [k for k in base if not np.allclose(base[k], moved[k], atol=1e-12)]
 
 
-def jaw_region(placed: PlacedInstrument, camera: PinholeCamera) -> tuple[int, int, int, int] | None:
+def jaw_region(placed: PlacedInstrument, camera: PinholeCamera,
+               links: Sequence[str] | None = None) -> tuple[int, int, int, int] | None:
     """The image region ``(x0, y0, x1, y1)`` that the jaws can reach at any angle, or None for the whole image
     (a jaw could come near the lens, or the jaws' pivot moves with them). Outside it no jaw setting changes a pixel.
-    An empty region (x0 == x1) means the jaws cannot show at all."""
-    links = _moving_links(placed)
+    An empty region (x0 == x1) means the jaws cannot show at all. ``links``: the jaws' links, if known already."""
+    links = _moving_links(placed) if links is None else links
     poses = placed.link_poses_in_camera()
     origins = np.stack([poses[k][:3, 3] for k in links])
     if not np.allclose(origins, origins[0], atol=1e-9):
@@ -127,7 +129,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     """
     renderer = renderer if renderer is not None else default_renderer()
     inst = placed.instrument
-    if not _moving_links(placed):
+    links = _moving_links(placed)
+    if not links:
         raise TooltipnetError(f"instrument {inst.name!r}: no link moves with yaw and opening, so it has no jaws "
                               "to sweep")
     lo, hi = np.asarray(inst.limits.lower), np.asarray(inst.limits.upper)
@@ -138,15 +141,16 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     probe = PlacedInstrument(inst, q_true.copy(), T, placed.instance_id)
     scene = Scene(camera, [probe, *others])
 
-    region = jaw_region(placed, camera)
+    region = jaw_region(placed, camera, links)
     w, h = camera.size
     if region is None:
         region = (0, 0, w, h)
     visible = region[2] > region[0] and region[3] > region[1]
     target = renderer.render_labels(scene, region) if visible else None
 
-    pin = placed.link_poses_in_camera()[_moving_links(placed)[0]][:3, 3]
-    reach = float(np.linalg.norm(kin.apply(T, inst.tip_positions(q_true)) - pin, axis=1).max())
+    pin = placed.link_poses_in_camera()[links[0]][:3, 3]
+    true_tips_3d = kin.apply(T, inst.tip_positions(q_true))
+    reach = float(np.linalg.norm(true_tips_3d - pin, axis=1).max())
     px_per_rad = max(camera.fx, camera.fy) * reach / max(float(pin[2]), 0.005)
     step = px_step / max(px_per_rad, 1e-9)
     phi_true = np.array([q_true[2] + (q_true[3] - open_lo) / 2, q_true[2] - (q_true[3] - open_lo) / 2])
@@ -203,40 +207,33 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
                 on_closed.append(True)
     phis, on_closed = np.stack(phis), np.array(on_closed)
     qs = np.stack([joints_at(phi) for phi in phis])
+    tips_3d = np.stack([kin.apply(T, inst.tip_positions(q)) for q in qs])  # (M, 2, 3) camera frame
+    tips = camera.project(tips_3d.reshape(-1, 3)).reshape(-1, 2, 2)
     if tips_inside:
-        tips_3d = np.stack([kin.apply(T, inst.tip_positions(q)) for q in qs])
-        keep = np.all(inside_image(camera.project(tips_3d.reshape(-1, 3)).reshape(-1, 2, 2), camera.size)
-                      & (tips_3d[..., 2] > 0), axis=1)
+        keep = np.all(inside_image(tips, camera.size) & (tips_3d[..., 2] > 0), axis=1)
         keep[0] = True  # the true setting, whose split it is
-        phis, on_closed, qs = phis[keep], on_closed[keep], qs[keep]
+        phis, on_closed, qs, tips_3d, tips = phis[keep], on_closed[keep], qs[keep], tips_3d[keep], tips[keep]
     if allowed is not None:
         keep = np.array([k == 0 or allowed(PlacedInstrument(inst, q, T, placed.instance_id))
                          for k, q in enumerate(qs)])
-        phis, on_closed, qs = phis[keep], on_closed[keep], qs[keep]
+        phis, on_closed, qs, tips_3d, tips = phis[keep], on_closed[keep], qs[keep], tips_3d[keep], tips[keep]
     density, closed_mass = yaw_opening_prior(qs[:, 2], qs[:, 3], inst.limits, config)
-    yaw_density = ((qs[:, 2] >= lo[2]) & (qs[:, 2] <= hi[2])) / max(hi[2] - lo[2], 1e-12)
     opening = phis[:, 0] - phis[:, 1]
     # a lattice setting stands for a cell of step^2 (half of it, on the closed line); the closed jaws' point mass
     # lies along a line, step long per setting
-    weight = np.where(on_closed, closed_mass * yaw_density * step, 0.0)
+    weight = np.where(on_closed, closed_mass * yaw_density(qs[:, 2], inst.limits) * step, 0.0)
     weight = weight + density * step ** 2 * np.where(opening <= 1e-12, 0.5, 1.0) * ~(on_closed & ~closed_truth)
     # the rest of the pose was drawn given where the tips' midpoint went: its density moves with the jaws
-    anchors = np.stack([kin.apply(T, inst.tip_positions(q)).mean(axis=0) for q in qs])
+    anchors = tips_3d.mean(axis=1)
     rays = anchors / np.linalg.norm(anchors, axis=1, keepdims=True)
     weight = weight * anchor_density(anchors, camera, config) * shaft_direction_density(
         np.broadcast_to(shaft_dir, anchors.shape), rays, config)
-    tips = np.stack([_tips_px(camera, T, inst, q) for q in qs])
     total = weight.sum()
     if len(tips) == 1 or not total > 0:
-        return JawPosterior(q_true[None], _tips_px(camera, T, inst, q_true)[None], np.ones(1), step, renders, True)
+        return JawPosterior(q_true[None], camera.project(true_tips_3d)[None], np.ones(1), step, renders, True)
     order = np.argsort(-weight, kind="stable")
     true_index = int(np.flatnonzero(order == 0)[0])  # row 0 was the true setting
     return JawPosterior(qs[order], tips[order], weight[order] / total, step, renders, False, true_index)
-
-
-def _tips_px(camera: PinholeCamera, T: np.ndarray, inst, q: np.ndarray) -> np.ndarray:
-    """Both tips (2, 2) px of ``inst`` at joints ``q`` and pose ``T``."""
-    return camera.project(kin.apply(T, inst.tip_positions(q)))
 
 
 def best_hit_probability(posterior: JawPosterior, radii: np.ndarray = DEFAULT_RADII_PX, guaranteed: bool = False,
@@ -285,18 +282,18 @@ def best_hit_probability(posterior: JawPosterior, radii: np.ndarray = DEFAULT_RA
         mass = (d < r) @ weights
         top = int(np.argmax(mass))
         best[k] = mass[top]
-        centre = cand[top]
+        centre, near = cand[top], d[top]
         for _ in range(mean_shift_steps):
             if best[k] >= 1.0 - 1e-12:
                 break
-            held = distances(centre[None])[0] < r
+            held = near < r
             if not held.any():
                 break
             moved = np.einsum("m,mkd->kd", weights[held], _aligned(tips[held], centre)) / weights[held].sum()
             if np.allclose(moved, centre, atol=1e-3):
                 break
-            centre = moved
-            best[k] = max(best[k], float((distances(centre[None])[0] < r) @ weights))
+            centre, near = moved, distances(moved[None])[0]
+            best[k] = max(best[k], float((near < r) @ weights))
         if best[k] >= 1.0 - 1e-12:
             break  # a hit within r is a hit within every larger radius
     return np.maximum.accumulate(np.minimum(best, 1.0))

@@ -251,13 +251,20 @@ def shaft_direction_density(directions: np.ndarray, rays: np.ndarray, config: Sc
     return (1 - config.along_shaft_rate) / (4 * np.pi) + config.along_shaft_rate * cone
 
 
+def yaw_density(q3: np.ndarray, limits: kin.JointLimits) -> np.ndarray:
+    """Density (per rad) of :func:`sample_joints`' yaw q3, uniform over its limits (0 where they leave no range)."""
+    lo, hi = limits.lower[2], limits.upper[2]
+    q3 = np.asarray(q3, np.float64)
+    return ((q3 >= lo) & (q3 <= hi)) / (hi - lo) if hi > lo else np.zeros_like(q3)
+
+
 def yaw_opening_prior(q3: np.ndarray, q4: np.ndarray, limits: kin.JointLimits,
                       config: SceneConfig) -> tuple[np.ndarray, float]:
     """:func:`sample_joints`' draw of (yaw q3, opening q4): the density (per rad^2) of its continuous part at the
     given angles, and the probability of the closed jaws (q4 exactly at its lowest, >= 0)."""
     lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
     q3, q4 = np.asarray(q3, np.float64), np.asarray(q4, np.float64)
-    yaw = ((q3 >= lo[2]) & (q3 <= hi[2])) / (hi[2] - lo[2]) if hi[2] > lo[2] else np.zeros_like(q3)
+    yaw = yaw_density(q3, limits)
     open_lo = max(lo[3], 0.0)
     if not hi[3] > open_lo:
         return np.zeros_like(q3 + q4), 1.0

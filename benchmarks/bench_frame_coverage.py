@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tooltipnet.eval.depth import DEPTH_LABELS, depth_class, frame_depth, tip_depths
-from tooltipnet.eval.metrics import frame_rmse, summarize
+from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse, summarize
 from tooltipnet.eval.truth import load_dataset_dir
 from tooltipnet.models.detector import TipDetector
 from tooltipnet.models.gripper_frame import gripper_frame
@@ -62,7 +62,7 @@ def main() -> None:
     preds = detector.predict_batch(labels, batch_size=32)
     rmse = frame_rmse(np.stack([p.tips for p in preds]), np.stack(true))
     outside, classes = np.array(outside), np.array(classes)
-    hit = rmse < 10.0
+    hit = rmse < DEFAULT_THRESHOLD_PX
 
     print(f"## {truth.name} ({args.split}, both tips inside the image), model frame margin {cfg.gripper_margin}, "
           f"ahead {cfg.gripper_ahead}\n")

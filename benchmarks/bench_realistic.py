@@ -9,7 +9,8 @@ well their confidence is calibrated.
 2. Gives the SVD baseline a raw confidence (consistency under mild flaws), fits the calibration on one half of
    the 1,000 realistic masks and measures ECE on the other half; writes the reliability plot.
 3. Renders frames with two instruments (independent poses, so some cross and some do not) and the same
-   instruments alone, and compares per-instrument accuracy (split + detect each) with the one-instrument figure.
+   instruments alone, and compares per-instrument accuracy (split + detect each) with the one-instrument figure,
+   and with the instruments told apart by an instance map instead of the splitter (``instruments --instances``).
 
 Prints the figures and writes them to OUT/bench_realistic.json.
 """
@@ -125,6 +126,16 @@ def _tooltipnet_detector(checkpoint: Path):
     return model.predict
 
 
+def _instance_map(pair, labels: np.ndarray) -> np.ndarray:
+    """The renderer's instance ids of ``pair`` carried onto ``labels`` (the same frame, perhaps flawed): each
+    labelled pixel takes the id of the nearest pixel the renderer gave an instrument."""
+    from scipy import ndimage
+
+    rendered = pair.instances.astype(np.int32)
+    _, (rows, cols) = ndimage.distance_transform_edt(rendered == 0, return_indices=True)
+    return np.where(labels > 0, rendered[rows, cols], 0)
+
+
 def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, independent: bool = False) -> dict:
     """Two instruments per frame vs the same instruments alone (same camera, same poses). The second pose is
     drawn again until the two bodies keep 2 mm apart (``sim.multi.instruments_clear``): independent random poses
@@ -133,6 +144,7 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
 
     frames = clear_pair_frames(np.random.default_rng(seed), independent=independent)
     alone_hits, alone_pipeline_hits, pair_hits, cases, statuses, visible_flags = [], [], [], {}, {}, []
+    given_hits = []
     done = redrawn = 0
     bar = tqdm(total=n_pairs, desc=desc, unit="frame", leave=False)
     while done < n_pairs:
@@ -154,6 +166,15 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
         split, results = detect_instances(pair_labels, detector)
         cases[split.case] = cases.get(split.case, 0) + 1
         matched = dict((j, i) for i, j in match_instances(results, true))
+        # The same frame with the instruments told apart by an instance map, as SAM 2 prompted once per
+        # instrument gives them: the renderer's, and on flawed masks each labelled pixel given the id of the
+        # nearest instrument pixel (the flaws move the outline, and a per-object mask follows it).
+        _, given_results = detect_instances(pair_labels, detector, instance_map=_instance_map(pair, pair_labels))
+        given = {r.instance_id - 1: r for r in given_results}
+        for k in range(2):
+            res = given.get(k)
+            given_hits.append(res is not None and res.prediction.answered
+                              and bool(frame_hits(res.prediction.tips[None], true[k][None])[0]))
         for k in range(2):
             # "Visible": the other instrument hides neither tip and at most a tenth of this one's gripper.
             own_gripper = (pair.instances == k + 1) & (pair.labels == Part.GRIPPER)
@@ -175,6 +196,7 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
         "n_frames": n_pairs, "n_instruments": int(pair_hits.size),
         "accuracy_alone": float(alone_hits.mean()), "accuracy_alone_pipeline": float(alone_pipe.mean()),
         "accuracy_in_pair": float(pair_hits.mean()),
+        "accuracy_in_pair_given_instances": float(np.mean(given_hits)),
         "accuracy_alone_pipeline_visible": float(alone_pipe[vis].mean()) if vis.any() else float("nan"),
         "n_visible": int(vis.sum()),
         "accuracy_alone_visible": float(alone_hits[vis].mean()) if vis.any() else float("nan"),
@@ -333,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
                 r = _pairs(n_pairs, 7, det, realistic, f"pairs {key}", args.independent_pairs)
                 results["two_instruments"][key] = r
                 print(f"two instruments {key:18s} alone {r['accuracy_alone']:.3f} (through the splitter "
-                      f"{r['accuracy_alone_pipeline']:.3f}) in pair {r['accuracy_in_pair']:.3f}; visible, "
+                      f"{r['accuracy_alone_pipeline']:.3f}) in pair {r['accuracy_in_pair']:.3f} (instances "
+                      f"given {r['accuracy_in_pair_given_instances']:.3f}); visible, "
                       f"n={r['n_visible']}: alone {r['accuracy_alone_visible']:.3f} (splitter "
                       f"{r['accuracy_alone_pipeline_visible']:.3f}) in pair {r['accuracy_in_pair_visible']:.3f}; "
                       f"cases {r['frame_cases']} statuses {r['instrument_statuses']}")

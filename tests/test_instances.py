@@ -19,6 +19,7 @@ from tooltipnet.instances import (
     FRAME_SINGLE,
     detect_instances,
     match_instances,
+    split_by_instance_map,
     split_instruments,
 )
 from tooltipnet.labels import Part
@@ -283,3 +284,56 @@ def test_one_instrument_whose_wrist_cuts_its_shaft_in_two_at_the_border(name):
     assert split.case == FRAME_SINGLE and len(split.instances) == 1 and split.instances[0].case == OK
     assert (split.instances[0].labels > 0).sum() >= (frame > 0).sum() - split.dropped_px
     assert (split.instances[0].labels == Part.SHAFT).sum() == (frame == Part.SHAFT).sum()
+
+
+def _crossed_pair(over_pivot, over_angle):
+    under = drawn_instrument(SIZE, pivot=(150, 128), shaft_angle=0.0, shaft_width=30, opening=0.5)
+    over = drawn_instrument(SIZE, pivot=over_pivot, shaft_angle=over_angle, shaft_width=30, opening=0.6)
+    frame = compose_instruments([under.labels, over.labels])
+    ids = np.where(over.labels > 0, 9, np.where(under.labels > 0, 4, 0)).astype(np.uint16)
+    return under, over, frame, ids
+
+
+@pytest.mark.parametrize("over_pivot, over_angle, splitter_says", [
+    ((185, 120), -2.2, FRAME_SINGLE),  # the near gripper lies across the far one's: one blob to the splitter
+    ((180, 140), -np.pi / 2, FRAME_INSEPARABLE),  # one gripper piece meets both wrists
+])
+def test_an_instance_map_separates_what_the_labels_run_together(over_pivot, over_angle, splitter_says):
+    under, over, frame, ids = _crossed_pair(over_pivot, over_angle)
+    assert split_instruments(frame).case == splitter_says  # what the map is for
+    split, results = detect_instances(frame, far_end_detector, instance_map=ids)
+    assert split.case == FRAME_OVERLAPPING and split.dropped_px == 0
+    assert [r.instance_id for r in results] == [4, 9]  # the map's own ids, which a video tracker keeps
+    for result, truth in zip(results, (under, over)):
+        assert result.case == OK and result.status == OK
+        assert _rmse(result.prediction, truth.tips) < 2.5
+        assert np.array_equal(result.instance.mask, (ids == result.instance_id) & (frame > 0))
+        assert np.array_equal(result.instance.labels, np.where(ids == result.instance_id, frame, 0))
+    assert not (results[0].instance.mask & results[1].instance.mask).any()
+
+
+def test_an_instance_map_reads_each_instruments_case_from_its_parts():
+    inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_angle=0.4, shaft_width=36)
+    ids = np.zeros(inst.labels.shape, np.int32)
+    shaft, wrist, gripper = (inst.labels == p for p in (Part.SHAFT, Part.WRIST, Part.GRIPPER))
+    for instance_id, where in ((1, shaft), (2, wrist), (3, gripper)):
+        ids[where] = instance_id
+    split = split_by_instance_map(inst.labels, ids)
+    assert [(i.instance_id, i.case) for i in split.instances] == [(1, SHAFT_ONLY), (2, NO_GRIPPER), (3, NO_WRIST)]
+    _, results = detect_instances(inst.labels, far_end_detector, instance_map=ids)
+    assert [r.prediction.answered for r in results] == [False, False, True]
+    # Labelled pixels of no id are dropped and counted; an id with no labelled pixel makes no instrument.
+    ids[shaft] = 0
+    ids[0, 0] = 7
+    split = split_by_instance_map(inst.labels, ids)
+    assert [i.instance_id for i in split.instances] == [2, 3] and split.dropped_px == int(shaft.sum())
+
+
+def test_a_bad_instance_map_is_a_one_line_error():
+    _, _, frame, ids = _crossed_pair((185, 120), -2.2)
+    with pytest.raises(InputError, match="must match"):
+        split_by_instance_map(frame, ids[:-1])
+    with pytest.raises(InputError, match=">= 0"):
+        split_by_instance_map(frame, ids.astype(np.int32) - 5)
+    with pytest.raises(InputError, match="integers"):
+        split_by_instance_map(frame, ids.astype(np.float32))

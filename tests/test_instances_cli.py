@@ -39,6 +39,34 @@ def test_instruments_prints_one_line_per_instrument_and_writes_json(tmp_path):
     assert all(r["status"] == "ok" and None not in sum(r["tips"], []) for r in data["instruments"])
 
 
+def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(tmp_path):
+    under = drawn_instrument(SIZE, pivot=(150, 128), shaft_angle=0.0, shaft_width=30, opening=0.5)
+    over = drawn_instrument(SIZE, pivot=(185, 120), shaft_angle=-2.2, shaft_width=30, opening=0.6)
+    (tmp_path / "masks").mkdir()
+    (tmp_path / "ids").mkdir()
+    cv2.imwrite(str(tmp_path / "masks" / "000001.png"), compose_instruments([under.labels, over.labels]))
+    ids = np.where(over.labels > 0, 2, np.where(under.labels > 0, 5, 0)).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "ids" / "000001.png"), ids)
+    out = tmp_path / "answers.json"
+    mask = str(tmp_path / "masks" / "000001.png")
+    alone = runner.invoke(app, ["instruments", mask])
+    assert alone.exit_code == 0 and alone.output.count(": instrument ") == 1  # the splitter sees one blob
+    result = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "ids"), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert [(r["instance_id"], r["status"]) for r in data["instruments"]] == [(2, "ok"), (5, "ok")]
+    assert all(r["instances"].endswith("000001.png") for r in data["instruments"])
+    for record, truth in zip(data["instruments"], (over, under)):
+        tips = np.array(record["tips"])
+        err = min(np.linalg.norm(tips - truth.tips, axis=1).max(), np.linalg.norm(tips[::-1] - truth.tips, axis=1).max())
+        assert err < 10.0
+    # A map missing for a mask, or one file for two masks: one line, before any mask is read.
+    missing = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "masks" / "..")])
+    assert missing.exit_code == 2 and "no instance map for 000001.png" in missing.output
+    two = runner.invoke(app, ["instruments", mask, mask, "--instances", str(tmp_path / "ids" / "000001.png")])
+    assert two.exit_code == 2 and "pass a folder" in two.output and "Traceback" not in two.output
+
+
 def test_instruments_bad_input_is_one_line(tmp_path):
     result = runner.invoke(app, ["instruments", str(tmp_path / "missing.png")])
     assert result.exit_code == 2

@@ -10,6 +10,7 @@ from tooltipnet.errors import InputError
 from tooltipnet.io.masks import (
     encode_mask,
     parse_palette,
+    read_instance_map,
     read_mask,
     read_mask_detailed,
     write_mask,
@@ -137,3 +138,37 @@ def test_unreadable_files_give_one_clear_error(tmp_path):
         parse_palette({"shaft": 1, "wrist": 1, "gripper": 2})
     with pytest.raises(InputError, match="boolean"):
         read_mask(np.zeros((3, 3), bool))
+
+
+def test_instance_maps_read_as_ids_from_grey_16_bit_rgb_and_npy(tmp_path):
+    ids = np.zeros((24, 32), np.uint16)
+    ids[2:10, 3:12], ids[12:20, 5:30], ids[0, 31] = 3, 1000, 7
+    Image.fromarray(ids).save(tmp_path / "ids16.png")
+    assert np.array_equal(read_instance_map(tmp_path / "ids16.png"), ids)
+    Image.fromarray(np.minimum(ids, 255).astype(np.uint8)).save(tmp_path / "ids8.png")
+    assert np.array_equal(read_instance_map(tmp_path / "ids8.png"), np.minimum(ids, 255))
+    np.save(tmp_path / "ids.npy", ids.astype(np.int64))
+    assert np.array_equal(read_instance_map(tmp_path / "ids.npy"), ids)
+    # Colours are numbered by their packed value, black is none; a grey image saved as RGB keeps its ids.
+    rgb = np.zeros((24, 32, 3), np.uint8)
+    rgb[ids == 3], rgb[ids == 1000], rgb[ids == 7] = (0, 0, 200), (255, 0, 0), (0, 128, 0)
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    expected = np.select([ids == 3, ids == 7, ids == 1000], [1, 2, 3], 0)
+    assert np.array_equal(read_instance_map(tmp_path / "rgb.png"), expected)
+    grey = np.repeat(np.minimum(ids, 255).astype(np.uint8)[..., None], 3, axis=2)
+    Image.fromarray(grey).save(tmp_path / "grey_rgb.png")
+    assert np.array_equal(read_instance_map(tmp_path / "grey_rgb.png"), np.minimum(ids, 255))
+
+
+def test_bad_instance_maps_give_one_clear_error(tmp_path):
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "ids.jpg")
+    with pytest.raises(InputError, match="ids.jpg: a lossy image blends"):
+        read_instance_map(tmp_path / "ids.jpg")
+    with pytest.raises(InputError, match="missing.png: no such file"):
+        read_instance_map(tmp_path / "missing.png")
+    with pytest.raises(InputError, match="whole numbers"):
+        read_instance_map(np.full((4, 4), 1.5))
+    with pytest.raises(InputError, match="0.."):
+        read_instance_map(np.full((4, 4), -1))
+    with pytest.raises(InputError, match="shape"):
+        read_instance_map(np.zeros((4, 4, 2), np.uint8))

@@ -18,7 +18,8 @@ Each instrument gets a *case*, a status word of :mod:`tooltipnet.prediction`:
   one shaft, one gripper on two wrists); no tips are invented for them.
 
 Instances are numbered 1..K within a frame in the order their shaft enters the image, clockwise round the border
-from the top-left corner, so the same scene gives the same ids. Shapes: label maps ``(H, W)`` uint8 in
+from the top-left corner, so the same scene gives the same ids. Where the user knows which pixels are whose (SAM 2
+prompted once per instrument), :func:`split_by_instance_map` takes that map instead of guessing, and keeps its ids. Shapes: label maps ``(H, W)`` uint8 in
 :class:`tooltipnet.labels.Part`; points ``(x, y)`` in the project's pixel convention.
 """
 
@@ -502,18 +503,22 @@ class _UnionFind:
         self.parent[self.find(i)] = self.find(j)
 
 
+def _checked_labels(labels: np.ndarray) -> np.ndarray:
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise InputError(f"a label map must be 2-D (H, W), got shape {labels.shape}")
+    if labels.size and (int(labels.max()) >= len(Part) or int(labels.min()) < 0):
+        raise InputError(f"label map holds value {int(labels.max())}, not a tooltipnet.labels.Part")
+    return labels.astype(np.uint8, copy=False)
+
+
 def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> InstanceSplit:
     """Split a frame's label map ``(H, W)`` into instruments (see the module docstring). Never raises on a mask
     of valid labels (:class:`InputError` for anything else); an empty mask gives no instance."""
     from tooltipnet.sim.flaws import instrument_width_px
 
     config = config or SplitConfig()
-    labels = np.asarray(labels)
-    if labels.ndim != 2:
-        raise InputError(f"a label map must be 2-D (H, W), got shape {labels.shape}")
-    if labels.size and (int(labels.max()) >= len(Part) or int(labels.min()) < 0):
-        raise InputError(f"label map holds value {int(labels.max())}, not a tooltipnet.labels.Part")
-    labels = labels.astype(np.uint8, copy=False)
+    labels = _checked_labels(labels)
     h, w_img = labels.shape
     fg = labels > 0
     if not fg.any():
@@ -830,6 +835,44 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     return InstanceSplit(instances, _frame_case(instances, labels), dropped)
 
 
+def split_by_instance_map(labels: np.ndarray, instance_map: np.ndarray) -> InstanceSplit:
+    """The instruments of a frame as an instance map ``(H, W)`` gives them (ids > 0, 0 for none; see
+    :func:`tooltipnet.io.masks.read_instance_map`), instead of the splitter's guess.
+
+    Where instruments overlap, part labels alone can leave them inseparable or run them together; whoever
+    prompted SAM 2 once per instrument already knows which pixels are whose. Each id becomes one instance with
+    that id (so an id that a video tracker keeps stays the instrument's through the sequence), holding the
+    labelled pixels of that id; its case is read from the parts it holds (``ok``, ``no_wrist``, ``no_gripper``,
+    ``shaft_only``). Labelled pixels of no id are dropped and counted; ids with no labelled pixel give no
+    instance. ``InputError`` where the shapes differ or an id is negative."""
+    labels = _checked_labels(labels)
+    ids = np.asarray(instance_map)
+    if ids.shape != labels.shape:
+        raise InputError(f"the instance map is {ids.shape[:2]} but the mask is {labels.shape}: they must match")
+    if ids.dtype.kind not in "iub":
+        raise InputError(f"instance ids must be integers, got {ids.dtype}")
+    if ids.size and int(ids.min()) < 0:
+        raise InputError(f"instance ids must be >= 0 (0: no instrument), got {int(ids.min())}")
+    fg = labels > 0
+    instances = []
+    for instance_id in np.unique(ids[fg]):
+        if instance_id == 0:
+            continue
+        mask = fg & (ids == instance_id)
+        inst_labels = np.where(mask, labels, 0).astype(np.uint8)
+        parts = set(np.unique(inst_labels).tolist()) - {0}
+        if Part.GRIPPER not in parts:
+            case = SHAFT_ONLY if Part.WRIST not in parts else NO_GRIPPER
+        elif Part.WRIST not in parts:
+            case = NO_WRIST
+        else:
+            case = OK
+        instances.append(Instance(int(instance_id), mask, inst_labels, _entry_point(inst_labels, mask), case,
+                                  "from the instance map"))
+    dropped = int((fg & (ids == 0)).sum())
+    return InstanceSplit(instances, _frame_case(instances, labels), dropped)
+
+
 def _piece_distance(a: _Piece, b: _Piece) -> float:
     pa, pb = a.points, b.points
     if len(pa) > 400:
@@ -932,11 +975,12 @@ def detect_instance(instance: Instance, detector: Detector, border_margin_px: fl
     return InstanceResult(instance, prediction, instance.note)
 
 
-def detect_instances(labels: np.ndarray, detector: Detector, config: SplitConfig | None = None
-                     ) -> tuple[InstanceSplit, list[InstanceResult]]:
+def detect_instances(labels: np.ndarray, detector: Detector, config: SplitConfig | None = None,
+                     instance_map: np.ndarray | None = None) -> tuple[InstanceSplit, list[InstanceResult]]:
     """Split ``labels`` ``(H, W)`` into instruments and detect each one's tips: the split and one result per
-    instrument, in id order. An empty frame gives no result."""
-    split = split_instruments(labels, config)
+    instrument, in id order. An empty frame gives no result. With an ``instance_map`` (H, W) the instruments are
+    the map's (:func:`split_by_instance_map`) and ``config`` is not used."""
+    split = split_instruments(labels, config) if instance_map is None else split_by_instance_map(labels, instance_map)
     return split, [detect_instance(inst, detector) for inst in split.instances]
 
 

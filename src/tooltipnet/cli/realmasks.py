@@ -25,6 +25,25 @@ def _detector(checkpoint: Optional[Path], calibrated: bool = True):
     return model.predict, f"tooltipnet:{checkpoint.name}"
 
 
+def _instance_map_path(instances: Path, mask: Path) -> Path:
+    """The instance map of ``mask``: ``instances`` itself if a file, else the file in that folder with the mask's
+    name, or its stem with another suffix (a mask.png beside a mask.npy map)."""
+    from tooltipnet.errors import InputError
+
+    if instances.is_file():
+        return instances
+    same = instances / mask.name
+    if same.is_file():
+        return same
+    others = sorted(p for p in instances.glob(f"{mask.stem}.*") if p.is_file())
+    if len(others) == 1:
+        return others[0]
+    if not others:
+        raise InputError(f"--instances {instances}: no instance map for {mask.name} (looked for {mask.stem}.*)")
+    raise InputError(f"--instances {instances}: {len(others)} files could be the map of {mask.name}: "
+                     + ", ".join(p.name for p in others))
+
+
 def flaws_sheet(
     out: Path = typer.Option(..., "--out", help="PNG to write."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A clean dataset folder to take masks from "
@@ -73,21 +92,34 @@ def instruments(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint: a .ckpt or an "
                                               "exported folder (default: the SVD baseline)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the answers as JSON here."),
+    instances: Optional[Path] = typer.Option(None, "--instances", help="Instance maps that say which pixels are "
+                                             "whose (e.g. SAM 2 prompted once per instrument): a folder holding "
+                                             "one per mask under the mask's name (any suffix), or one file for "
+                                             "one mask. Grey ids, 0 = none. Replaces the splitter's guess."),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
 
     import numpy as np
 
+    from tooltipnet.errors import InputError
     from tooltipnet.instances import detect_instances
     from tooltipnet.io.atomic import write_text_atomic
-    from tooltipnet.io.masks import read_mask
+    from tooltipnet.io.masks import read_instance_map, read_mask
 
+    if instances is not None and not instances.exists():
+        raise InputError(f"--instances {instances}: no such file or folder")
+    if instances is not None and instances.is_file() and len(masks) != 1:
+        raise InputError(f"--instances {instances} is one file but {len(masks)} masks were given: pass a folder")
+    maps = {path: _instance_map_path(instances, path) for path in masks} if instances is not None else {}
     detector, name = _detector(checkpoint)
     records = []
     for path in masks:
         labels = read_mask(path)
-        split, results = detect_instances(labels, detector)
+        instance_map = read_instance_map(maps[path]) if path in maps else None
+        split, results = detect_instances(labels, detector, instance_map=instance_map)
+        if instance_map is not None and split.dropped_px:
+            typer.echo(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
         if not results:
             typer.echo(f"{path}: no instrument ({split.case})")
         for r in results:
@@ -96,7 +128,8 @@ def instruments(
             conf = " ".join(f"{c:.2f}" for c in r.prediction.confidence) if r.prediction.answered else ""
             note = f"  [{r.note}]" if r.note else ""
             typer.echo(f"{path}: instrument {r.instance_id} case={r.case} status={r.status} {tips} {conf}{note}")
-            records.append({"mask": str(path), "frame_case": split.case, "instance_id": r.instance_id,
+            records.append({"mask": str(path), "instances": str(maps[path]) if path in maps else "splitter",
+                            "frame_case": split.case, "instance_id": r.instance_id,
                             "case": r.case, "status": r.status,
                             "tips": np.where(np.isfinite(r.prediction.tips), r.prediction.tips, None).tolist(),
                             "confidence": [None if not np.isfinite(c) else float(c) for c in r.prediction.confidence],

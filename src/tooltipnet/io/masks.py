@@ -438,7 +438,54 @@ def write_mask(path: str | Path, labels: np.ndarray, encoding: str | Palette = "
         Image.fromarray(pixels).save(tmp, format=None if path.suffix else "PNG")
 
 
+# ------------------------------------------------------------------------------------------------ instance maps
+
+
+def read_instance_map(path_or_array: str | Path | np.ndarray) -> np.ndarray:
+    """Read an instance map: which instrument each pixel belongs to, ``(H, W) int32``, 0 for none.
+
+    The instruments of a frame told apart by whoever made the masks (SAM 2 prompted once per instrument, an
+    instance-segmentation network, EndoVis instance masks). Accepted: a grey or palette-mode PNG (or any image PIL
+    opens losslessly), 16-bit included, whose values are the ids; an RGB image whose black is "none" and whose
+    other colours are numbered 1..K in the order of their packed value ``R * 65536 + G * 256 + B`` (so one colour
+    keeps its id in every frame only if the frame's set of colours stays the same: prefer grey ids for video);
+    a ``.npy`` array of non-negative integers. Lossy files (JPEG, WebP) are refused: their edges blend two ids
+    into a third."""
+    if isinstance(path_or_array, np.ndarray):
+        pixels, source = path_or_array, "instance map"
+    else:
+        path = Path(path_or_array)
+        source = str(path)
+        if path.suffix.lower() in LOSSY_SUFFIXES:
+            raise InputError(f"{source}: a lossy image blends instance ids at every edge; save it as PNG")
+        pixels = _load_pixels(path)
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 3 and pixels.shape[2] == 4:
+        pixels = pixels[..., :3]
+    if pixels.ndim == 3 and pixels.shape[2] == 3:
+        if (pixels[..., 0] == pixels[..., 1]).all() and (pixels[..., 1] == pixels[..., 2]).all():
+            pixels = pixels[..., 0]
+        else:
+            packed = (pixels[..., 0].astype(np.int64) << 16) | (pixels[..., 1].astype(np.int64) << 8) \
+                | pixels[..., 2].astype(np.int64)
+            values, ids = np.unique(packed, return_inverse=True)
+            ids = ids.reshape(packed.shape)
+            if values[0] != 0:
+                ids = ids + 1  # no black pixel: every colour is an instrument
+            return ids.astype(np.int32)
+    if pixels.ndim != 2:
+        raise InputError(f"{source}: an instance map must be (H, W) ids or an RGB image, got shape {pixels.shape}")
+    if pixels.dtype.kind == "f":
+        if not np.isfinite(pixels).all() or (pixels != np.round(pixels)).any():
+            raise InputError(f"{source}: instance ids must be whole numbers")
+    elif pixels.dtype.kind not in "iub":
+        raise InputError(f"{source}: instance ids must be integers, got {pixels.dtype}")
+    if pixels.size and (pixels.min() < 0 or pixels.max() > np.iinfo(np.int32).max):
+        raise InputError(f"{source}: instance ids must lie in 0..{np.iinfo(np.int32).max}")
+    return pixels.astype(np.int32)
+
+
 __all__: Sequence[str] = (
     "MaskRead", "Palette", "INDEXED", "ENDOVIS", "COLOUR", "ENCODINGS", "parse_palette", "palette_from_mapping",
-    "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask",
+    "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
 )

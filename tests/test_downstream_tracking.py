@@ -215,3 +215,44 @@ def test_cli_track_files_out_of_order(tmp_path):
                                  "--overlay", "none"])
     assert r.exit_code == 0, r.output
     assert len((tmp_path / "out" / "trajectory.csv").read_text().splitlines()) == 1 + 2 * 12
+
+
+def test_cli_track_follows_the_instruments_of_instance_maps(tmp_path):
+    from tooltipnet.sim.multi import compose_instruments, drawn_instrument
+
+    (tmp_path / "masks").mkdir()
+    (tmp_path / "ids").mkdir()
+    truths = {2: [], 5: []}
+    for k in range(8):
+        under = drawn_instrument((320, 256), pivot=(150 + 2 * k, 128 + k), shaft_angle=0.0, shaft_width=30,
+                                 opening=0.5)
+        over = drawn_instrument((320, 256), pivot=(185 + 2 * k, 120 + k), shaft_angle=-2.2, shaft_width=30,
+                                opening=0.6)
+        cv2.imwrite(str(tmp_path / "masks" / f"frame_{k:04d}.png"), compose_instruments([under.labels, over.labels]))
+        ids = np.where(over.labels > 0, 2, np.where(under.labels > 0, 5, 0)).astype(np.uint8)
+        cv2.imwrite(str(tmp_path / "ids" / f"frame_{k:04d}.png"), ids)
+        truths[2].append(over.tips)
+        truths[5].append(under.tips)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out-dir", str(out),
+                                 "--overlay", "none", "--instances", str(tmp_path / "ids")])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader((out / "trajectory.csv").open()))
+    assert {row["instrument"] for row in rows} == {"2", "5"}  # the map's ids are the tracks
+    for instance_id, true in truths.items():
+        tips = np.full((8, 2, 2), np.nan)
+        for row in rows:
+            if row["instrument"] == str(instance_id) and row["x"] != "":
+                tips[int(row["frame"]), int(row["tip"]) - 1] = float(row["x"]), float(row["y"])
+        assert np.nanmedian(frame_rmse(tips, np.array(true))) < 5.0
+    # Without the maps the splitter is not asked: the mask goes to the detector as one instrument.
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out-dir",
+                                 str(tmp_path / "out1"), "--overlay", "none"])
+    assert r.exit_code == 0 and {row["instrument"] for row in csv.DictReader((tmp_path / "out1" /
+                                                                              "trajectory.csv").open())} == {"0"}
+    # A map missing for one frame stops the run before any detection, in one line.
+    (tmp_path / "ids" / "frame_0003.png").unlink()
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out-dir",
+                                 str(tmp_path / "out2"), "--instances", str(tmp_path / "ids")])
+    assert r.exit_code == 2 and "no instance map for frame_0003.png" in r.output
+    assert not (tmp_path / "out2").exists()

@@ -175,6 +175,9 @@ def track_cmd(
     overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
                                                    "'none' for no overlay."),
     mask_encoding: str = typer.Option("auto", help="Mask encoding of a folder: auto, indexed, endovis, colour."),
+    instances: Optional[Path] = typer.Option(None, "--instances", help="Folder of instance maps, one per mask "
+                                             "under its name (grey ids, 0 = none; e.g. SAM 2's object ids): "
+                                             "each id is tracked as one instrument."),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -183,8 +186,8 @@ def track_cmd(
     from rich.console import Console
 
     from tooltipnet.downstream.tracking import (
-        DEFAULT_GATE, TRAJECTORY_COLUMNS, SMOOTHING_MODES, iter_mask_frames, list_mask_frames, load_detector,
-        plot_trajectories, track_masks, trajectory_rows, video_fps, write_overlay,
+        DEFAULT_GATE, TRAJECTORY_COLUMNS, SMOOTHING_MODES, VIDEO_SUFFIXES, iter_mask_frames, list_mask_frames,
+        load_detector, plot_trajectories, track_masks, trajectory_rows, video_fps, write_overlay,
     )
     from tooltipnet.errors import InputError
 
@@ -195,11 +198,22 @@ def track_cmd(
     if len(sources) > 1:
         check_file_order(sources)  # before any detector is loaded
     source = sources if len(sources) > 1 else sources[0]
+    instance_maps = None
+    if instances is not None:
+        from tooltipnet.io.masks import instance_map_path, read_instance_map
+
+        if len(sources) == 1 and source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
+            raise InputError(f"--instances: instance maps go with mask files, not a video ({source.name})")
+        mask_files = list(sources) if len(sources) > 1 else (list_mask_frames(source) if source.is_dir()
+                                                            else [source])
+        map_files = [instance_map_path(instances, f) for f in mask_files]  # every map found before detecting
+        instance_maps = (read_instance_map(f) for f in map_files)
     detector = load_detector(method, checkpoint)
     total = len(sources) if len(sources) > 1 else (len(list_mask_frames(source)) if source.is_dir() else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
-                                      accel_std, DEFAULT_GATE if gate else None, progress=True, total=total)
+                                      accel_std, DEFAULT_GATE if gate else None, progress=True, total=total,
+                                      instance_maps=instance_maps)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,

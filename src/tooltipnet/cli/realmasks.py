@@ -25,25 +25,6 @@ def _detector(checkpoint: Optional[Path], calibrated: bool = True):
     return model.predict, f"tooltipnet:{checkpoint.name}"
 
 
-def _instance_map_path(instances: Path, mask: Path) -> Path:
-    """The instance map of ``mask``: ``instances`` itself if a file, else the file in that folder with the mask's
-    name, or its stem with another suffix (a mask.png beside a mask.npy map)."""
-    from tooltipnet.errors import InputError
-
-    if instances.is_file():
-        return instances
-    same = instances / mask.name
-    if same.is_file():
-        return same
-    others = sorted(p for p in instances.glob(f"{mask.stem}.*") if p.is_file())
-    if len(others) == 1:
-        return others[0]
-    if not others:
-        raise InputError(f"--instances {instances}: no instance map for {mask.name} (looked for {mask.stem}.*)")
-    raise InputError(f"--instances {instances}: {len(others)} files could be the map of {mask.name}: "
-                     + ", ".join(p.name for p in others))
-
-
 def flaws_sheet(
     out: Path = typer.Option(..., "--out", help="PNG to write."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A clean dataset folder to take masks from "
@@ -105,13 +86,11 @@ def instruments(
     from tooltipnet.errors import InputError
     from tooltipnet.instances import detect_instances
     from tooltipnet.io.atomic import write_text_atomic
-    from tooltipnet.io.masks import read_instance_map, read_mask
+    from tooltipnet.io.masks import instance_map_path, read_instance_map, read_mask
 
-    if instances is not None and not instances.exists():
-        raise InputError(f"--instances {instances}: no such file or folder")
     if instances is not None and instances.is_file() and len(masks) != 1:
         raise InputError(f"--instances {instances} is one file but {len(masks)} masks were given: pass a folder")
-    maps = {path: _instance_map_path(instances, path) for path in masks} if instances is not None else {}
+    maps = {path: instance_map_path(instances, path) for path in masks} if instances is not None else {}
     detector, name = _detector(checkpoint)
     records = []
     for path in masks:

@@ -623,12 +623,18 @@ def _reorder(tips: np.ndarray, order: np.ndarray) -> np.ndarray:
 
 
 def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector,
-                 progress: bool = False, total: int | None = None
+                 progress: bool = False, total: int | None = None,
+                 instance_maps: Iterable[np.ndarray] | None = None,
                  ) -> tuple[np.ndarray, dict[int, dict[str, list]], np.ndarray | None]:
     """Detect tips on each mask -> frame numbers (F,), per instrument ``{"tips", "confidence", "status"}`` lists
-    of length F, and the first mask (for plots)."""
+    of length F, and the first mask (for plots). With ``instance_maps`` (one (H, W) id map per frame, in the same
+    order; e.g. SAM 2's object ids) each frame's instruments are the map's and each id is one track
+    (:func:`tooltipnet.instances.detect_instances`)."""
     from tqdm import tqdm
 
+    from tooltipnet.instances import detect_instances
+
+    maps = iter(instance_maps) if instance_maps is not None else None
     frames: list[int] = []
     per_instance: dict[int, dict[str, list]] = {}
     first_mask = None
@@ -639,7 +645,14 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         if first_mask is None:
             first_mask = labels
         frames.append(int(frame))
-        for pred in as_predictions(detector(labels)):
+        if maps is None:
+            answers = as_predictions(detector(labels))
+        else:
+            instance_map = next(maps, None)
+            if instance_map is None:
+                raise InputError(f"frame {frame}: no instance map left (fewer maps than frames)")
+            answers = [r.prediction for r in detect_instances(labels, detector, instance_map=instance_map)[1]]
+        for pred in answers:
             entry = per_instance.setdefault(pred.instance_id, {
                 "tips": [np.full((2, 2), np.nan)] * k, "confidence": [np.full(2, np.nan)] * k,
                 "status": ["not_seen"] * k})
@@ -659,9 +672,11 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
 def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector, mode: str = "offline",
                 measurement_std: float | None = None, accel_std: float | None = None,
                 gate: float | None = None, progress: bool = False, total: int | None = None,
+                instance_maps: Iterable[np.ndarray] | None = None,
                 ) -> tuple[list[Trajectory], np.ndarray | None]:
-    """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask."""
-    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total)
+    """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask.
+    ``instance_maps``: which instrument each pixel is, one map per frame (:func:`run_detector`)."""
+    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps)
     trajectories = []
     for instance_id in sorted(per_instance):
         e = per_instance[instance_id]

@@ -485,7 +485,28 @@ def read_instance_map(path_or_array: str | Path | np.ndarray) -> np.ndarray:
     return pixels.astype(np.int32)
 
 
+def instance_map_path(instances: str | Path, mask: str | Path) -> Path:
+    """The instance map of ``mask``: ``instances`` itself if it is a file, else the file in that folder with the
+    mask's name, or with its stem and another suffix (a ``0001.png`` mask beside a ``0001.npy`` map)."""
+    instances, mask = Path(instances), Path(mask)
+    if instances.is_file():
+        return instances
+    if not instances.is_dir():
+        raise InputError(f"instance maps {instances}: no such file or folder")
+    same = instances / mask.name
+    if same.is_file():
+        return same
+    others = sorted(p for p in instances.glob(f"{mask.stem}.*") if p.is_file())
+    if len(others) == 1:
+        return others[0]
+    if not others:
+        raise InputError(f"instance maps {instances}: no instance map for {mask.name} (looked for {mask.stem}.*)")
+    raise InputError(f"instance maps {instances}: {len(others)} files could be the map of {mask.name}: "
+                     + ", ".join(p.name for p in others))
+
+
 __all__: Sequence[str] = (
     "MaskRead", "Palette", "INDEXED", "ENDOVIS", "COLOUR", "ENCODINGS", "parse_palette", "palette_from_mapping",
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
+    "instance_map_path",
 )

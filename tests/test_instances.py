@@ -337,3 +337,24 @@ def test_a_bad_instance_map_is_a_one_line_error():
         split_by_instance_map(frame, ids.astype(np.int32) - 5)
     with pytest.raises(InputError, match="integers"):
         split_by_instance_map(frame, ids.astype(np.float32))
+
+
+def test_instrument_evaluation_scores_each_true_instrument_once():
+    from tooltipnet.eval.instruments import NOT_FOUND, InstrumentEvaluation
+
+    left = drawn_instrument(SIZE, pivot=(110, 150), shaft_angle=-0.3, shaft_width=30, opening=0.5)
+    right = drawn_instrument(SIZE, pivot=(220, 110), shaft_angle=np.pi + 0.4, shaft_width=30, opening=0.8)
+    frame = compose_instruments([left.labels, right.labels])
+    _, results = detect_instances(frame, far_end_detector)
+    evaluation = InstrumentEvaluation()
+    # A third true instrument nobody found, and the two found ones.
+    nowhere = np.array([[5.0, 5.0], [8.0, 5.0]])
+    matches = evaluation.add_frame("f", results, np.stack([right.tips, nowhere, left.tips]))
+    assert [m.true_index for m in matches] == [0, 1, 2]
+    assert matches[1].status == NOT_FOUND and np.isnan(matches[1].rmse)
+    assert matches[0].rmse < 2.5 and matches[2].rmse < 2.5 and matches[0].instance_id != matches[2].instance_id
+    summary = evaluation.summary
+    assert summary.n_frames == 3 and summary.accuracy == pytest.approx(2 / 3) and evaluation.extra == 0
+    # Answers with no true instrument to match are counted apart, not as misses.
+    evaluation.add_frame("g", results, right.tips[None])
+    assert evaluation.extra == 1 and evaluation.summary.n_frames == 4

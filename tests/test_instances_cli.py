@@ -67,6 +67,42 @@ def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(
     assert two.exit_code == 2 and "pass a folder" in two.output and "Traceback" not in two.output
 
 
+def test_instruments_scores_every_true_instrument_against_surgpose_truth(tmp_path):
+    import yaml
+
+    (tmp_path / "masks").mkdir()
+    (tmp_path / "ids").mkdir()
+    apart = _two_instrument_png(tmp_path / "masks" / "000000.png")
+    under = drawn_instrument(SIZE, pivot=(150, 128), shaft_angle=0.0, shaft_width=30, opening=0.5)
+    over = drawn_instrument(SIZE, pivot=(185, 120), shaft_angle=-2.2, shaft_width=30, opening=0.6)
+    cv2.imwrite(str(tmp_path / "masks" / "000001.png"), compose_instruments([under.labels, over.labels]))
+    cv2.imwrite(str(tmp_path / "masks" / "000002.png"), np.zeros(SIZE[::-1], np.uint8))  # no truth for it
+    cv2.imwrite(str(tmp_path / "ids" / "000000.png"),
+                np.where(apart[1].labels > 0, 2, np.where(apart[0].labels > 0, 1, 0)).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "ids" / "000001.png"),
+                np.where(over.labels > 0, 2, np.where(under.labels > 0, 1, 0)).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "ids" / "000002.png"), np.zeros(SIZE[::-1], np.uint8))
+    frames = {"000000": (apart[0], apart[1]), "000001": (under, over)}
+    doc = {name: {4: a.tips[0].tolist(), 5: a.tips[1].tolist(), 11: b.tips[0].tolist(), 12: b.tips[1].tolist()}
+           for name, (a, b) in frames.items()}
+    truth = tmp_path / "keypoints.yaml"
+    truth.write_text(yaml.safe_dump(doc))
+    scores = {}
+    for label, extra in (("splitter", []), ("maps", ["--instances", str(tmp_path / "ids")])):
+        out = tmp_path / f"{label}.json"
+        result = runner.invoke(app, ["instruments", str(tmp_path / "masks"), "--truth", str(truth), "--json",
+                                     str(out), *extra])
+        assert result.exit_code == 0, result.output
+        assert "4 true instruments in 2 masks" in result.output and "1 masks have no ground truth" in result.output
+        scores[label] = json.loads(out.read_text())["evaluation"]
+    # The splitter runs the interlocked pair together: one of its true instruments has nothing matched to it.
+    assert scores["splitter"]["true_instruments"] == 4 and scores["splitter"]["accuracy"] <= 0.75
+    assert scores["maps"]["accuracy"] == 1.0 and scores["maps"]["statuses"] == {"ok": 4}
+    assert scores["maps"]["masks_without_truth"] == ["000002.png"]
+    data = json.loads((tmp_path / "maps.json").read_text())
+    assert all(r["rmse"] < 10 for r in data["instruments"])
+
+
 def test_instruments_bad_input_is_one_line(tmp_path):
     result = runner.invoke(app, ["instruments", str(tmp_path / "missing.png")])
     assert result.exit_code == 2

@@ -89,3 +89,25 @@ def test_coco_and_format_errors(tmp_path):
     dup = Keypoints(["000003", "3.png"], np.zeros((2, 2, 2)), source="d.csv")
     with pytest.raises(InputError, match="same frame"):
         dup.index()
+
+
+def test_instrument_tips_of_every_instrument_from_coco_and_surgpose(tmp_path):
+    from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
+    from tooltipnet.io.keypoints import read_instrument_tips
+
+    a, b = np.array([[10.0, 20.0], [30.0, 40.0]]), np.array([[100.0, 120.0], [130.0, 140.0]])
+    write_coco(tmp_path / "t.json", [AnnotatedImage("000003.png", 64, 64, [TipInstance(a), TipInstance(b)], 3),
+                                     AnnotatedImage("000004.png", 64, 64, [], 4)])
+    tips, issues = read_instrument_tips(tmp_path / "t.json")
+    assert set(tips) == {"3", "4"} and tips["4"].shape == (0, 2, 2) and not issues
+    np.testing.assert_allclose(tips["3"], np.stack([a, b]))
+    # SurgPose: both arms of a frame; an arm with one tip not labelled is left out and named; an arm whose ids are
+    # absent is not in view.
+    (tmp_path / "k.yaml").write_text("0: {4: [10, 20], 5: [30, 40], 11: [100, 120], 12: [130, 140]}\n"
+                                     "1: {4: [10, 20], 5: null, 11: [100, 120], 12: [130, 140]}\n"
+                                     "2: {4: [10, 20], 5: [30, 40]}\n")
+    tips, issues = read_instrument_tips(tmp_path / "k.yaml")
+    np.testing.assert_allclose(tips["0"], np.stack([a, b]))
+    np.testing.assert_allclose(tips["1"], b[None])
+    np.testing.assert_allclose(tips["2"], a[None])
+    assert [(i.frame, "PSM1" in i.message) for i in issues] == [("1", True)]

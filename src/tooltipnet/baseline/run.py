@@ -12,7 +12,8 @@ from tooltipnet.io.masks import Palette, read_mask_detailed
 
 
 def _mask_paths(inputs: Sequence[str | Path], split: str) -> list[tuple[str, Path]]:
-    from tooltipnet.eval.truth import MASK_SUFFIXES, load_dataset_dir
+    from tooltipnet.eval.truth import load_dataset_dir
+    from tooltipnet.io.masks import MASK_SUFFIXES
 
     found: list[tuple[str, Path]] = []
     for item in map(Path, inputs):

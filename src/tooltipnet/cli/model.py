@@ -85,7 +85,7 @@ def register(app: typer.Typer) -> None:
         if int8:
             from tooltipnet.demo import SAMPLES_DIR
             from tooltipnet.io.masks import read_mask
-            from tooltipnet.models.predict import collect_mask_files
+            from tooltipnet.io.masks import collect_mask_files
 
             sources = calibration_masks or [SAMPLES_DIR / "clean" / "masks", SAMPLES_DIR / "flawed" / "masks"]
             masks = [read_mask(f) for f in collect_mask_files(sources)]

@@ -69,7 +69,7 @@ def flaws_sheet(
 
 
 def instruments(
-    masks: List[Path] = typer.Argument(..., help="Mask files (any encoding tooltipnet reads)."),
+    masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks (any encoding tooltipnet reads)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint: a .ckpt or an "
                                               "exported folder (default: the SVD baseline)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the answers as JSON here."),
@@ -77,6 +77,9 @@ def instruments(
                                              "whose (e.g. SAM 2 prompted once per instrument): a folder holding "
                                              "one per mask under the mask's name (any suffix), or one file for "
                                              "one mask. Grey ids, 0 = none. Replaces the splitter's guess."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="True tips of every instrument (COCO .json with "
+                                         "one annotation per instrument, SurgPose .yaml with PSM1 and PSM3, or "
+                                         ".csv): score each true instrument against the one matched to it."),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
@@ -84,13 +87,19 @@ def instruments(
     import numpy as np
 
     from tooltipnet.errors import InputError
+    from tooltipnet.eval.instruments import InstrumentEvaluation
     from tooltipnet.instances import detect_instances
     from tooltipnet.io.atomic import write_text_atomic
-    from tooltipnet.io.masks import instance_map_path, read_instance_map, read_mask
+    from tooltipnet.io.keypoints import frame_key, read_instrument_tips
+    from tooltipnet.io.masks import collect_mask_files, instance_map_path, read_instance_map, read_mask
 
+    masks = collect_mask_files(masks)
     if instances is not None and instances.is_file() and len(masks) != 1:
         raise InputError(f"--instances {instances} is one file but {len(masks)} masks were given: pass a folder")
     maps = {path: instance_map_path(instances, path) for path in masks} if instances is not None else {}
+    true_tips, truth_issues = read_instrument_tips(truth) if truth is not None else ({}, [])
+    evaluation = InstrumentEvaluation() if truth is not None else None
+    unscored = []
     detector, name = _detector(checkpoint)
     records = []
     for path in masks:
@@ -101,6 +110,14 @@ def instruments(
             typer.echo(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
         if not results:
             typer.echo(f"{path}: no instrument ({split.case})")
+        matched: dict[int, object] = {}
+        if evaluation is not None:
+            if frame_key(path.name) in true_tips:
+                for m in evaluation.add_frame(path.name, results, true_tips[frame_key(path.name)]):
+                    if m.instance_id is not None:
+                        matched[m.instance_id] = m
+            else:
+                unscored.append(path.name)
         for r in results:
             tips = "  ".join(f"({x:.1f}, {y:.1f})" for x, y in r.prediction.tips) if r.prediction.answered \
                 else "no tip"
@@ -114,8 +131,24 @@ def instruments(
                             "confidence": [None if not np.isfinite(c) else float(c) for c in r.prediction.confidence],
                             "entry": [None if not np.isfinite(v) else float(v) for v in r.instance.entry],
                             "note": r.note})
+            if r.instance_id in matched:
+                m = matched[r.instance_id]
+                records[-1].update(true_index=m.true_index, rmse=None if not np.isfinite(m.rmse) else m.rmse)
+    result = {"detector": name, "instruments": records}
+    if evaluation is not None:
+        scores = evaluation.to_dict()
+        result["evaluation"] = {**scores, "masks_without_truth": unscored,
+                                "truth_issues": [str(i) for i in truth_issues]}
+        typer.echo(f"{scores['true_instruments']} true instruments in {len(masks) - len(unscored)} masks: accuracy "
+                   f"{scores['accuracy']:.3f} (< {scores['threshold_px']:g} px), coverage {scores['coverage']:.3f}, "
+                   f"RMSE mean {scores['rmse_mean']:.2f} / median {scores['rmse_median']:.2f} px; "
+                   f"{scores['extra_answers']} answers matched to no true instrument; "
+                   + ", ".join(f"{k} {v}" for k, v in sorted(scores["statuses"].items())))
+        if unscored:
+            typer.echo(f"{len(unscored)} masks have no ground truth in {truth.name} (not scored): "
+                       + ", ".join(unscored[:5]) + (" ..." if len(unscored) > 5 else ""))
     if json_out is not None:
-        write_text_atomic(json_out, json.dumps({"detector": name, "instruments": records}, indent=1) + "\n")
+        write_text_atomic(json_out, json.dumps(result, indent=1) + "\n")
         typer.echo(f"wrote {json_out}")
 
 

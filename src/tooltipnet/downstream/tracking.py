@@ -30,12 +30,12 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from tooltipnet.errors import InputError
+from tooltipnet.io.masks import MASK_SUFFIXES
 from tooltipnet.prediction import TipPrediction
 
 Detector = Callable[[np.ndarray], "TipPrediction | list[TipPrediction]"]
 
 SMOOTHING_MODES = ("offline", "online", "none")
-MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg", ".npy")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 
 #: Video codecs smear colours far more than a JPEG still: every pixel snaps to its nearest palette colour

@@ -21,9 +21,8 @@ from tooltipnet.coords import inside_image
 from tooltipnet.errors import InputError
 from tooltipnet.io.coco import V_VISIBLE, read_coco
 from tooltipnet.io.keypoints import FrameIssue, frame_key, read_keypoints
-from tooltipnet.io.masks import Palette, read_mask_detailed
+from tooltipnet.io.masks import MASK_SUFFIXES, Palette, read_mask_detailed
 
-MASK_SUFFIXES = (".png", ".npy", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".gif")
 SPLITS = ("test", "train", "all")
 
 

@@ -338,6 +338,42 @@ def write_keypoints_coco(path: str | Path, keypoints: Keypoints, image_size: tup
     write_coco(path, images)
 
 
+def read_instrument_tips(path: str | Path, lenient: bool = True) -> tuple[dict[str, np.ndarray], list[FrameIssue]]:
+    """The tips of every instrument labelled in each frame, for frames with several: ``{frame_key: (K, 2, 2)}``
+    and the issues met. COCO: each annotation of an image is one instrument; SurgPose: each arm (PSM1, PSM3) whose
+    two tips are labelled; CSV holds one instrument per frame. An instrument with a tip not labelled is left out
+    of its frame (its match could not be scored) and listed as an issue."""
+    path = Path(path)
+    fmt = _format_for(path, "auto")
+    per_frame: dict[str, list[np.ndarray]] = {}
+    issues: list[FrameIssue] = []
+
+    def add(frame: str, tips: np.ndarray, what: str) -> None:
+        per_frame.setdefault(frame_key(frame), [])
+        if np.isfinite(tips).all():
+            per_frame[frame_key(frame)].append(np.asarray(tips, np.float64).reshape(2, 2))
+        elif np.isfinite(tips).any():
+            issues.append(FrameIssue(str(path), frame, f"{what}: a tip is not labelled; left out"))
+
+    if fmt == "coco":
+        for img in read_coco(path):
+            per_frame.setdefault(frame_key(img.file_name), [])
+            for k, inst in enumerate(img.instances):
+                add(img.file_name, inst.tips, f"instrument {k + 1}")
+    elif fmt == "surgpose":
+        for arm in SURGPOSE_TIP_IDS:
+            kps = read_surgpose(path, arm, lenient=True)
+            issues += [i for i in kps.issues if "is missing" not in i.message]  # an arm not in view has no ids
+            for frame, tips in zip(kps.frames, kps.tips):
+                add(frame, tips, arm)
+    else:
+        kps = read_keypoints_csv(path, lenient)
+        issues += kps.issues
+        for frame, tips in zip(kps.frames, kps.tips):
+            add(frame, tips, "instrument")
+    return {k: np.array(v).reshape(-1, 2, 2) for k, v in per_frame.items()}, issues
+
+
 # ---------------------------------------------------------------------------------------------------- dispatch
 
 

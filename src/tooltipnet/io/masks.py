@@ -33,6 +33,9 @@ from tooltipnet.labels import PART_COLOURS, Part
 
 logger = logging.getLogger(__name__)
 
+#: Suffixes of the files the readers take as masks when a folder is given (what PIL opens, and NumPy arrays).
+MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg", ".webp", ".gif")
+
 ENCODINGS = ("auto", "indexed", "endovis", "colour", "palette")
 
 #: Suffixes of files whose pixels a lossy codec has blended; they get nearest-colour snapping by default.
@@ -485,6 +488,24 @@ def read_instance_map(path_or_array: str | Path | np.ndarray) -> np.ndarray:
     return pixels.astype(np.int32)
 
 
+def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
+    """Files as given, folders expanded to their mask files (sorted); an error names what is missing."""
+    files: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in MASK_SUFFIXES
+                           and not f.name.startswith("."))
+            if not found:
+                raise InputError(f"{p}: folder holds no mask files ({', '.join(MASK_SUFFIXES)})")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise InputError(f"{p}: no such mask file or folder")
+    return files
+
+
 def instance_map_path(instances: str | Path, mask: str | Path) -> Path:
     """The instance map of ``mask``: ``instances`` itself if it is a file, else the file in that folder with the
     mask's name, or with its stem and another suffix (a ``0001.png`` mask beside a ``0001.npy`` map)."""
@@ -508,5 +529,5 @@ def instance_map_path(instances: str | Path, mask: str | Path) -> Path:
 __all__: Sequence[str] = (
     "MaskRead", "Palette", "INDEXED", "ENDOVIS", "COLOUR", "ENCODINGS", "parse_palette", "palette_from_mapping",
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
-    "instance_map_path",
+    "instance_map_path", "collect_mask_files", "MASK_SUFFIXES",
 )

@@ -11,28 +11,9 @@ import cv2
 import numpy as np
 
 from tooltipnet.errors import InputError
+from tooltipnet.io.masks import collect_mask_files
 from tooltipnet.labels import TIP_COLOURS_PRED, colourize
 from tooltipnet.prediction import TipPrediction
-
-MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg", ".webp")
-
-
-def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
-    """Files as given, folders expanded to their mask files (sorted); an error names what is missing."""
-    files: list[Path] = []
-    for item in inputs:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(f for f in p.iterdir() if f.suffix.lower() in MASK_SUFFIXES)
-            if not found:
-                raise InputError(f"{p}: folder holds no mask files ({', '.join(MASK_SUFFIXES)})")
-            files += found
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise InputError(f"{p}: no such mask file or folder")
-    return files
-
 
 def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
     """The mask in part colours with the predicted tips marked: RGB ``(H, W, 3)`` uint8."""

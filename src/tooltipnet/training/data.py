@@ -33,12 +33,12 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomS
 
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
+from tooltipnet.io.masks import MASK_SUFFIXES
 from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
 from tooltipnet.models.gripper_frame import GripperFrame, image_fit_frame
 from tooltipnet.models.network import ModelConfig
 from tooltipnet.training.config import Config, DataConfig
 
-MASK_SUFFIXES = (".png", ".npy", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
 KEYPOINT_SUFFIXES = (".json", ".csv", ".yaml", ".yml")
 
 

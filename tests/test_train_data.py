@@ -204,3 +204,21 @@ def test_masks_with_hard_tips_are_drawn_more_often(tmp_path):
     assert plain.sample_weights is None and not isinstance(plain.train_dataloader().sampler, WeightedRandomSampler)
     with pytest.raises(InputError, match="hard_tip_weight"):
         load_config("configs/tiny.yaml", ["data.hard_tip_weight=0"])
+
+
+def test_images_of_several_instruments_are_left_out_of_training_with_a_warning(tmp_path, caplog):
+    from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
+
+    (tmp_path / "masks").mkdir()
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / "masks" / f"{k}.png"), np.zeros((32, 32), np.uint8))
+    one, other = TipInstance(np.array([[5.0, 6.0], [7.0, 8.0]])), TipInstance(np.array([[20.0, 21.0], [22.0, 23.0]]))
+    write_coco(tmp_path / "annotations.json", [AnnotatedImage("masks/0.png", 32, 32, [one], 0),
+                                               AnnotatedImage("masks/1.png", 32, 32, [one, other], 1)])
+    with caplog.at_level("WARNING", logger="tooltipnet.train"):
+        samples = load_samples(tmp_path, "all")
+    assert [s.path.name for s in samples] == ["0.png"]
+    assert "1 images hold several instruments" in caplog.text
+    write_coco(tmp_path / "annotations.json", [AnnotatedImage("masks/1.png", 32, 32, [one, other], 1)])
+    with pytest.raises(InputError, match="every image holds several instruments"):
+        load_samples(tmp_path, "all")

@@ -80,11 +80,21 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
     jaw_dir = folder / "jaws"
     has_jaws = jaw_dir.is_dir()
     out = []
+    several = 0
     for im in images:
         if not im.instances:
             continue
+        if len(im.instances) > 1:
+            several += 1  # the model takes one instrument per mask: its tips would be another's
+            continue
         jaws = jaw_dir / Path(im.file_name).name if has_jaws else None
         out.append(Sample(folder / im.file_name, im.tips.copy(), (im.width, im.height), "sim", jaws))
+    if several:
+        logging.getLogger("tooltipnet.train").warning(
+            "%s: %d images hold several instruments and are left out (training takes one instrument per mask)",
+            folder, several)
+        if not out:
+            raise InputError(f"{folder}: every image holds several instruments; training takes masks of one")
     return out
 
 
@@ -101,17 +111,26 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
         raise InputError(f"{folder}: expected one keypoint file (keypoints.json/.csv/.yaml), found "
                          f"{len(candidates)}")
     kps = read_keypoints(kp_path)
+    several: set[str] = set()
+    if kp_path.suffix.lower() == ".json":  # COCO may hold several instruments per image; the reader keeps the first
+        from tooltipnet.io.coco import read_coco
+
+        several = {frame_key(im.file_name) for im in read_coco(kp_path) if len(im.instances) > 1}
     mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
     masks = {frame_key(p.name): p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES}
     ids = _read_split(folder)
     out = []
     for i, name in enumerate(kps.frames):
         key = frame_key(name)
-        if key not in masks or not np.isfinite(kps.tips[i]).all():
+        if key not in masks or not np.isfinite(kps.tips[i]).all() or key in several:
             continue
         if ids is not None and split in ids and key.isdigit() and int(key) not in set(ids[split]):
             continue
         out.append(Sample(masks[key], kps.tips[i].copy(), kps.sizes[i] if kps.sizes else None, "real"))
+    if several:
+        logging.getLogger("tooltipnet.train").warning(
+            "%s: %d images hold several instruments and are left out (training takes one instrument per mask)",
+            kp_path, len(several))
     if ids is None and split != "train":
         return []
     if not out:

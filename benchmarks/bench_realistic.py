@@ -126,21 +126,11 @@ def _tooltipnet_detector(checkpoint: Path):
     return model.predict
 
 
-def _instance_map(pair, labels: np.ndarray) -> np.ndarray:
-    """The renderer's instance ids of ``pair`` carried onto ``labels`` (the same frame, perhaps flawed): each
-    labelled pixel takes the id of the nearest pixel the renderer gave an instrument."""
-    from scipy import ndimage
-
-    rendered = pair.instances.astype(np.int32)
-    _, (rows, cols) = ndimage.distance_transform_edt(rendered == 0, return_indices=True)
-    return np.where(labels > 0, rendered[rows, cols], 0)
-
-
 def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, independent: bool = False) -> dict:
     """Two instruments per frame vs the same instruments alone (same camera, same poses). The second pose is
     drawn again until the two bodies keep 2 mm apart (``sim.multi.instruments_clear``): independent random poses
     pass one instrument through the other, which no real view shows (``independent=True`` keeps them)."""
-    from tooltipnet.sim.multi import clear_pair_frames
+    from tooltipnet.sim.multi import carry_instance_ids, clear_pair_frames
 
     frames = clear_pair_frames(np.random.default_rng(seed), independent=independent)
     alone_hits, alone_pipeline_hits, pair_hits, cases, statuses, visible_flags = [], [], [], {}, {}, []
@@ -169,7 +159,8 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
         # The same frame with the instruments told apart by an instance map, as SAM 2 prompted once per
         # instrument gives them: the renderer's, and on flawed masks each labelled pixel given the id of the
         # nearest instrument pixel (the flaws move the outline, and a per-object mask follows it).
-        _, given_results = detect_instances(pair_labels, detector, instance_map=_instance_map(pair, pair_labels))
+        given_map = carry_instance_ids(pair.instances, pair_labels)
+        _, given_results = detect_instances(pair_labels, detector, instance_map=given_map)
         given = {r.instance_id - 1: r for r in given_results}
         for k in range(2):
             res = given.get(k)

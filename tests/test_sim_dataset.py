@@ -246,3 +246,39 @@ def test_no_gl_context_is_one_error_before_anything_is_written(tmp_path, monkeyp
         generate_dataset(tmp_path / "ds", DatasetSpec(num=3), workers=workers, show_progress=False)
     assert "apt-get install libegl1" in str(err.value)
     assert not (tmp_path / "ds").exists()
+
+
+@pytest.mark.parametrize("realistic", [False, True])
+def test_two_instrument_frames_carry_an_instance_map_and_one_annotation_each(tmp_path, realistic):
+    from tooltipnet.io.keypoints import read_instrument_tips
+    from tooltipnet.training.data import load_samples
+
+    out = tmp_path / "pairs"
+    spec = DatasetSpec(num=3, seed=4, realistic=realistic, instruments=2)
+    generate_dataset(out, spec, workers=1, show_progress=False)
+    images = read_coco(out / "annotations.json")
+    assert [[inst.track_id for inst in img.instances] for img in images] == [[1, 2]] * 3
+    for img in images:
+        labels = cv2.imread(str(out / img.file_name), cv2.IMREAD_UNCHANGED)
+        ids = cv2.imread(str(out / img.meta["instances_file"]), cv2.IMREAD_UNCHANGED)
+        assert set(np.unique(ids)) <= {0, 1, 2} and not ((ids > 0) & (labels == 0)).any()
+        assert np.array_equal(ids > 0, labels > 0)  # every labelled pixel is someone's, the flawed ones too
+        assert len(img.meta["instruments"]) == 2 and "camera" in img.meta
+        for inst in img.instances:  # each annotation's box is its own instrument's pixels
+            rows, cols = np.nonzero(ids == inst.track_id)
+            assert inst.bbox[0] == cols.min() - 0.5 and inst.area == rows.size
+    tips, _ = read_instrument_tips(out / "annotations.json")
+    assert all(t.shape == (2, 2, 2) for t in tips.values())
+    # The same spec resumes; one instrument per frame is another dataset; training refuses frames of two.
+    generate_dataset(out, spec, workers=1, show_progress=False)
+    with pytest.raises(InputError, match="instruments"):
+        generate_dataset(out, DatasetSpec(num=3, seed=4, realistic=realistic), workers=1, show_progress=False)
+    with pytest.raises(InputError, match="every image holds several instruments"):
+        load_samples(out, "all")
+
+
+def test_one_instrument_identity_has_no_instruments_key():
+    assert "instruments" not in DatasetSpec(num=3).identity("x")
+    assert DatasetSpec(num=3, instruments=2).identity("x")["instruments"] == 2
+    with pytest.raises(InputError, match="--instruments must be one of 1, 2"):
+        DatasetSpec(num=3, instruments=3)

@@ -20,6 +20,8 @@ def simulate(
                                               "(default: the built-in Large Needle Driver)."),
     scene_config: Optional[Path] = typer.Option(None, "--scene-config", help="YAML/JSON of pose-sampler knobs "
                                                 "(tooltipnet.sim.scene.SceneConfig fields; the rest keep defaults)."),
+    instruments: int = typer.Option(1, "--instruments", help="Instruments per frame: 1, or 2 (poses kept 2 mm "
+                                    "apart; also writes instances/ maps and one annotation per instrument)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Simulate part-level masks of the instrument with their true jaw tips (resumes an interrupted run)."""
@@ -28,10 +30,11 @@ def simulate(
 
     config = SceneConfig.from_file(scene_config) if scene_config is not None else SceneConfig()
     spec = DatasetSpec(num=num, seed=seed, realistic=realistic, config=config,
-                       instrument=str(instrument) if instrument is not None else None)
+                       instrument=str(instrument) if instrument is not None else None, instruments=instruments)
     path = generate_dataset(out, spec, workers=workers, overwrite=overwrite, show_progress=progress)
     n_train, n_test = split_sizes(num)
-    typer.echo(f"wrote {num} masks ({n_train} train / {n_test} test) to {out}; annotations: {path}")
+    typer.echo(f"wrote {num} masks ({n_train} train / {n_test} test) to {out}; annotations: {path}"
+               + (f"; instance maps: {out / 'instances'}" if instruments > 1 else ""))
 
 
 def show(

@@ -5,6 +5,11 @@ Sample ``i`` draws from ``numpy.random.default_rng([seed, i])`` (and its flaws, 
 Each sample is written as its two PNGs and then a small record ``records/000123.json``, all atomically; a sample
 with a record is complete and a rerun skips it. ``annotations.json`` and ``split.json`` are assembled from the
 records at the end, so their presence means the run finished.
+
+With ``instruments=2`` every frame holds two instruments (:func:`tooltipnet.sim.multi.clear_pair_frames`: poses
+that keep 2 mm apart, each showing its gripper and both tips when alone), ``instances/000123.png`` is their instance
+map (ids 1 and 2, carried onto the flawed outline with ``--realistic``) and each image has one COCO annotation per
+instrument, ``track_id`` its id. Such frames are for ``tooltipnet instruments --truth``; training leaves them out.
 """
 
 from __future__ import annotations
@@ -28,7 +33,9 @@ GENERATOR = "tooltipnet.sim/1"
 #: The paper's split: 8,092 training and 1,823 test masks out of 9,915.
 PAPER_TRAIN, PAPER_TOTAL = 8092, 9915
 #: Entries this module owns inside a dataset folder (the only ones ``--overwrite`` removes).
-OWNED_ENTRIES = ("dataset.json", "annotations.json", "split.json", "masks", "jaws", "records")
+OWNED_ENTRIES = ("dataset.json", "annotations.json", "split.json", "masks", "jaws", "records", "instances")
+#: How many instruments a simulated frame may hold.
+INSTRUMENT_COUNTS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -40,16 +47,20 @@ class DatasetSpec:
     realistic: bool = False
     instrument: str | None = None  # YAML path of a URDF instrument; None = the built-in LND
     config: SceneConfig = field(default_factory=SceneConfig)
+    instruments: int = 1  # per frame (INSTRUMENT_COUNTS)
 
     def __post_init__(self) -> None:
         if isinstance(self.num, bool) or not isinstance(self.num, (int, np.integer)) or self.num < 1:
             raise InputError(f"--num must be a positive whole number, got {self.num}")
         if self.seed < 0:
             raise InputError(f"--seed must be >= 0, got {self.seed}")
+        if self.instruments not in INSTRUMENT_COUNTS:
+            raise InputError(f"--instruments must be one of {', '.join(map(str, INSTRUMENT_COUNTS))}, "
+                             f"got {self.instruments}")
 
     def identity(self, instrument_fingerprint: str) -> dict:
         """What ``dataset.json`` records, as JSON reads it back (tuples become lists)."""
-        return json.loads(json.dumps({
+        identity = {
             "generator": GENERATOR,
             "num": int(self.num),
             "seed": int(self.seed),
@@ -57,7 +68,14 @@ class DatasetSpec:
             "instrument": self.instrument or "builtin:lnd",
             "instrument_fingerprint": instrument_fingerprint,
             "scene_config": self.config.to_dict(),
-        }))
+        }
+        if self.instruments != 1:  # one-instrument datasets written before the option keep their identity
+            identity["instruments"] = int(self.instruments)
+        return json.loads(json.dumps(identity))
+
+    @property
+    def folders(self) -> tuple[str, ...]:
+        return ("masks", "jaws", "records") + (("instances",) if self.instruments > 1 else ())
 
 
 def split_sizes(num: int) -> tuple[int, int]:
@@ -125,12 +143,69 @@ def instrument_bbox(labels: np.ndarray) -> tuple[list[float], int]:
             int(np.count_nonzero(labels)))
 
 
-def _write_sample(index: int) -> int:
+def _visibility(tips_inside, tips_occluded) -> list[int]:
     from tooltipnet.io.coco import V_HIDDEN, V_VISIBLE
+
+    return [V_VISIBLE if inside and not hidden else V_HIDDEN for inside, hidden in zip(tips_inside, tips_occluded)]
+
+
+def _tips_json(tips: np.ndarray) -> list[list[float]]:
+    return [[round(float(v), 6) for v in tip] for tip in tips]
+
+
+def _write_pair_sample(index: int) -> int:
+    from tooltipnet.sim.multi import carry_instance_ids, clear_pair_frames
+    from tooltipnet.sim.render import Scene
+    from tooltipnet.sim.scene import sample_metadata
+
+    out: Path = _WORKER["out"]
+    spec: DatasetSpec = _WORKER["spec"]
+    frame = next(clear_pair_frames(np.random.default_rng([spec.seed, index]), spec.config, _WORKER["renderer"],
+                                   instrument=_WORKER["instrument"]))
+    pair = frame.pair
+    labels, jaws, ids = pair.labels, pair.jaws, pair.instances
+    if spec.realistic:
+        from tooltipnet.sim.flaws import make_realistic
+
+        labels = np.ascontiguousarray(make_realistic(labels, np.random.default_rng([spec.seed, index, 1])),
+                                      dtype=np.uint8)
+        ids = carry_instance_ids(ids, labels)
+        jaws = np.where(labels == Part.GRIPPER, jaws, 0).astype(np.uint8)
+    name = _name(index)
+    write_bytes_atomic(out / "masks" / f"{name}.png", _encode_png(labels))
+    write_bytes_atomic(out / "jaws" / f"{name}.png", _encode_png(jaws))
+    write_bytes_atomic(out / "instances" / f"{name}.png", _encode_png(np.ascontiguousarray(ids, dtype=np.uint8)))
+    scene = Scene(frame.camera, frame.placed)
+    instances, instrument_meta = [], []
+    for k in range(len(frame.placed)):
+        bbox, area = instrument_bbox(np.where(ids == k + 1, labels, 0))
+        instances.append({"tips": _tips_json(pair.tips[k]), "track_id": k + 1, "bbox": bbox, "area": area,
+                          "visibility": _visibility(pair.tips_inside[k], pair.tips_occluded[k])})
+        meta = sample_metadata(scene, pair, k)
+        del meta["camera"]  # one camera for the frame
+        instrument_meta.append(meta)
+    record = {
+        "id": index,
+        "file_name": f"masks/{name}.png",
+        "jaws_file": f"jaws/{name}.png",
+        "instances_file": f"instances/{name}.png",
+        "width": int(labels.shape[1]),
+        "height": int(labels.shape[0]),
+        "instances": instances,
+        "meta": {"camera": frame.camera.to_dict(), "instruments": instrument_meta,
+                 "second_pose_redrawn": int(frame.redrawn)},
+    }
+    write_text_atomic(out / "records" / f"{name}.json", json.dumps(record, sort_keys=True))
+    return index
+
+
+def _write_sample(index: int) -> int:
     from tooltipnet.sim.scene import render_sample
 
     out: Path = _WORKER["out"]
     spec: DatasetSpec = _WORKER["spec"]
+    if spec.instruments > 1:
+        return _write_pair_sample(index)
     sample = render_sample(np.random.default_rng([spec.seed, index]), spec.config, _WORKER["instrument"],
                            _WORKER["renderer"])
     labels, jaws = sample.labels, sample.jaws
@@ -144,15 +219,14 @@ def _write_sample(index: int) -> int:
     write_bytes_atomic(out / "masks" / f"{name}.png", _encode_png(labels))
     write_bytes_atomic(out / "jaws" / f"{name}.png", _encode_png(jaws))
     bbox, area = instrument_bbox(labels)
-    visibility = [V_VISIBLE if inside and not hidden else V_HIDDEN
-                  for inside, hidden in zip(sample.tips_inside, sample.tips_occluded)]
+    visibility = _visibility(sample.tips_inside, sample.tips_occluded)
     record = {
         "id": index,
         "file_name": f"masks/{name}.png",
         "jaws_file": f"jaws/{name}.png",
         "width": int(labels.shape[1]),
         "height": int(labels.shape[0]),
-        "tips": [[round(float(v), 6) for v in tip] for tip in sample.tips],
+        "tips": _tips_json(sample.tips),
         "visibility": visibility,
         "bbox": bbox,
         "area": area,
@@ -176,7 +250,7 @@ def _check_writable(out: Path) -> None:
         raise InputError(f"{out}: cannot write there ({exc.strerror or exc})") from None
 
 
-def _prepare_folder(out: Path, identity: dict, overwrite: bool) -> None:
+def _prepare_folder(out: Path, identity: dict, overwrite: bool, folders: tuple[str, ...]) -> None:
     """Refuse a folder holding something else (unless ``overwrite``); afterwards ``out/dataset.json`` is ours."""
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
@@ -202,7 +276,7 @@ def _prepare_folder(out: Path, identity: dict, overwrite: bool) -> None:
                 shutil.rmtree(p)
             elif p.exists():
                 p.unlink()
-    for sub in ("masks", "jaws", "records"):
+    for sub in folders:
         (out / sub).mkdir(exist_ok=True)
         for leftover in (out / sub).glob(".*.partial*"):  # a killed run's unfinished temporary files
             leftover.unlink(missing_ok=True)
@@ -240,8 +314,14 @@ def _assemble(out: Path, spec: DatasetSpec) -> None:
     for i in range(spec.num):
         rec = json.loads((out / "records" / f"{_name(i)}.json").read_text())
         meta = dict(rec["meta"], jaws_file=rec["jaws_file"], split="test" if i in test_ids else "train")
-        inst = TipInstance(np.array(rec["tips"]), np.array(rec["visibility"]), bbox=rec["bbox"], area=rec["area"])
-        images.append(AnnotatedImage(rec["file_name"], rec["width"], rec["height"], [inst], image_id=i, meta=meta))
+        if "instances" in rec:
+            meta["instances_file"] = rec["instances_file"]
+            insts = [TipInstance(np.array(r["tips"]), np.array(r["visibility"]), bbox=r["bbox"], area=r["area"],
+                                 track_id=r["track_id"]) for r in rec["instances"]]
+        else:
+            insts = [TipInstance(np.array(rec["tips"]), np.array(rec["visibility"]), bbox=rec["bbox"],
+                                 area=rec["area"])]
+        images.append(AnnotatedImage(rec["file_name"], rec["width"], rec["height"], insts, image_id=i, meta=meta))
     write_text_atomic(out / "split.json", json.dumps(split))
     write_coco(out / "annotations.json", images)
 
@@ -268,7 +348,7 @@ def generate_dataset(out: str | Path, spec: DatasetSpec, workers: int = 2, overw
     else:
         create_context().release()
     identity = spec.identity(instrument.fingerprint)
-    _prepare_folder(out, identity, overwrite)
+    _prepare_folder(out, identity, overwrite, spec.folders)
 
     todo = _pending(out, spec.num)
     bar = None

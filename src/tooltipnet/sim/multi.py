@@ -243,12 +243,13 @@ class PairFrame:
     redrawn: int
 
 
-def clear_pair_frames(rng: np.random.Generator, config=None, renderer=None, independent: bool = False):
+def clear_pair_frames(rng: np.random.Generator, config=None, renderer=None, independent: bool = False,
+                      instrument=None):
     """Yield two-instrument frames without end: a camera, two poses from the one-instrument sampler, the second
     drawn again (up to 100 times, else a new camera) until the bodies keep 2 mm apart (:func:`instruments_clear`;
     ``independent=True`` keeps any pair), and only frames where each instrument, alone, shows a gripper and both
     tips on the image. The two-instrument benchmark and the mask-bound benchmark draw the same frames from the
-    same seed."""
+    same seed. ``instrument``: both are this one (default: the built-in LND)."""
     from tooltipnet.labels import Part
     from tooltipnet.sim.camera import sample_camera
     from tooltipnet.sim.render import Scene, default_renderer
@@ -259,13 +260,13 @@ def clear_pair_frames(rng: np.random.Generator, config=None, renderer=None, inde
     redrawn = 0
     while True:
         camera = sample_camera(rng, config.camera)
-        placed = [sample_placement(rng, camera, config, instance_id=k + 1) for k in range(2)]
+        placed = [sample_placement(rng, camera, config, instrument, instance_id=k + 1) for k in range(2)]
         if not independent:
             for _ in range(100):
                 if instruments_clear(placed[0], placed[1]):
                     break
                 redrawn += 1
-                placed[1] = sample_placement(rng, camera, config, instance_id=2)
+                placed[1] = sample_placement(rng, camera, config, instrument, instance_id=2)
             else:
                 continue  # no clear second pose in this camera: draw another camera
         pair = renderer.render(Scene(camera, placed))
@@ -273,3 +274,16 @@ def clear_pair_frames(rng: np.random.Generator, config=None, renderer=None, inde
         if all((a.labels == Part.GRIPPER).sum() >= config.min_gripper_pixels and a.tips_inside[0].all()
                for a in alone):
             yield PairFrame(camera, placed, pair, alone, redrawn)
+
+
+def carry_instance_ids(instances: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """A rendered instance map ``(H, W)`` carried onto ``labels`` of the same frame after flaws: each labelled
+    pixel takes the id of the nearest pixel the renderer gave an instrument (the flaws move the outline, and a
+    per-object mask, as SAM 2 prompted once per instrument gives it, follows the flawed outline)."""
+    from scipy import ndimage
+
+    rendered = np.asarray(instances)
+    if not rendered.any():
+        return np.zeros(labels.shape, rendered.dtype)
+    _, (rows, cols) = ndimage.distance_transform_edt(rendered == 0, return_indices=True)
+    return np.where(np.asarray(labels) > 0, rendered[rows, cols], 0).astype(rendered.dtype)

@@ -58,7 +58,7 @@ def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(
     assert all(r["instances"].endswith("000001.png") for r in data["instruments"])
     for record, truth in zip(data["instruments"], (over, under)):
         tips = np.array(record["tips"])
-        err = min(np.linalg.norm(tips - truth.tips, axis=1).max(), np.linalg.norm(tips[::-1] - truth.tips, axis=1).max())
+        err = min(np.linalg.norm(t - truth.tips, axis=1).max() for t in (tips, tips[::-1]))
         assert err < 10.0
     # A map missing for a mask, or one file for two masks: one line, before any mask is read.
     missing = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "masks" / "..")])

@@ -19,8 +19,9 @@ Each instrument gets a *case*, a status word of :mod:`tooltipnet.prediction`:
 
 Instances are numbered 1..K within a frame in the order their shaft enters the image, clockwise round the border
 from the top-left corner, so the same scene gives the same ids. Where the user knows which pixels are whose (SAM 2
-prompted once per instrument), :func:`split_by_instance_map` takes that map instead of guessing, and keeps its ids. Shapes: label maps ``(H, W)`` uint8 in
-:class:`tooltipnet.labels.Part`; points ``(x, y)`` in the project's pixel convention.
+prompted once per instrument), :func:`split_by_instance_map` takes that map instead of guessing, and keeps its ids.
+Shapes: label maps ``(H, W)`` uint8 in :class:`tooltipnet.labels.Part`; points ``(x, y)`` in the project's pixel
+convention.
 """
 
 from __future__ import annotations

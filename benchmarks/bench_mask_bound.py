@@ -70,6 +70,9 @@ def main() -> None:
         raise SystemExit(f"{args.dataset}: not a dataset of tooltipnet's simulator (no dataset.json); the bound "
                          f"needs the camera, pose and joints its annotations hold")
     spec = json.loads((args.dataset / "dataset.json").read_text())
+    if spec.get("instruments", 1) > 1:
+        raise SystemExit(f"{args.dataset}: two instruments per frame; this bound sweeps one (--pairs gives the "
+                         f"two-instrument bound on the benchmark's frames)")
     config = SceneConfig.from_dict(spec["scene_config"])
     made_with = spec.get("instrument")
     instrument = builtin_lnd() if made_with in (None, "builtin:lnd") else load_instrument(made_with)

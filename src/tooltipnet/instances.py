@@ -504,6 +504,13 @@ class _UnionFind:
         self.parent[self.find(i)] = self.find(j)
 
 
+def _case_of_parts(parts: set[int]) -> str:
+    """An instrument's case from the parts it shows (see the module docstring)."""
+    if Part.GRIPPER not in parts:
+        return SHAFT_ONLY if Part.WRIST not in parts else NO_GRIPPER
+    return NO_WRIST if Part.WRIST not in parts else OK
+
+
 def _checked_labels(labels: np.ndarray) -> np.ndarray:
     labels = np.asarray(labels)
     if labels.ndim != 2:
@@ -818,14 +825,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         inst_labels = np.where(mask, labels, 0).astype(np.uint8)
         entry = _entry_point(inst_labels, mask)
         note = "; ".join(notes.get(g, []))
-        if g in shared:
-            case = INSEPARABLE
-        elif Part.GRIPPER not in parts:
-            case = SHAFT_ONLY if Part.WRIST not in parts else NO_GRIPPER
-        elif Part.WRIST not in parts:
-            case = NO_WRIST
-        else:
-            case = OK
+        case = INSEPARABLE if g in shared else _case_of_parts(parts)
         instances.append(Instance(0, mask, inst_labels, entry, case, note))
     dropped += sum(p.area for p in pieces if p.owner < 0)
 
@@ -862,14 +862,8 @@ def split_by_instance_map(labels: np.ndarray, instance_map: np.ndarray) -> Insta
         mask = fg & (ids == instance_id)
         inst_labels = np.where(mask, labels, 0).astype(np.uint8)
         parts = set(np.unique(inst_labels).tolist()) - {0}
-        if Part.GRIPPER not in parts:
-            case = SHAFT_ONLY if Part.WRIST not in parts else NO_GRIPPER
-        elif Part.WRIST not in parts:
-            case = NO_WRIST
-        else:
-            case = OK
-        instances.append(Instance(int(instance_id), mask, inst_labels, _entry_point(inst_labels, mask), case,
-                                  "from the instance map"))
+        instances.append(Instance(int(instance_id), mask, inst_labels, _entry_point(inst_labels, mask),
+                                  _case_of_parts(parts), "from the instance map"))
     dropped = int((fg & (ids == 0)).sum())
     return InstanceSplit(instances, _frame_case(instances, labels), dropped)
 

@@ -60,6 +60,18 @@ def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(
         tips = np.array(record["tips"])
         err = min(np.linalg.norm(t - truth.tips, axis=1).max() for t in (tips, tips[::-1]))
         assert err < 10.0
+    # The picture: each instrument outlined, its tips marked in the predicted-tip colours.
+    shown = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "ids"), "--overlay",
+                                str(tmp_path / "over")])
+    assert shown.exit_code == 0, shown.output
+    picture = cv2.imread(str(tmp_path / "over" / "000001.png"))[:, :, ::-1]
+    assert picture.shape == (SIZE[1], SIZE[0], 3)
+    white = (picture == 255).all(axis=2)
+    assert white[ids == 2].sum() > 50 and white[ids == 5].sum() > 50 and white[ids == 0].sum() < 0.1 * white.sum()
+    from tooltipnet.labels import TIP_COLOURS_PRED
+
+    for colour in TIP_COLOURS_PRED:
+        assert (picture == colour).all(axis=2).sum() >= 2  # one mark per instrument
     # A map missing for a mask, or one file for two masks: one line, before any mask is read.
     missing = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "masks" / "..")])
     assert missing.exit_code == 2 and "no instance map for 000001.png" in missing.output

@@ -80,6 +80,8 @@ def instruments(
     truth: Optional[Path] = typer.Option(None, "--truth", help="True tips of every instrument (COCO .json with "
                                          "one annotation per instrument, SurgPose .yaml with PSM1 and PSM3, or "
                                          ".csv): score each true instrument against the one matched to it."),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help="Folder for one picture per mask: each "
+                                           "instrument outlined with its id, its tips marked."),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
@@ -100,6 +102,15 @@ def instruments(
     true_tips, truth_issues = read_instrument_tips(truth) if truth is not None else ({}, [])
     evaluation = InstrumentEvaluation() if truth is not None else None
     unscored = []
+    if overlay is not None:
+        import cv2
+
+        from tooltipnet.io.atomic import atomic_path
+        from tooltipnet.models.predict import draw_instances_overlay
+
+        if overlay.exists() and not overlay.is_dir():
+            raise InputError(f"--overlay {overlay}: exists and is not a folder")
+        overlay.mkdir(parents=True, exist_ok=True)
     detector, name = _detector(checkpoint)
     records = []
     for path in masks:
@@ -110,6 +121,9 @@ def instruments(
             typer.echo(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
         if not results:
             typer.echo(f"{path}: no instrument ({split.case})")
+        if overlay is not None:
+            with atomic_path(overlay / f"{path.stem}.png") as tmp:
+                cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
         matched: dict[int, object] = {}
         if evaluation is not None:
             if frame_key(path.name) in true_tips:

@@ -15,16 +15,42 @@ from tooltipnet.io.masks import collect_mask_files
 from tooltipnet.labels import TIP_COLOURS_PRED, colourize
 from tooltipnet.prediction import TipPrediction
 
-def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
-    """The mask in part colours with the predicted tips marked: RGB ``(H, W, 3)`` uint8."""
-    img = np.ascontiguousarray(colourize(labels))
-    radius = max(3, round(min(labels.shape) / 90))
-    for k, (x, y) in enumerate(prediction.tips):
+def _mark_tips(img: np.ndarray, tips: np.ndarray) -> None:
+    radius = max(3, round(min(img.shape[:2]) / 90))
+    for k, (x, y) in enumerate(tips):
         if not (np.isfinite(x) and np.isfinite(y)):
             continue
         centre = (int(round(x * 16)), int(round(y * 16)))  # 4 fractional bits: sub-pixel marks
         cv2.circle(img, centre, radius * 16, TIP_COLOURS_PRED[k], 1, cv2.LINE_AA, shift=4)
         cv2.circle(img, centre, 16, TIP_COLOURS_PRED[k], -1, cv2.LINE_AA, shift=4)
+
+
+def draw_overlay(labels: np.ndarray, prediction: TipPrediction) -> np.ndarray:
+    """The mask in part colours with the predicted tips marked: RGB ``(H, W, 3)`` uint8."""
+    img = np.ascontiguousarray(colourize(labels))
+    _mark_tips(img, prediction.tips)
+    return img
+
+
+def draw_instances_overlay(labels: np.ndarray, results: Sequence) -> np.ndarray:
+    """A frame of several instruments: the mask in part colours, each instrument's outline in white with its id
+    (and its status where it has no answer) at its centre, its tips marked. ``results``: the
+    :class:`tooltipnet.instances.InstanceResult` list of the frame. RGB ``(H, W, 3)`` uint8."""
+    img = np.ascontiguousarray(colourize(labels))
+    scale = max(0.4, min(labels.shape) / 800)
+    for result in results:
+        mask = result.instance.mask.astype(np.uint8)
+        outline = cv2.morphologyEx(mask, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        img[outline & (mask > 0)] = (255, 255, 255)
+        _mark_tips(img, result.prediction.tips)
+        rows, cols = np.nonzero(mask)
+        if rows.size == 0:
+            continue
+        # The label sits on the instrument's own pixel nearest its centroid (a bent one's centroid may be another's).
+        at = int(np.argmin((rows - rows.mean()) ** 2 + (cols - cols.mean()) ** 2))
+        text = f"{result.instance_id}" + ("" if result.prediction.answered else f" {result.status}")
+        cv2.putText(img, text, (int(cols[at]), int(rows[at])), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1,
+                    cv2.LINE_AA)
     return img
 
 

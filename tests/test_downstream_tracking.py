@@ -256,3 +256,48 @@ def test_cli_track_follows_the_instruments_of_instance_maps(tmp_path):
                                  str(tmp_path / "out2"), "--instances", str(tmp_path / "ids")])
     assert r.exit_code == 2 and "no instance map for frame_0003.png" in r.output
     assert not (tmp_path / "out2").exists()
+
+
+def test_instrument_association_keeps_ids_when_the_splitters_order_swaps():
+    from tooltipnet.downstream.tracking import InstrumentAssociation
+
+    def box(x0, y0):
+        m = np.zeros((60, 80), bool)
+        m[y0:y0 + 10, x0:x0 + 10] = True
+        return m
+
+    assoc = InstrumentAssociation(max_gap=2)
+    assert assoc.assign(0, [box(5, 5), box(50, 30)]) == [1, 2]
+    assert assoc.assign(1, [box(52, 31), box(7, 6)]) == [2, 1]  # listed the other way round: ids follow the masks
+    assert assoc.assign(2, [box(30, 45), box(8, 7)]) == [3, 1]  # a newcomer gets a new id; 2 is unseen
+    assert assoc.assign(5, [box(54, 32)]) == [4]  # 2 was last seen 4 frames ago, beyond max_gap: a new track
+
+
+def test_cli_track_split_follows_two_instruments_without_maps(tmp_path):
+    from tooltipnet.sim.multi import compose_instruments, drawn_instrument
+
+    (tmp_path / "masks").mkdir()
+    truths = []
+    for k in range(8):
+        left = drawn_instrument((320, 256), pivot=(110 + 2 * k, 150 - k), shaft_angle=-0.3, shaft_width=30,
+                                opening=0.5)
+        right = drawn_instrument((320, 256), pivot=(220 - k, 110 + k), shaft_angle=np.pi + 0.4, shaft_width=30,
+                                 opening=0.8)
+        cv2.imwrite(str(tmp_path / "masks" / f"frame_{k:04d}.png"), compose_instruments([left.labels, right.labels]))
+        truths.append((left.tips, right.tips))
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out-dir", str(out),
+                                 "--overlay", "none", "--split"])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader((out / "trajectory.csv").open()))
+    assert {row["instrument"] for row in rows} == {"1", "2"}
+    for track in ("1", "2"):
+        tips = np.full((8, 2, 2), np.nan)
+        for row in rows:
+            if row["instrument"] == track and row["x"] != "":
+                tips[int(row["frame"]), int(row["tip"]) - 1] = float(row["x"]), float(row["y"])
+        errors = [np.nanmedian(frame_rmse(tips, np.array([t[j] for t in truths]))) for j in (0, 1)]
+        assert min(errors) < 5.0  # each track stays on one instrument for the whole sequence
+    both = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--split", "--instances",
+                                    str(tmp_path / "masks"), "--out-dir", str(tmp_path / "o2")])
+    assert both.exit_code == 2 and "one way to tell the instruments apart" in both.output

@@ -178,6 +178,9 @@ def track_cmd(
     instances: Optional[Path] = typer.Option(None, "--instances", help="Folder of instance maps, one per mask "
                                              "under its name (grey ids, 0 = none; e.g. SAM 2's object ids): "
                                              "each id is tracked as one instrument."),
+    split: bool = typer.Option(False, "--split", help="Several instruments without instance maps: split each "
+                                                     "mask into instruments and link them from frame to frame by "
+                                                     "the overlap of their masks."),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -199,6 +202,8 @@ def track_cmd(
         check_file_order(sources)  # before any detector is loaded
     source = sources if len(sources) > 1 else sources[0]
     instance_maps = None
+    if split and instances is not None:
+        raise InputError("--split and --instances: give one way to tell the instruments apart")
     if instances is not None:
         from tooltipnet.io.masks import instance_map_path, read_instance_map
 
@@ -213,7 +218,7 @@ def track_cmd(
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
                                       accel_std, DEFAULT_GATE if gate else None, progress=True, total=total,
-                                      instance_maps=instance_maps)
+                                      instance_maps=instance_maps, split=split)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,

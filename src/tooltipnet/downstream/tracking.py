@@ -622,19 +622,58 @@ def _reorder(tips: np.ndarray, order: np.ndarray) -> np.ndarray:
     return out
 
 
+class InstrumentAssociation:
+    """Keeps the splitter's instruments apart through a video: each frame's instruments are matched to the tracks
+    of the frames before by the overlap of their masks, so an id stays with its instrument where the splitter's
+    own numbering (by where each shaft enters the image) would swap two. An instrument that overlaps no track's
+    last mask by ``min_iou`` starts a new track; a track unseen for ``max_gap`` frames is closed."""
+
+    def __init__(self, min_iou: float = 0.1, max_gap: int = 15):
+        self.min_iou, self.max_gap = min_iou, max_gap
+        self.last: dict[int, tuple[int, np.ndarray]] = {}  # track id -> (frame index last seen, its mask there)
+        self.next_id = 1
+
+    def assign(self, k: int, masks: Sequence[np.ndarray]) -> list[int]:
+        """Track ids for the instruments ``masks`` (each (H, W) bool) of frame index ``k``."""
+        from scipy.optimize import linear_sum_assignment
+
+        self.last = {t: (seen, m) for t, (seen, m) in self.last.items() if k - seen <= self.max_gap}
+        tracks = list(self.last)
+        iou = np.zeros((len(masks), len(tracks)))
+        for i, m in enumerate(masks):
+            for j, t in enumerate(tracks):
+                prev = self.last[t][1]
+                union = np.count_nonzero(m | prev) if prev.shape == m.shape else 0
+                iou[i, j] = np.count_nonzero(m & prev) / union if union else 0.0
+        ids = [0] * len(masks)
+        if iou.size:
+            for i, j in zip(*linear_sum_assignment(-iou)):
+                if iou[i, j] >= self.min_iou:
+                    ids[i] = tracks[j]
+        for i, m in enumerate(masks):
+            if not ids[i]:
+                ids[i], self.next_id = self.next_id, self.next_id + 1
+            self.last[ids[i]] = (k, m)
+        return ids
+
+
 def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector,
                  progress: bool = False, total: int | None = None,
-                 instance_maps: Iterable[np.ndarray] | None = None,
+                 instance_maps: Iterable[np.ndarray] | None = None, split: bool = False,
                  ) -> tuple[np.ndarray, dict[int, dict[str, list]], np.ndarray | None]:
     """Detect tips on each mask -> frame numbers (F,), per instrument ``{"tips", "confidence", "status"}`` lists
     of length F, and the first mask (for plots). With ``instance_maps`` (one (H, W) id map per frame, in the same
     order; e.g. SAM 2's object ids) each frame's instruments are the map's and each id is one track
-    (:func:`tooltipnet.instances.detect_instances`)."""
+    (:func:`tooltipnet.instances.detect_instances`). With ``split`` the splitter finds each frame's instruments
+    from the part labels and :class:`InstrumentAssociation` links them from frame to frame."""
     from tqdm import tqdm
 
     from tooltipnet.instances import detect_instances
 
+    if split and instance_maps is not None:
+        raise InputError("instance maps or the splitter: give one way to tell the instruments apart, not both")
     maps = iter(instance_maps) if instance_maps is not None else None
+    association = InstrumentAssociation() if split else None
     frames: list[int] = []
     per_instance: dict[int, dict[str, list]] = {}
     first_mask = None
@@ -645,7 +684,12 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         if first_mask is None:
             first_mask = labels
         frames.append(int(frame))
-        if maps is None:
+        if association is not None:
+            results = detect_instances(labels, detector)[1]
+            track_ids = association.assign(k, [r.instance.mask for r in results])
+            answers = [TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t)
+                       for r, t in zip(results, track_ids)]
+        elif maps is None:
             answers = as_predictions(detector(labels))
         else:
             instance_map = next(maps, None)
@@ -672,11 +716,12 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
 def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector, mode: str = "offline",
                 measurement_std: float | None = None, accel_std: float | None = None,
                 gate: float | None = None, progress: bool = False, total: int | None = None,
-                instance_maps: Iterable[np.ndarray] | None = None,
+                instance_maps: Iterable[np.ndarray] | None = None, split: bool = False,
                 ) -> tuple[list[Trajectory], np.ndarray | None]:
     """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask.
-    ``instance_maps``: which instrument each pixel is, one map per frame (:func:`run_detector`)."""
-    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps)
+    ``instance_maps``: which instrument each pixel is, one map per frame; ``split``: find the instruments with the
+    splitter and link them across frames (:func:`run_detector`)."""
+    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps, split)
     trajectories = []
     for instance_id in sorted(per_instance):
         e = per_instance[instance_id]

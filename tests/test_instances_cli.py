@@ -29,7 +29,7 @@ def test_instruments_prints_one_line_per_instrument_and_writes_json(tmp_path):
     empty = tmp_path / "empty.png"
     cv2.imwrite(str(empty), np.zeros((64, 64), np.uint8))
     out = tmp_path / "answers.json"
-    result = runner.invoke(app, ["instruments", str(mask), str(empty), "--json", str(out)])
+    result = runner.invoke(app, ["instruments", "--method", "svd", str(mask), str(empty), "--json", str(out)])
     assert result.exit_code == 0, result.output
     lines = [line for line in result.output.splitlines() if ": instrument " in line]
     assert len(lines) == 2 and "instrument 1" in lines[0] and "instrument 2" in lines[1]
@@ -49,9 +49,9 @@ def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(
     cv2.imwrite(str(tmp_path / "ids" / "000001.png"), ids)
     out = tmp_path / "answers.json"
     mask = str(tmp_path / "masks" / "000001.png")
-    alone = runner.invoke(app, ["instruments", mask])
+    alone = runner.invoke(app, ["instruments", "--method", "svd", mask])
     assert alone.exit_code == 0 and alone.output.count(": instrument ") == 1  # the splitter sees one blob
-    result = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "ids"), "--json", str(out)])
+    result = runner.invoke(app, ["instruments", "--method", "svd", mask, "--instances", str(tmp_path / "ids"), "--json", str(out)])
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert [(r["instance_id"], r["status"]) for r in data["instruments"]] == [(2, "ok"), (5, "ok")]
@@ -61,7 +61,7 @@ def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(
         err = min(np.linalg.norm(t - truth.tips, axis=1).max() for t in (tips, tips[::-1]))
         assert err < 10.0
     # The picture: each instrument outlined, its tips marked in the predicted-tip colours.
-    shown = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "ids"), "--overlay",
+    shown = runner.invoke(app, ["instruments", "--method", "svd", mask, "--instances", str(tmp_path / "ids"), "--overlay",
                                 str(tmp_path / "over")])
     assert shown.exit_code == 0, shown.output
     picture = cv2.imread(str(tmp_path / "over" / "000001.png"))[:, :, ::-1]
@@ -73,9 +73,9 @@ def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(
     for colour in TIP_COLOURS_PRED:
         assert (picture == colour).all(axis=2).sum() >= 2  # one mark per instrument
     # A map missing for a mask, or one file for two masks: one line, before any mask is read.
-    missing = runner.invoke(app, ["instruments", mask, "--instances", str(tmp_path / "masks" / "..")])
+    missing = runner.invoke(app, ["instruments", "--method", "svd", mask, "--instances", str(tmp_path / "masks" / "..")])
     assert missing.exit_code == 2 and "no instance map for 000001.png" in missing.output
-    two = runner.invoke(app, ["instruments", mask, mask, "--instances", str(tmp_path / "ids" / "000001.png")])
+    two = runner.invoke(app, ["instruments", "--method", "svd", mask, mask, "--instances", str(tmp_path / "ids" / "000001.png")])
     assert two.exit_code == 2 and "pass a folder" in two.output and "Traceback" not in two.output
 
 
@@ -102,7 +102,7 @@ def test_instruments_scores_every_true_instrument_against_surgpose_truth(tmp_pat
     scores = {}
     for label, extra in (("splitter", []), ("maps", ["--instances", str(tmp_path / "ids")])):
         out = tmp_path / f"{label}.json"
-        result = runner.invoke(app, ["instruments", str(tmp_path / "masks"), "--truth", str(truth), "--json",
+        result = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "masks"), "--truth", str(truth), "--json",
                                      str(out), *extra])
         assert result.exit_code == 0, result.output
         assert "4 true instruments in 2 masks" in result.output and "1 masks have no ground truth" in result.output
@@ -116,7 +116,7 @@ def test_instruments_scores_every_true_instrument_against_surgpose_truth(tmp_pat
 
 
 def test_instruments_bad_input_is_one_line(tmp_path):
-    result = runner.invoke(app, ["instruments", str(tmp_path / "missing.png")])
+    result = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "missing.png")])
     assert result.exit_code == 2
     assert result.output.strip().startswith("error:") and "missing.png" in result.output
     assert "Traceback" not in result.output
@@ -154,3 +154,16 @@ def test_calibrate_confidence_on_a_folder_of_masks_with_their_truth(tmp_path):
     assert np.all(np.diff(p) >= -1e-12) and np.all((p >= 0) & (p <= 1))  # a probability, monotone in the raw score
     both = runner.invoke(app, ["calibrate-confidence", "--masks", str(data / "masks"), "--dataset", str(data)])
     assert both.exit_code == 2 and "give --dataset DIR, or --masks DIR with --truth FILE" in both.output
+
+
+def test_instruments_runs_the_bundled_model_by_default(tmp_path):
+    from tooltipnet.demo import SAMPLES_DIR
+
+    mask = sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[0]
+    out = tmp_path / "a.json"
+    result = runner.invoke(app, ["instruments", str(mask), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    data = json.loads(out.read_text())
+    assert data["detector"] == "tooltipnet:bundled" and data["instruments"][0]["status"] == "ok"
+    bad = runner.invoke(app, ["instruments", str(mask), "--method", "svd", "--checkpoint", str(tmp_path)])
+    assert bad.exit_code == 2 and "goes with --method model" in bad.output

@@ -71,7 +71,8 @@ def flaws_sheet(
 def instruments(
     masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks (any encoding tooltipnet reads)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint: a .ckpt or an "
-                                              "exported folder (default: the SVD baseline)."),
+                                              "exported folder (default: the bundled model)."),
+    method: str = typer.Option("model", "--method", help="model (ToolTipNet) or svd (the baseline)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the answers as JSON here."),
     instances: Optional[Path] = typer.Option(None, "--instances", help="Instance maps that say which pixels are "
                                              "whose (e.g. SAM 2 prompted once per instrument): a folder holding "
@@ -95,6 +96,10 @@ def instruments(
     from tooltipnet.io.keypoints import frame_key, read_instrument_tips
     from tooltipnet.io.masks import collect_mask_files, instance_map_path, read_instance_map, read_mask
 
+    if method not in ("model", "svd"):
+        raise InputError(f"--method {method!r}: choose model or svd")
+    if method == "svd" and checkpoint is not None:
+        raise InputError("--checkpoint goes with --method model; the SVD baseline has no weights")
     masks = collect_mask_files(masks)
     if instances is not None and instances.is_file() and len(masks) != 1:
         raise InputError(f"--instances {instances} is one file but {len(masks)} masks were given: pass a folder")
@@ -111,7 +116,12 @@ def instruments(
         if overlay.exists() and not overlay.is_dir():
             raise InputError(f"--overlay {overlay}: exists and is not a folder")
         overlay.mkdir(parents=True, exist_ok=True)
-    detector, name = _detector(checkpoint)
+    if method == "model" and checkpoint is None:
+        from tooltipnet.models.detector import TipDetector
+
+        detector, name = TipDetector.pretrained().predict, "tooltipnet:bundled"
+    else:
+        detector, name = _detector(checkpoint)
     records = []
     for path in masks:
         labels = read_mask(path)

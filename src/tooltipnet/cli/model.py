@@ -84,8 +84,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"wrote {export_onnx(detector, out / ONNX_NAME)}")
         if int8:
             from tooltipnet.demo import SAMPLES_DIR
-            from tooltipnet.io.masks import read_mask
-            from tooltipnet.io.masks import collect_mask_files
+            from tooltipnet.io.masks import collect_mask_files, read_mask
 
             sources = calibration_masks or [SAMPLES_DIR / "clean" / "masks", SAMPLES_DIR / "flawed" / "masks"]
             masks = [read_mask(f) for f in collect_mask_files(sources)]

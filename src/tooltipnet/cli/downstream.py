@@ -201,6 +201,7 @@ def track_cmd(
     if len(sources) > 1:
         check_file_order(sources)  # before any detector is loaded
     source = sources if len(sources) > 1 else sources[0]
+    folder_files = list_mask_frames(source) if len(sources) == 1 and source.is_dir() else None
     instance_maps = None
     if split and instances is not None:
         raise InputError("--split and --instances: give one way to tell the instruments apart")
@@ -209,12 +210,11 @@ def track_cmd(
 
         if len(sources) == 1 and source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
             raise InputError(f"--instances: instance maps go with mask files, not a video ({source.name})")
-        mask_files = list(sources) if len(sources) > 1 else (list_mask_frames(source) if source.is_dir()
-                                                            else [source])
+        mask_files = folder_files if folder_files is not None else list(sources)
         map_files = [instance_map_path(instances, f) for f in mask_files]  # every map found before detecting
         instance_maps = (read_instance_map(f) for f in map_files)
     detector = load_detector(method, checkpoint)
-    total = len(sources) if len(sources) > 1 else (len(list_mask_frames(source)) if source.is_dir() else None)
+    total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
                                       accel_std, DEFAULT_GATE if gate else None, progress=True, total=total,

@@ -153,6 +153,24 @@ def _tips_json(tips: np.ndarray) -> list[list[float]]:
     return [[round(float(v), 6) for v in tip] for tip in tips]
 
 
+def _write_maps(index: int, labels: np.ndarray, jaws: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Write sample ``index``'s label and jaw maps as PNGs, with the flaws of ``--realistic`` (the jaw map stays
+    clean, cut to the flawed mask). Returns the labels as written and the record's fields naming the files."""
+    out: Path = _WORKER["out"]
+    spec: DatasetSpec = _WORKER["spec"]
+    if spec.realistic:
+        from tooltipnet.sim.flaws import make_realistic  # written by another area; only needed here
+
+        labels = np.ascontiguousarray(make_realistic(labels, np.random.default_rng([spec.seed, index, 1])),
+                                      dtype=np.uint8)
+        jaws = np.where(labels == Part.GRIPPER, jaws, 0).astype(np.uint8)
+    name = _name(index)
+    write_bytes_atomic(out / "masks" / f"{name}.png", _encode_png(labels))
+    write_bytes_atomic(out / "jaws" / f"{name}.png", _encode_png(jaws))
+    return labels, {"id": index, "file_name": f"masks/{name}.png", "jaws_file": f"jaws/{name}.png",
+                    "width": int(labels.shape[1]), "height": int(labels.shape[0])}
+
+
 def _write_pair_sample(index: int) -> int:
     from tooltipnet.sim.multi import carry_instance_ids, clear_pair_frames
     from tooltipnet.sim.render import Scene
@@ -163,17 +181,9 @@ def _write_pair_sample(index: int) -> int:
     frame = next(clear_pair_frames(np.random.default_rng([spec.seed, index]), spec.config, _WORKER["renderer"],
                                    instrument=_WORKER["instrument"]))
     pair = frame.pair
-    labels, jaws, ids = pair.labels, pair.jaws, pair.instances
-    if spec.realistic:
-        from tooltipnet.sim.flaws import make_realistic
-
-        labels = np.ascontiguousarray(make_realistic(labels, np.random.default_rng([spec.seed, index, 1])),
-                                      dtype=np.uint8)
-        ids = carry_instance_ids(ids, labels)
-        jaws = np.where(labels == Part.GRIPPER, jaws, 0).astype(np.uint8)
+    labels, record = _write_maps(index, pair.labels, pair.jaws)
+    ids = carry_instance_ids(pair.instances, labels) if spec.realistic else pair.instances
     name = _name(index)
-    write_bytes_atomic(out / "masks" / f"{name}.png", _encode_png(labels))
-    write_bytes_atomic(out / "jaws" / f"{name}.png", _encode_png(jaws))
     write_bytes_atomic(out / "instances" / f"{name}.png", _encode_png(np.ascontiguousarray(ids, dtype=np.uint8)))
     scene = Scene(frame.camera, frame.placed)
     instances, instrument_meta = [], []
@@ -184,17 +194,9 @@ def _write_pair_sample(index: int) -> int:
         meta = sample_metadata(scene, pair, k)
         del meta["camera"]  # one camera for the frame
         instrument_meta.append(meta)
-    record = {
-        "id": index,
-        "file_name": f"masks/{name}.png",
-        "jaws_file": f"jaws/{name}.png",
-        "instances_file": f"instances/{name}.png",
-        "width": int(labels.shape[1]),
-        "height": int(labels.shape[0]),
-        "instances": instances,
-        "meta": {"camera": frame.camera.to_dict(), "instruments": instrument_meta,
-                 "second_pose_redrawn": int(frame.redrawn)},
-    }
+    record.update(instances_file=f"instances/{name}.png", instances=instances,
+                  meta={"camera": frame.camera.to_dict(), "instruments": instrument_meta,
+                        "second_pose_redrawn": int(frame.redrawn)})
     write_text_atomic(out / "records" / f"{name}.json", json.dumps(record, sort_keys=True))
     return index
 
@@ -208,31 +210,11 @@ def _write_sample(index: int) -> int:
         return _write_pair_sample(index)
     sample = render_sample(np.random.default_rng([spec.seed, index]), spec.config, _WORKER["instrument"],
                            _WORKER["renderer"])
-    labels, jaws = sample.labels, sample.jaws
-    if spec.realistic:
-        from tooltipnet.sim.flaws import make_realistic  # written by another area; only needed here
-
-        labels = np.ascontiguousarray(make_realistic(labels, np.random.default_rng([spec.seed, index, 1])),
-                                      dtype=np.uint8)
-        jaws = np.where(labels == Part.GRIPPER, jaws, 0).astype(np.uint8)  # the jaw map stays clean, cut to the mask
-    name = _name(index)
-    write_bytes_atomic(out / "masks" / f"{name}.png", _encode_png(labels))
-    write_bytes_atomic(out / "jaws" / f"{name}.png", _encode_png(jaws))
+    labels, record = _write_maps(index, sample.labels, sample.jaws)
     bbox, area = instrument_bbox(labels)
-    visibility = _visibility(sample.tips_inside, sample.tips_occluded)
-    record = {
-        "id": index,
-        "file_name": f"masks/{name}.png",
-        "jaws_file": f"jaws/{name}.png",
-        "width": int(labels.shape[1]),
-        "height": int(labels.shape[0]),
-        "tips": _tips_json(sample.tips),
-        "visibility": visibility,
-        "bbox": bbox,
-        "area": area,
-        "meta": sample.meta,
-    }
-    write_text_atomic(out / "records" / f"{name}.json", json.dumps(record, sort_keys=True))
+    record.update(tips=_tips_json(sample.tips), visibility=_visibility(sample.tips_inside, sample.tips_occluded),
+                  bbox=bbox, area=area, meta=sample.meta)
+    write_text_atomic(out / "records" / f"{_name(index)}.json", json.dumps(record, sort_keys=True))
     return index
 
 

@@ -298,6 +298,12 @@ def test_cli_track_split_follows_two_instruments_without_maps(tmp_path):
                 tips[int(row["frame"]), int(row["tip"]) - 1] = float(row["x"]), float(row["y"])
         errors = [np.nanmedian(frame_rmse(tips, np.array([t[j] for t in truths]))) for j in (0, 1)]
         assert min(errors) < 5.0  # each track stays on one instrument for the whole sequence
+    assert "several instruments" not in r.output
+    # Without --split one track follows whichever instrument the detector answers for, and a warning says so.
+    one = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out-dir",
+                                   str(tmp_path / "o1"), "--overlay", "none"])
+    assert one.exit_code == 0, one.output
+    assert "warning: 8 of 8 frames look as if they hold several instruments" in one.output and "--split" in one.output
     both = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--split", "--instances",
                                     str(tmp_path / "masks"), "--out-dir", str(tmp_path / "o2")])
     assert both.exit_code == 2 and "one way to tell the instruments apart" in both.output

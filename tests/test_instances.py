@@ -18,6 +18,7 @@ from tooltipnet.instances import (
     FRAME_SEPARATE,
     FRAME_SINGLE,
     detect_instances,
+    looks_like_several_instruments,
     match_instances,
     split_by_instance_map,
     split_instruments,
@@ -70,6 +71,24 @@ def test_specks_are_dropped_not_counted_as_instruments():
     labels[200:206, 256:262] = Part.GRIPPER
     split = split_instruments(labels)
     assert len(split.instances) == 1 and split.dropped_px == 16 + 9 + 72
+
+
+def test_several_instruments_are_told_from_one_whose_gripper_falls_apart(rendered_pair):
+    left = drawn_instrument(SIZE, pivot=(110, 150), shaft_angle=-0.3, shaft_width=30, opening=0.5)
+    right = drawn_instrument(SIZE, pivot=(220, 110), shaft_angle=np.pi + 0.4, shaft_width=30, opening=0.8)
+    assert looks_like_several_instruments(compose_instruments([left.labels, right.labels]))
+    assert looks_like_several_instruments(rendered_pair.labels)
+    assert not looks_like_several_instruments(left.labels)
+    # One instrument whose open jaws a flaw cuts into two gripper pieces is still one instrument.
+    cut = left.labels.copy()
+    jaws = np.argwhere(cut == Part.GRIPPER)
+    centre = jaws.mean(axis=0)
+    axis = np.linalg.svd(jaws - centre, full_matrices=False)[2][0]
+    across = np.abs((jaws - centre) @ np.array([-axis[1], axis[0]])) < 2.5
+    cut[tuple(jaws[across].T)] = 0
+    assert cv2.connectedComponents((cut == Part.GRIPPER).astype(np.uint8))[0] - 1 >= 2
+    assert not looks_like_several_instruments(cut)
+    assert not looks_like_several_instruments(np.zeros((40, 40), np.uint8))
 
 
 def test_two_separate_drawn_instruments_get_their_own_tips_and_stable_ids():

@@ -167,3 +167,20 @@ def test_instruments_runs_the_bundled_model_by_default(tmp_path):
     assert data["detector"] == "tooltipnet:bundled" and data["instruments"][0]["status"] == "ok"
     bad = runner.invoke(app, ["instruments", str(mask), "--method", "svd", "--checkpoint", str(tmp_path)])
     assert bad.exit_code == 2 and "goes with --method model" in bad.output
+
+
+def test_predict_warns_in_one_line_when_masks_hold_several_instruments(tmp_path):
+    from tooltipnet.demo import SAMPLES_DIR
+
+    (tmp_path / "m").mkdir()
+    _two_instrument_png(tmp_path / "m" / "pair.png")
+    singles = sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[:2]
+    for mask in singles:
+        (tmp_path / "m" / mask.name).write_bytes(mask.read_bytes())
+    result = runner.invoke(app, ["predict", str(tmp_path / "m"), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    warned = [line for line in result.output.splitlines() if "several instruments" in line]
+    assert len(warned) == 1 and warned[0].startswith("warning: 1 of 3 masks") and "(pair.png)" in warned[0]
+    assert "tooltipnet instruments" in warned[0] and "3 of 3 masks answered" in result.output
+    alone = runner.invoke(app, ["predict", *map(str, singles), "--out", str(tmp_path / "o2"), "--no-progress"])
+    assert alone.exit_code == 0 and "several instruments" not in alone.output

@@ -970,6 +970,29 @@ def detect_instance(instance: Instance, detector: Detector, border_margin_px: fl
     return InstanceResult(instance, prediction, instance.note)
 
 
+def looks_like_several_instruments(labels: np.ndarray) -> bool:
+    """Whether a frame ``(H, W)`` seems to hold two or more instruments with a gripper each: a cheap check for the
+    one-instrument commands, which would otherwise answer for one of them, or for neither, without a word.
+
+    Only frames whose gripper label falls into two sizeable pieces (the second at least a fifth of the first and 50
+    px) pay for the splitter (about 20 ms; the rest about 0.3 ms), which must then find two instruments that each
+    hold a gripper. The check is there to warn, so it trades recall for speed: on 300 masks each
+    (``docs/benchmarks.md``, "Several instruments given to a one-instrument command") it flags none of the
+    simulated single instruments and 4 of the flawed ones, and about 70 % of the two-instrument frames whose
+    grippers the splitter finds (168 of 246 clean, 164 of 239 flawed); a looser piece test would flag 95 % for
+    four times the cost on flawed single masks."""
+    labels = _checked_labels(labels)
+    # connectedComponents and a bincount: a tenth of the time connectedComponentsWithStats takes here (0.3 ms).
+    count, pieces = cv2.connectedComponents((labels == Part.GRIPPER).astype(np.uint8), connectivity=8)
+    if count < 3:  # background and at most one piece
+        return False
+    areas = np.sort(np.bincount(pieces.ravel(), minlength=count)[1:])[::-1]
+    if areas[1] < max(50, 0.2 * areas[0]):
+        return False
+    split = split_instruments(labels)
+    return sum(Part.GRIPPER in inst.parts for inst in split.instances) >= 2
+
+
 def detect_instances(labels: np.ndarray, detector: Detector, config: SplitConfig | None = None,
                      instance_map: np.ndarray | None = None) -> tuple[InstanceSplit, list[InstanceResult]]:
     """Split ``labels`` ``(H, W)`` into instruments and detect each one's tips: the split and one result per

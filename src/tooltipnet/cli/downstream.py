@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -216,9 +217,13 @@ def track_cmd(
     detector = load_detector(method, checkpoint)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
-    trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing, measurement_std,
-                                      accel_std, DEFAULT_GATE if gate else None, progress=True, total=total,
-                                      instance_maps=instance_maps, split=split)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing,
+                                          measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
+                                          total=total, instance_maps=instance_maps, split=split)
+    for w in caught:  # one line each, as the other commands print theirs
+        typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,

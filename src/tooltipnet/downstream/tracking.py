@@ -23,6 +23,7 @@ strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with i
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -668,7 +669,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
     from the part labels and :class:`InstrumentAssociation` links them from frame to frame."""
     from tqdm import tqdm
 
-    from tooltipnet.instances import detect_instances
+    from tooltipnet.instances import detect_instances, looks_like_several_instruments
 
     if split and instance_maps is not None:
         raise InputError("instance maps or the splitter: give one way to tell the instruments apart, not both")
@@ -677,6 +678,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
     frames: list[int] = []
     per_instance: dict[int, dict[str, list]] = {}
     first_mask = None
+    several: list[int] = []  # one-instrument mode: frames that seem to hold more
     for k, (frame, labels) in enumerate(tqdm(frames_and_masks, desc="detect", unit="frame", total=total,
                                              disable=not progress)):
         if frames and frame <= frames[-1]:
@@ -690,6 +692,8 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
             answers = [TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t)
                        for r, t in zip(results, track_ids)]
         elif maps is None:
+            if looks_like_several_instruments(labels):
+                several.append(int(frame))
             answers = as_predictions(detector(labels))
         else:
             instance_map = next(maps, None)
@@ -710,6 +714,11 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
                 entry["status"].append("not_seen")
     if not frames:
         raise InputError("no frames to track")
+    if several:
+        shown = ", ".join(map(str, several[:5])) + (", ..." if len(several) > 5 else "")
+        warnings.warn(f"{len(several)} of {len(frames)} frames look as if they hold several instruments (frames "
+                      f"{shown}); one track follows whichever the detector answers for: track them apart with "
+                      f"--split or --instances", UserWarning, stacklevel=2)
     return np.array(frames), per_instance, first_mask
 
 

@@ -96,16 +96,21 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     predictions: list[TipPrediction] = []
     sizes: list[tuple[int, int]] = []
     warnings: list[str] = []
+    several: list[str] = []  # masks that seem to hold several instruments: one warning line for all
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
     try:
         _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings,
-                     bar)
+                     several, bar)
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
     frames = [str(f) for f in files]
     kps = keypoints_from_predictions(frames, predictions, sizes=sizes)
     write_keypoints(out / "predictions.csv", kps)
     write_keypoints(out / "predictions.json", kps)
+    if several:
+        names = ", ".join(several[:3]) + (", ..." if len(several) > 3 else "")
+        warnings.append(f"{len(several)} of {len(files)} masks look as if they hold several instruments ({names}); "
+                        f"predict answers for one instrument per mask: run 'tooltipnet instruments' on them")
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     answered = sum(p.answered for p in predictions)
@@ -114,7 +119,9 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                                              else ""))
 
 
-def _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings, bar):
+def _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings,
+                 several, bar):
+    from tooltipnet.instances import looks_like_several_instruments
     from tooltipnet.io.atomic import atomic_path
     from tooltipnet.io.masks import read_mask
     from tooltipnet.models.detector import check_labels, no_answer_status
@@ -124,6 +131,8 @@ def _run_batches(files, batch_size, mask_encoding, strict, detector, out, overla
         masks = []
         for f in chunk:
             labels = check_labels(read_mask(f, mask_encoding), str(f))
+            if looks_like_several_instruments(labels):
+                several.append(f.name)
             status = no_answer_status(labels)
             if status is not None:
                 if strict:

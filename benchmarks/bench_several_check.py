@@ -1,0 +1,40 @@
+"""How often the one-instrument commands' check (:func:`tooltipnet.instances.looks_like_several_instruments`) flags
+a frame as holding several instruments, and what it costs per mask.
+
+    python benchmarks/bench_several_check.py DATASET [DATASET ...] [--num 300]
+
+For each dataset folder (``masks/`` of ``tooltipnet simulate``, one- or two-instrument) it reads the first ``--num``
+masks by name and prints, as a Markdown row: the masks flagged, those whose full split
+(:func:`tooltipnet.instances.split_instruments`) finds two or more instruments holding a gripper (what the check
+can at best flag), and the check's mean milliseconds per mask.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from tooltipnet.instances import looks_like_several_instruments, split_instruments
+from tooltipnet.io.masks import collect_mask_files, read_mask
+from tooltipnet.labels import Part
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="+", type=Path)
+    parser.add_argument("--num", type=int, default=300)
+    args = parser.parse_args()
+    print("| dataset | masks | flagged | split finds 2+ grippers | check ms/mask |")
+    print("|---|---:|---:|---:|---:|")
+    for folder in args.datasets:
+        masks = [read_mask(f) for f in collect_mask_files([folder / "masks"])[:args.num]]
+        t0 = time.perf_counter()
+        flagged = sum(looks_like_several_instruments(m) for m in masks)
+        ms = (time.perf_counter() - t0) / len(masks) * 1e3
+        several = sum(sum(Part.GRIPPER in inst.parts for inst in split_instruments(m).instances) >= 2 for m in masks)
+        print(f"| {folder.name} | {len(masks)} | {flagged} | {several} | {ms:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

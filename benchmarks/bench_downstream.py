@@ -9,6 +9,9 @@ noisy oracle (truth + N(0, sigma) px per coordinate, the two tips handed back in
 of frames without answer), the SVD baseline on the rendered masks, and ToolTipNet where a checkpoint is given.
 Frames count where both true tips are on the image. RMSE "best" pairs the tips per frame (the metric of the
 paper); "identity" fixes one pairing for the whole sequence, so a jaw swap costs what it should.
+Two instruments in one video (``--pair-sequences``; ToolTipNet is the bundled model unless ``--checkpoint`` says):
+each instrument's following track, told apart by instance maps or by the splitter, against the same instrument
+tracked alone (``bench_pair_tracking``).
 Stereo: pairs from ``tooltipnet.sim.stereo`` (4.5 mm baseline unless told), true tips plus N(0, sigma) px in each
 view, triangulated by ``tooltipnet.downstream.stereo``.
 """
@@ -119,6 +122,62 @@ def bench_tracking(args, figures: Path | None) -> None:
                  "offline": "offline (Kalman + RTS)"}[mode]
         print(f"| {name} | {label} | {np.nanmean(best):.2f} | {np.nanmean(ident):.2f} | {int(np.sum(e['swaps']))} "
               f"| {int(np.sum(e['flips']))} | {len(e['swaps'])} | {np.mean(e['coverage']):.3f} |")
+
+
+def bench_pair_tracking(args, figures: Path | None) -> None:
+    """Two instruments in one video (``tooltipnet.sim.sequences.render_pair_sequence``): each tracked through the
+    instance maps (``track --instances``), through the splitter linked by mask overlap (``track --split``), and
+    alone in its own rendering of the same motion (the one-instrument figure the pair is held to). Scored by
+    ``tooltipnet.downstream.tracking.score_instrument_tracks``: the track that follows each instrument most,
+    its accuracy over the frames with both of that instrument's tips on the image (a frame another track holds
+    is a miss), and how often the following track changes."""
+    from tooltipnet.baseline.svd import detect_tips_svd
+    from tooltipnet.downstream.tracking import score_instrument_tracks, track_masks
+    from tooltipnet.models.detector import TipDetector
+    from tooltipnet.sim.sequences import render_pair_sequence
+
+    rng = np.random.default_rng(args.seed + 7)
+    camera = default_camera(640, 512, 800.0)
+    config = SequenceConfig(n_frames=args.frames)
+    model = TipDetector.pretrained() if args.checkpoint is None else TipDetector.from_checkpoint(args.checkpoint)
+    detectors = {"tooltipnet": model.predict, "svd": detect_tips_svd}
+    rows: dict[tuple[str, str], list] = {}
+    t0 = time.perf_counter()
+    for s in range(args.pair_sequences):
+        seq = render_pair_sequence(rng, config, camera=camera)
+        valid = seq.tips_inside.all(axis=2)
+        for name, det in detectors.items():
+            for how in ("instance maps", "splitter"):
+                tracks, _ = track_masks(seq.frames(), det, "offline", split=how == "splitter",
+                                        instance_maps=seq.instances if how == "instance maps" else None)
+                rows.setdefault((name, how), []).append((score_instrument_tracks(tracks, seq.tips, valid),
+                                                         len(tracks)))
+                if figures is not None and s == 0 and name == "tooltipnet":
+                    slug = "maps" if how == "instance maps" else "split"
+                    plot_trajectories(figures / f"bench-downstream-pair-{slug}.png", tracks, seq.labels[0],
+                                      title=f"two instruments, sequence 0, tracked with the {how} "
+                                            "(one colour pair per track)")
+            for i, alone in enumerate(seq.alone):
+                tracks, _ = track_masks(alone.frames(), det, "offline")
+                rows.setdefault((name, "alone"), []).append(
+                    (score_instrument_tracks(tracks, alone.tips[:, None], valid[:, i:i + 1]), len(tracks)))
+        overlap = int(((seq.alone[0].labels > 0) & (seq.alone[1].labels > 0)).any(axis=(1, 2)).sum())
+        print(f"pair sequence {s}: {len(seq)} frames, the instruments overlap in {overlap}; both tips on the "
+              f"image: instrument 1 in "
+              f"{int(valid[:, 0].sum())}, instrument 2 in {int(valid[:, 1].sum())} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"\n{args.pair_sequences} two-instrument sequences of {args.frames} frames, offline smoothing")
+    print("| detector | instruments told apart by | instrument-frames | accuracy of the following track | "
+          "frames it follows | track changes | tracks per sequence |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for (name, how), entries in rows.items():
+        scores = [sc for per_seq, _ in entries for sc in per_seq]
+        frames = sum(sc.frames for sc in scores)
+        acc = sum(sc.accuracy * sc.frames for sc in scores) / max(frames, 1)
+        followed = sum(sc.followed * sc.frames for sc in scores) / max(frames, 1)
+        changes = sum(sc.switches for sc in scores)
+        n_tracks = np.mean([n for _, n in entries]) * (2 if how == "alone" else 1)
+        print(f"| {name} | {how} | {frames} | {acc:.3f} | {followed:.3f} | {changes} | {n_tracks:.1f} |")
 
 
 def bench_stereo(args, figures: Path | None) -> None:
@@ -280,6 +339,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=90)
     parser.add_argument("--oracle-sigma", type=float, nargs="+", default=[2.0, 5.0])
     parser.add_argument("--noise-seeds", type=int, default=5, help="oracle noise draws per sequence")
+    parser.add_argument("--pair-sequences", type=int, default=4, help="two-instrument sequences")
     parser.add_argument("--pairs", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=20, help="noise draws per stereo pair")
     parser.add_argument("--pixel-sigma", type=float, nargs="+", default=[0.0, 0.25, 0.5, 1.0, 2.0, 4.0])
@@ -287,13 +347,15 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint to add as a detector")
     parser.add_argument("--figures", type=Path, default=None, help="folder for the PNG figures")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "stereo", "stereo-noise", "registration", "pipeline"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "pair-tracking", "stereo", "stereo-noise", "registration", "pipeline"])
     args = parser.parse_args()
     if args.figures is not None:
         args.figures.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     if "tracking" not in args.skip:
         bench_tracking(args, args.figures)
+    if "pair-tracking" not in args.skip:
+        bench_pair_tracking(args, args.figures)
     if "stereo" not in args.skip:
         if "stereo-noise" not in args.skip:
             bench_stereo(args, args.figures)

@@ -127,3 +127,91 @@ def test_cli_simulate_sequence_bad_size():
 
     r = CliRunner().invoke(app, ["simulate-sequence", "/tmp/never-written", "--size", "640by512"])
     assert r.exit_code == 2 and "--size '640by512': write it as WxH" in r.output
+
+
+@pytest.fixture(scope="module")
+def pair_sequence():
+    from tooltipnet.sim.sequences import render_pair_sequence
+
+    return render_pair_sequence(np.random.default_rng(0), SequenceConfig(n_frames=12),
+                                camera=default_camera(320, 256, 400))
+
+
+def test_pair_sequence_moves_two_instruments_as_each_moves_alone(pair_sequence):
+    seq = pair_sequence
+    assert seq.labels.shape == seq.instances.shape == (12, 256, 320) and seq.tips.shape == (12, 2, 2, 2)
+    np.testing.assert_array_equal(seq.instances > 0, seq.labels > 0)
+    for i in range(2):
+        alone = seq.alone[i]
+        np.testing.assert_allclose(alone.tips, seq.tips[:, i])  # the same motion, rendered without the other
+        own = seq.instances == i + 1
+        assert own.any(axis=(1, 2)).all()
+        assert not (own & (alone.labels == 0)).any()  # the other instrument can only hide pixels, never add them
+        np.testing.assert_array_equal(seq.labels[own], alone.labels[own])
+    # In this seed the first instrument passes behind the second: hundreds of its pixels are hidden.
+    hidden = (seq.alone[0].labels > 0).sum(axis=(1, 2)) - (seq.instances == 1).sum(axis=(1, 2))
+    assert hidden.max() > 500
+
+
+def test_write_pair_sequence_is_read_back_by_the_instance_and_surgpose_readers(tmp_path, pair_sequence):
+    from tooltipnet.io.keypoints import read_instrument_tips, read_surgpose
+    from tooltipnet.io.masks import read_instance_map, read_mask
+    from tooltipnet.sim.sequences import write_pair_sequence
+
+    seq = pair_sequence
+    out = write_pair_sequence(tmp_path / "pair", seq)
+    np.testing.assert_array_equal(read_mask(out / "masks" / "000005.png"), seq.labels[5])
+    np.testing.assert_array_equal(read_instance_map(out / "instances" / "000005.png"), seq.instances[5])
+    for i, arm in enumerate(("PSM1", "PSM3")):
+        kps = read_surgpose(out / "keypoints.yaml", arm, lenient=True)
+        inside = seq.tips_inside[:, i]
+        np.testing.assert_allclose(kps.tips[inside], seq.tips[:, i][inside], atol=1e-6)
+        assert np.isnan(kps.tips[~inside]).all()
+    per_frame, _ = read_instrument_tips(out / "keypoints.yaml")
+    both = seq.tips_inside.all(axis=(1, 2))
+    assert all(len(per_frame[str(k)]) == 2 for k in np.flatnonzero(both))
+    assert len((out / "ground_truth.csv").read_text().splitlines()) == 1 + 12 * 4
+
+
+def test_instrument_tracks_are_scored_per_instrument_and_a_takeover_is_a_miss():
+    from tooltipnet.downstream.tracking import score_instrument_tracks, track_detections
+
+    frames = np.arange(20)
+    x = 100.0 + 2 * frames
+    a = np.stack([np.stack([x, np.full(20, 100.0)], -1), np.stack([x + 20, np.full(20, 110.0)], -1)], 1)
+    b = a + np.array([0.0, 200.0])
+    truth = np.stack([a, b], axis=1)  # (F, 2 instruments, 2 tips, 2)
+    follow = [track_detections(frames, a, mode="none", instance_id=4), track_detections(frames, b, mode="none",
+                                                                                         instance_id=9)]
+    scores = score_instrument_tracks(follow, truth)
+    assert [(s.track_id, s.accuracy, s.followed, s.switches) for s in scores] == [(4, 1.0, 1.0, 0), (9, 1.0, 1.0, 0)]
+    # From frame 10 on the two tracks trade instruments: each keeps half of the frames of the one it started on.
+    first = np.where((frames < 10)[:, None, None], a, b)
+    second = np.where((frames < 10)[:, None, None], b, a)
+    traded = [track_detections(frames, first, mode="none", instance_id=1),
+              track_detections(frames, second, mode="none", instance_id=2)]
+    for s in score_instrument_tracks(traded, truth):
+        assert s.accuracy == 0.5 and s.followed == 0.5 and s.switches == 1
+    # A track with no tips in a frame misses it; frames where the truth says a tip is off the image do not count.
+    gappy = a.copy()
+    gappy[:5] = np.nan
+    valid = np.ones((20, 1), bool)
+    valid[15:] = False
+    (s,) = score_instrument_tracks([track_detections(frames, gappy, mode="none")], a[:, None], valid)
+    assert s.frames == 15 and s.accuracy == 10 / 15 and s.switches == 0
+    with pytest.raises(Exception, match="frames"):
+        score_instrument_tracks([track_detections(frames[:5], a[:5], mode="none")], truth)
+
+
+def test_cli_simulate_sequence_of_two_instruments(tmp_path):
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    r = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "two"), "--frames", "3", "--size", "320x256",
+                                 "--focal", "400", "--instruments", "2"])
+    assert r.exit_code == 0, r.output
+    assert "instances/" in r.output and len(list((tmp_path / "two" / "instances").glob("*.png"))) == 3
+    assert (tmp_path / "two" / "keypoints.yaml").is_file()
+    bad = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "three"), "--instruments", "3"])
+    assert bad.exit_code == 2 and "1 or 2 instruments" in bad.output and not (tmp_path / "three").exists()

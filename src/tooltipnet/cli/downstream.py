@@ -266,20 +266,27 @@ def simulate_sequence_cmd(
     focal: float = typer.Option(800.0, help="Focal length (px)."),
     seed: int = typer.Option(0, help="Seed of the start pose and the motion."),
     video: bool = typer.Option(False, "--video/--no-video", help="Also write sequence.avi of colour masks."),
+    instruments: int = typer.Option(1, "--instruments", help="1, or 2: two instruments in one view, with "
+                                    "instances/ maps and SurgPose keypoints.yaml (PSM1, PSM3)."),
 ) -> None:
     """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
     try `tooltipnet track` on."""
     import numpy as np
 
     from tooltipnet.errors import InputError
-    from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence, write_sequence
+    from tooltipnet.sim.sequences import (SequenceConfig, default_camera, render_pair_sequence, render_sequence,
+                                          write_pair_sequence, write_sequence)
 
     if frames < 1:
         raise InputError(f"--frames {frames}: need at least one frame")
+    if instruments not in (1, 2):
+        raise InputError(f"--instruments {instruments}: sequences hold 1 or 2 instruments")
     w, h = _size(size, "--size")
-    seq = render_sequence(np.random.default_rng(seed), SequenceConfig(n_frames=frames, fps=fps),
-                          camera=default_camera(w, h, focal), progress=True)
-    write_sequence(out, seq)
+    render, write = (render_sequence, write_sequence) if instruments == 1 else (render_pair_sequence,
+                                                                             write_pair_sequence)
+    seq = render(np.random.default_rng(seed), SequenceConfig(n_frames=frames, fps=fps),
+                 camera=default_camera(w, h, focal), progress=True)
+    write(out, seq)
     if video:
         import cv2
 
@@ -291,7 +298,8 @@ def simulate_sequence_cmd(
             for labels in seq.labels:
                 writer.write(cv2.cvtColor(colourize(labels), cv2.COLOR_RGB2BGR))
             writer.release()
-    typer.echo(f"wrote {len(seq)} frames to {out} (masks/, ground_truth.csv, sequence.json"
+    typer.echo(f"wrote {len(seq)} frames to {out} (masks/, "
+               + ("instances/, keypoints.yaml, " if instruments == 2 else "") + "ground_truth.csv, sequence.json"
                + (", sequence.avi)" if video else ")"))
 
 

@@ -762,6 +762,69 @@ def count_swaps(tracked: np.ndarray, true: np.ndarray, min_separation: float = 1
     return int(np.count_nonzero(np.diff(pairing.astype(int))))
 
 
+@dataclass
+class InstrumentTrackScore:
+    """How well the tracks follow one true instrument: ``track_id``, the track matched to it in most frames (None
+    if never); ``frames``, the frames where its two tips are on the image; ``accuracy``, the share of those frames
+    where that one track's tips lie within the accuracy threshold (frame RMSE, the better jaw pairing), so a frame
+    where another track has taken the instrument over counts as a miss; ``followed``, the share of those frames
+    where it is the matched track; ``switches``, how often the matched track changes from one matched frame to the
+    next (each handover counts, there and back again twice)."""
+
+    instrument: int
+    track_id: int | None
+    frames: int
+    accuracy: float
+    followed: float
+    switches: int
+
+
+def score_instrument_tracks(trajectories: Sequence[Trajectory], true_tips: np.ndarray, valid: np.ndarray | None = None,
+                            match_px: float = 50.0) -> list[InstrumentTrackScore]:
+    """Score tracks of several instruments against the truth ``true_tips`` (F, K, 2, 2): frame, instrument, jaw,
+    (x, y), in the frames of the trajectories (all tracks of one run share them). ``valid`` (F, K): the frames that
+    count per instrument (default: both tips finite). In each frame the tracks are matched one to one to the true
+    instruments by the Hungarian method on frame RMSE, a pair closer than ``match_px`` only: a track on the
+    instrument but off its tips still follows it, one elsewhere does not."""
+    from scipy.optimize import linear_sum_assignment
+
+    from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse
+
+    true_tips = np.asarray(true_tips, float)
+    n_frames, k = true_tips.shape[:2]
+    valid = np.isfinite(true_tips).all(axis=(2, 3)) if valid is None else np.asarray(valid, bool)
+    if valid.shape != (n_frames, k):
+        raise InputError(f"valid has shape {valid.shape}, the truth holds {n_frames} frames of {k} instruments")
+    tracks = list(trajectories)
+    for tr in tracks:
+        if len(tr.tips) != n_frames:
+            raise InputError(f"track {tr.instance_id} has {len(tr.tips)} frames, the truth {n_frames}")
+    # rmse[f, t, i]: track t against true instrument i in frame f (NaN where either has no tip).
+    rmse = np.full((n_frames, len(tracks), k), np.nan)
+    for t, tr in enumerate(tracks):
+        for i in range(k):
+            rmse[:, t, i] = frame_rmse(tr.tips, true_tips[:, i])
+    matched = np.full((n_frames, k), -1)
+    for f in range(n_frames):
+        cost = np.where(np.isfinite(rmse[f]), rmse[f], 1e9)
+        for t, i in zip(*linear_sum_assignment(cost)):
+            if cost[t, i] < match_px:
+                matched[f, i] = t
+    scores = []
+    for i in range(k):
+        frames = np.flatnonzero(valid[:, i])
+        seq = matched[frames, i]
+        seen = seq[seq >= 0]
+        if not len(frames) or not len(seen):
+            scores.append(InstrumentTrackScore(i, None, len(frames), 0.0, 0.0, 0))
+            continue
+        best = int(np.bincount(seen).argmax())
+        hits = rmse[frames, best, i] < DEFAULT_THRESHOLD_PX  # NaN compares False: no tip is a miss
+        scores.append(InstrumentTrackScore(i, tracks[best].instance_id, len(frames), float(hits.mean()),
+                                           float((seq == best).mean()), int(np.count_nonzero(np.diff(seen)))))
+    return scores
+
+
 # --------------------------------------------------------------------------------------------- outputs
 
 TRAJECTORY_COLUMNS = ("instrument", "frame", "tip", "x", "y", "speed_px_per_frame", "speed_px_per_s", "confidence",

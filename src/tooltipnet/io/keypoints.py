@@ -205,12 +205,21 @@ def read_surgpose(path: str | Path, instrument: str = "PSM1", lenient: bool = Fa
 
 def write_surgpose(path: str | Path, keypoints: Keypoints, instrument: str = "PSM1") -> None:
     """Write one arm's tips as SurgPose YAML (numeric frame names become integer keys, NaN tips ``null``)."""
-    ids = SURGPOSE_TIP_IDS[instrument]
+    write_surgpose_arms(path, {instrument: keypoints})
+
+
+def write_surgpose_arms(path: str | Path, arms: Mapping[str, Keypoints]) -> None:
+    """Write several arms' tips into one SurgPose YAML, as SurgPose labels PSM1 and PSM3 in one view: ``arms``
+    maps an arm (``PSM1``, ``PSM3``) to its tips; each frame holds the keypoint ids of every arm that has it."""
     doc: dict = {}
-    for name, tips in zip(keypoints.frames, keypoints.tips):
-        key = int(name) if str(name).isdigit() else str(name)
-        doc[key] = {kp_id: (None if not np.isfinite(t).all() else [float(t[0]), float(t[1])])
-                    for kp_id, t in zip(ids, tips)}
+    for instrument, keypoints in arms.items():
+        if instrument not in SURGPOSE_TIP_IDS:
+            raise InputError(f"unknown SurgPose instrument {instrument!r}; choose {' or '.join(SURGPOSE_TIP_IDS)}")
+        for name, tips in zip(keypoints.frames, keypoints.tips):
+            key = int(name) if str(name).isdigit() else str(name)
+            doc.setdefault(key, {}).update(
+                {kp_id: (None if not np.isfinite(t).all() else [float(t[0]), float(t[1])])
+                 for kp_id, t in zip(SURGPOSE_TIP_IDS[instrument], tips)})
     write_text_atomic(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tooltipnet.errors import InputError
+from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.sim import kinematics as kin
 from tooltipnet.sim.camera import PinholeCamera
 from tooltipnet.sim.instrument import Instrument, builtin_lnd
@@ -171,6 +171,66 @@ def render_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceC
     return seq
 
 
+@dataclass
+class PairSequence:
+    """Two instruments moving in one view (SurgPose's PSM1 and PSM3): ``labels`` and ``instances`` (F, H, W) uint8,
+    the instance map holding 1 and 2; ``tips`` (F, 2, 2, 2) px and ``tips_inside`` / ``tips_occluded`` (F, 2, 2),
+    indexed frame, instrument, jaw; ``alone`` the two one-instrument sequences, each instrument rendered without
+    the other (what its tracker would meet alone)."""
+
+    camera: PinholeCamera
+    fps: float
+    labels: np.ndarray
+    instances: np.ndarray
+    tips: np.ndarray
+    tips_inside: np.ndarray
+    tips_occluded: np.ndarray
+    alone: tuple[SimSequence, SimSequence]
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def frames(self):
+        """``(frame number, labels)`` pairs, what :func:`tooltipnet.downstream.tracking.track_masks` takes."""
+        return ((k, self.labels[k]) for k in range(len(self)))
+
+
+def render_pair_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceConfig(),
+                         camera: PinholeCamera | None = None, instrument: Instrument | None = None,
+                         renderer: Renderer | None = None, progress: bool = False, tries: int = 200,
+                         clearance_m: float = 0.002) -> PairSequence:
+    """Plan two smooth sequences in one camera, the second drawn again (up to ``tries`` times) until the two bodies
+    keep ``clearance_m`` apart in every frame (:func:`tooltipnet.sim.multi.instruments_clear`), and render them
+    together and each alone. Both start poses come from the one-instrument sampler, so the two sets of tips wander
+    about the middle of the image and the instruments cross and hide each other often."""
+    from tqdm import tqdm
+
+    from tooltipnet.sim.multi import instruments_clear
+
+    camera = camera or default_camera()
+    renderer = renderer or default_renderer()
+    first = plan_sequence(rng, config, camera, instrument)
+    for _ in range(tries):
+        second = plan_sequence(rng, config, camera, instrument)
+        if all(instruments_clear(first.placed(k), second.placed(k, 2), clearance_m) for k in range(len(first.joints))):
+            break
+    else:
+        raise TooltipnetError(f"no second instrument kept {clearance_m * 1e3:g} mm from the first through all "
+                              f"{config.n_frames} frames in {tries} tries")
+    n, (w, h) = config.n_frames, camera.size
+    labels, instances = np.zeros((n, h, w), np.uint8), np.zeros((n, h, w), np.uint8)
+    tips = np.zeros((n, 2, 2, 2))
+    inside, occluded = np.zeros((n, 2, 2), bool), np.zeros((n, 2, 2), bool)
+    for k in tqdm(range(n), desc="render", unit="frame", disable=not progress):
+        res = renderer.render(Scene(camera, [first.placed(k), second.placed(k, 2)]))
+        labels[k], instances[k] = res.labels, res.instances
+        tips[k], inside[k], occluded[k] = res.tips, res.tips_inside, res.tips_occluded
+    alone = (render_plan(first, renderer), render_plan(second, renderer))
+    meta = {"camera": camera.to_dict(), "instrument": first.instrument.name, "config": config.to_dict()}
+    return PairSequence(camera, config.fps, labels, instances, tips, inside, occluded, alone, meta)
+
+
 def write_sequence(out_dir: str | Path, seq: SimSequence) -> Path:
     """Write ``masks/NNNNNN.png`` (part labels), ``ground_truth.csv`` (frame, tip, x, y, X/Y/Z metres, inside,
     occluded) and ``sequence.json`` (camera, fps, joints, poses), each atomically."""
@@ -197,4 +257,48 @@ def write_sequence(out_dir: str | Path, seq: SimSequence) -> Path:
     meta = dict(seq.meta, fps=seq.fps, joints=np.round(seq.joints, 9).tolist(),
                 cam_T_instrument=np.round(seq.poses, 9).tolist())
     write_text_atomic(out / "sequence.json", json.dumps(meta, indent=1) + "\n")
+    return out
+
+
+#: The SurgPose arm each instrument of a pair sequence is written as (``keypoints.yaml``).
+PAIR_ARMS = ("PSM1", "PSM3")
+
+
+def write_pair_sequence(out_dir: str | Path, seq: PairSequence) -> Path:
+    """Write a two-instrument sequence: ``masks/NNNNNN.png`` (part labels), ``instances/NNNNNN.png`` (1 and 2, the
+    instance map ``track --instances`` and ``instruments --instances`` take), ``keypoints.yaml`` (SurgPose, the
+    first instrument as PSM1 and the second as PSM3; a tip off the image is not labelled, as an annotator could
+    not), ``ground_truth.csv`` (frame, instrument, tip, x, y, inside, occluded; every tip) and ``sequence.json``
+    (camera, fps, motion config), each atomically."""
+    import csv
+    import io
+    import json
+
+    import cv2
+
+    from tooltipnet.io.atomic import write_bytes_atomic, write_text_atomic
+    from tooltipnet.io.keypoints import Keypoints, write_surgpose_arms
+    from tooltipnet.io.masks import write_mask
+
+    out = Path(out_dir)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    (out / "instances").mkdir(parents=True, exist_ok=True)
+    names = [f"{k:06d}" for k in range(len(seq))]
+    for k, name in enumerate(names):
+        write_mask(out / "masks" / f"{name}.png", seq.labels[k])
+        write_bytes_atomic(out / "instances" / f"{name}.png", cv2.imencode(".png", seq.instances[k])[1].tobytes())
+    labelled = np.where(seq.tips_inside[..., None], seq.tips, np.nan)
+    write_surgpose_arms(out / "keypoints.yaml", {arm: Keypoints(names, labelled[:, i])
+                                                 for i, arm in enumerate(PAIR_ARMS)})
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["frame", "instrument", "tip", "x", "y", "inside", "occluded"])
+    for k in range(len(seq)):
+        for i in range(2):
+            for t in range(2):
+                writer.writerow([k, i + 1, t + 1, f"{seq.tips[k, i, t, 0]:.4f}", f"{seq.tips[k, i, t, 1]:.4f}",
+                                 int(seq.tips_inside[k, i, t]), int(seq.tips_occluded[k, i, t])])
+    write_text_atomic(out / "ground_truth.csv", buf.getvalue())
+    write_text_atomic(out / "sequence.json", json.dumps(dict(seq.meta, fps=seq.fps, arms=list(PAIR_ARMS)),
+                                                        indent=1) + "\n")
     return out

@@ -1,6 +1,7 @@
 """Tracking: jaw identity kept against a detector that swaps, smoothing lowers the error, gaps stay NaN, order checked."""
 
 import csv
+import json
 
 import cv2
 import numpy as np
@@ -307,3 +308,36 @@ def test_cli_track_split_follows_two_instruments_without_maps(tmp_path):
     both = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--split", "--instances",
                                     str(tmp_path / "masks"), "--out-dir", str(tmp_path / "o2")])
     assert both.exit_code == 2 and "one way to tell the instruments apart" in both.output
+
+
+def test_cli_track_scores_each_true_instrument_of_a_simulated_two_instrument_video(tmp_path):
+    seq_dir = tmp_path / "pair"
+    r = CliRunner().invoke(app, ["simulate-sequence", str(seq_dir), "--frames", "8", "--size", "320x256",
+                                 "--focal", "400", "--instruments", "2", "--seed", "3"])
+    assert r.exit_code == 0, r.output
+    for how in (["--instances", str(seq_dir / "instances")], ["--split"]):
+        out = tmp_path / how[0].strip("-")
+        r = CliRunner().invoke(app, ["track", str(seq_dir / "masks"), *how, "--truth", str(seq_dir / "keypoints.yaml"),
+                                     "--out-dir", str(out), "--overlay", "none"])
+        assert r.exit_code == 0, r.output
+        scores = json.loads((out / "track_scores.json").read_text())["instruments"]
+        assert [s["instrument"] for s in scores] == ["PSM1", "PSM3"]
+        assert all(s["frames"] == 8 and s["followed"] == 1.0 and s["track_changes"] == 0 for s in scores)
+        assert "truth PSM3: followed by track" in r.output
+        if how[0] == "--instances":  # the map's ids are the tracks: PSM1 is instrument 1
+            assert [s["track"] for s in scores] == [1, 2]
+        # The accuracy is the share of frames where the following track's tips, as trajectory.csv has them, lie
+        # within 10 px of that instrument's truth.
+        from tooltipnet.io.keypoints import read_surgpose
+
+        rows = list(csv.DictReader((out / "trajectory.csv").open()))
+        for s, arm in zip(scores, ("PSM1", "PSM3")):
+            tips = np.full((8, 2, 2), np.nan)
+            for row in rows:
+                if row["instrument"] == str(s["track"]) and row["x"] != "":
+                    tips[int(row["frame"]), int(row["tip"]) - 1] = float(row["x"]), float(row["y"])
+            true = read_surgpose(seq_dir / "keypoints.yaml", arm).tips
+            assert s["accuracy"] == pytest.approx(np.mean(frame_rmse(tips, true) < 10.0), abs=1e-9)
+    bad = CliRunner().invoke(app, ["track", str(seq_dir / "masks"), "--truth", str(tmp_path / "none.yaml"),
+                                   "--out-dir", str(tmp_path / "bad")])
+    assert bad.exit_code == 2 and "none.yaml" in bad.output and not (tmp_path / "bad").exists()

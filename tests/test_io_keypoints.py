@@ -111,3 +111,41 @@ def test_instrument_tips_of_every_instrument_from_coco_and_surgpose(tmp_path):
     np.testing.assert_allclose(tips["1"], b[None])
     np.testing.assert_allclose(tips["2"], a[None])
     assert [(i.frame, "PSM1" in i.message) for i in issues] == [("1", True)]
+
+
+def test_instrument_tracks_are_read_by_who_each_instrument_is(tmp_path):
+    from tooltipnet.io.coco import AnnotatedImage, TipInstance, write_coco
+    from tooltipnet.io.keypoints import Keypoints, read_instrument_tracks, write_surgpose_arms
+
+    a, b = np.array([[10.0, 20.0], [30.0, 40.0]]), np.array([[110.0, 120.0], [130.0, 140.0]])
+    # COCO: the track_id says who is who, whatever the order of the annotations in each image.
+    first = [TipInstance(a, track_id=7), TipInstance(b, track_id=2)]
+    second = [TipInstance(b + 1, track_id=2), TipInstance(a + 1, track_id=7)]
+    images = [AnnotatedImage("masks/000001.png", 64, 64, first, image_id=1),
+              AnnotatedImage("masks/000002.png", 64, 64, second, image_id=2)]
+    write_coco(tmp_path / "t.json", images)
+    tracks = read_instrument_tracks(tmp_path / "t.json")
+    assert list(tracks) == ["track 2", "track 7"]
+    np.testing.assert_allclose(tracks["track 7"]["2"], a + 1)
+    np.testing.assert_allclose(tracks["track 2"]["1"], b)
+    # SurgPose: one entry per arm; a frame where an arm's tip is not labelled holds NaN.
+    write_surgpose_arms(tmp_path / "k.yaml", {"PSM1": Keypoints(["0", "1"], np.stack([a, np.full((2, 2), np.nan)])),
+                                              "PSM3": Keypoints(["0", "1"], np.stack([b, b]))})
+    tracks = read_instrument_tracks(tmp_path / "k.yaml")
+    assert list(tracks) == ["PSM1", "PSM3"] and np.isnan(tracks["PSM1"]["1"]).all()
+    np.testing.assert_allclose(tracks["PSM3"]["1"], b)
+    # Several annotations per image and no track_id: who is who cannot be known, a one-line error.
+    write_coco(tmp_path / "u.json", [AnnotatedImage("000001.png", 64, 64, [TipInstance(a), TipInstance(b)])])
+    with pytest.raises(InputError, match="no track_id"):
+        read_instrument_tracks(tmp_path / "u.json")
+    # Two images under one id would hand one image the other's annotations: refused on writing.
+    images[1].image_id = 1
+    with pytest.raises(InputError, match="2 images have id 1"):
+        write_coco(tmp_path / "v.json", images)
+    import json
+
+    doc = json.loads((tmp_path / "t.json").read_text())
+    doc["images"][1]["id"] = doc["images"][0]["id"]
+    (tmp_path / "w.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="share id"):
+        read_instrument_tracks(tmp_path / "w.json")

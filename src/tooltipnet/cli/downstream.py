@@ -182,6 +182,9 @@ def track_cmd(
     split: bool = typer.Option(False, "--split", help="Several instruments without instance maps: split each "
                                                      "mask into instruments and link them from frame to frame by "
                                                      "the overlap of their masks."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="Keypoints of the true tips (SurgPose YAML with "
+                                         "PSM1/PSM3, COCO with track_id, or CSV): score each true instrument's "
+                                         "following track; writes track_scores.json."),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -214,6 +217,11 @@ def track_cmd(
         mask_files = folder_files if folder_files is not None else list(sources)
         map_files = [instance_map_path(instances, f) for f in mask_files]  # every map found before detecting
         instance_maps = (read_instance_map(f) for f in map_files)
+    true_tracks = None
+    if truth is not None:
+        from tooltipnet.io.keypoints import read_instrument_tracks
+
+        true_tracks = read_instrument_tracks(truth)  # before any detection: a bad file costs nothing
     detector = load_detector(method, checkpoint)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
@@ -239,6 +247,8 @@ def track_cmd(
             f"in {int(tr.reordered.sum())}; noise {tr.measurement_std:.2f} px, accel {tr.accel_std:.2f} px/frame^2; "
             f"median speed {np.median(speed) if speed.size else float('nan'):.2f} px/frame"
         )
+    if true_tracks is not None:
+        _score_tracks(console, out_dir / "track_scores.json", trajectories, true_tracks, truth)
     console.print(f"wrote {out_dir / 'trajectory.csv'} and {out_dir / 'trajectories.png'}")
     if overlay.lower() != "none":
         path = write_overlay(out_dir / overlay, iter_mask_frames(source, mask_encoding), trajectories, fps or 15.0,
@@ -256,6 +266,32 @@ def _size(text: str, option: str) -> tuple[int, int]:
     if w < 16 or h < 16:
         raise InputError(f"{option} {text!r}: images must be at least 16x16")
     return w, h
+
+
+def _score_tracks(console, path: Path, trajectories, true_tracks: dict, truth: Path) -> None:
+    """Print and write how well the tracks follow each true instrument (``score_instrument_tracks``)."""
+    import numpy as np
+
+    from tooltipnet.downstream.tracking import score_instrument_tracks
+    from tooltipnet.errors import InputError
+    from tooltipnet.io.atomic import write_text_atomic
+    from tooltipnet.io.keypoints import frame_key
+
+    frames = trajectories[0].frames
+    nan = np.full((2, 2), np.nan)
+    true = np.array([[per_frame.get(frame_key(str(int(f))), nan) for per_frame in true_tracks.values()]
+                     for f in frames])
+    if not np.isfinite(true).any():
+        raise InputError(f"--truth {truth}: none of its frames is among the {len(frames)} tracked (matched by "
+                         f"frame number)")
+    scores = score_instrument_tracks(trajectories, true)
+    records = []
+    for name, sc in zip(true_tracks, scores):
+        console.print(f"truth {name}: followed by track {sc.track_id} in {sc.followed:.3f} of its {sc.frames} "
+                      f"frames, accuracy {sc.accuracy:.3f} (< 10 px), {sc.switches} track changes")
+        records.append({"instrument": name, "track": sc.track_id, "frames": sc.frames, "followed": sc.followed,
+                        "accuracy": sc.accuracy, "track_changes": sc.switches})
+    write_text_atomic(path, json.dumps({"truth": str(truth), "instruments": records}, indent=1) + "\n")
 
 
 def simulate_sequence_cmd(

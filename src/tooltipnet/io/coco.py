@@ -66,6 +66,11 @@ def _json_number(x: float) -> float | None:
 
 
 def to_coco_dict(images: Sequence[AnnotatedImage], category_name: str = CATEGORY_NAME) -> dict:
+    ids = [int(img.image_id) for img in images]
+    if len(set(ids)) != len(ids):  # annotations find their image by id: a shared id would give them to one image
+        repeated = next(i for i in ids if ids.count(i) > 1)
+        raise InputError(f"COCO image ids must differ: {ids.count(repeated)} images have id {repeated} (set "
+                         f"AnnotatedImage.image_id)")
     coco_images, annotations = [], []
     for img in images:
         entry: dict[str, Any] = {
@@ -142,6 +147,9 @@ def read_coco(path: str | Path) -> list[AnnotatedImage]:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{path}: image entry {entry!r:.80} lacks a valid {exc}") from None
+        if img.image_id in by_id:
+            raise InputError(f"{path}: images {by_id[img.image_id].file_name} and {img.file_name} share id "
+                             f"{img.image_id}; their annotations cannot be told apart")
         by_id[img.image_id] = img
         images.append(img)
     for ann in doc.get("annotations", []):

@@ -383,6 +383,42 @@ def read_instrument_tips(path: str | Path, lenient: bool = True) -> tuple[dict[s
     return {k: np.array(v).reshape(-1, 2, 2) for k, v in per_frame.items()}, issues
 
 
+def read_instrument_tracks(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """Each instrument's tips through a video, keyed by who it is, for scoring tracks: ``{instrument: {frame_key:
+    (2, 2)}}``. SurgPose: one entry per arm with a labelled tip (``PSM1``, ``PSM3``); COCO: one per ``track_id``
+    (``track 1``, ...), or a single ``instrument`` where the file has no track ids and one annotation per image;
+    CSV: a single ``instrument``. A tip not labelled is NaN."""
+    path = Path(path)
+    fmt = _format_for(path, "auto")
+    tracks: dict[str, dict[str, np.ndarray]] = {}
+    if fmt == "surgpose":
+        for arm in SURGPOSE_TIP_IDS:
+            kps = read_surgpose(path, arm, lenient=True)
+            if np.isfinite(kps.tips).any():
+                tracks[arm] = {frame_key(f): t for f, t in zip(kps.frames, kps.tips)}
+    elif fmt == "coco":
+        images = read_coco(path)
+        if any(inst.track_id is not None for img in images for inst in img.instances):
+            for img in images:
+                for inst in img.instances:
+                    if inst.track_id is None:
+                        raise InputError(f"{path}: {img.file_name} has an annotation without a track_id while "
+                                         "others have one; cannot tell which instrument it is")
+                    tracks.setdefault(f"track {inst.track_id}", {})[frame_key(img.file_name)] = inst.tips
+        else:
+            if any(len(img.instances) > 1 for img in images):
+                raise InputError(f"{path}: images with several annotations and no track_id; cannot tell which "
+                                 "instrument is which from frame to frame")
+            tracks["instrument"] = {frame_key(img.file_name): img.instances[0].tips for img in images
+                                    if img.instances}
+    else:
+        kps = read_keypoints_csv(path, lenient=True)
+        tracks["instrument"] = {frame_key(f): t for f, t in zip(kps.frames, kps.tips)}
+    if not tracks:
+        raise InputError(f"{path}: no labelled tips")
+    return dict(sorted(tracks.items(), key=lambda kv: (len(kv[0]), kv[0])))  # track 2 before track 10
+
+
 # ---------------------------------------------------------------------------------------------------- dispatch
 
 

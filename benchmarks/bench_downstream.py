@@ -175,7 +175,7 @@ def bench_pair_tracking(args, figures: Path | None) -> None:
         frames = sum(sc.frames for sc in scores)
         acc = sum(sc.accuracy * sc.frames for sc in scores) / max(frames, 1)
         followed = sum(sc.followed * sc.frames for sc in scores) / max(frames, 1)
-        changes = sum(sc.switches for sc in scores)
+        changes = sum(sc.track_changes for sc in scores)
         n_tracks = np.mean([n for _, n in entries]) * (2 if how == "alone" else 1)
         print(f"| {name} | {how} | {frames} | {acc:.3f} | {followed:.3f} | {changes} | {n_tracks:.1f} |")
 

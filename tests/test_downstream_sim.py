@@ -184,21 +184,22 @@ def test_instrument_tracks_are_scored_per_instrument_and_a_takeover_is_a_miss():
     follow = [track_detections(frames, a, mode="none", instance_id=4), track_detections(frames, b, mode="none",
                                                                                          instance_id=9)]
     scores = score_instrument_tracks(follow, truth)
-    assert [(s.track_id, s.accuracy, s.followed, s.switches) for s in scores] == [(4, 1.0, 1.0, 0), (9, 1.0, 1.0, 0)]
+    got = [(s.track_id, s.accuracy, s.followed, s.track_changes) for s in scores]
+    assert got == [(4, 1.0, 1.0, 0), (9, 1.0, 1.0, 0)]
     # From frame 10 on the two tracks trade instruments: each keeps half of the frames of the one it started on.
     first = np.where((frames < 10)[:, None, None], a, b)
     second = np.where((frames < 10)[:, None, None], b, a)
     traded = [track_detections(frames, first, mode="none", instance_id=1),
               track_detections(frames, second, mode="none", instance_id=2)]
     for s in score_instrument_tracks(traded, truth):
-        assert s.accuracy == 0.5 and s.followed == 0.5 and s.switches == 1
+        assert s.accuracy == 0.5 and s.followed == 0.5 and s.track_changes == 1
     # A track with no tips in a frame misses it; frames where the truth says a tip is off the image do not count.
     gappy = a.copy()
     gappy[:5] = np.nan
     valid = np.ones((20, 1), bool)
     valid[15:] = False
     (s,) = score_instrument_tracks([track_detections(frames, gappy, mode="none")], a[:, None], valid)
-    assert s.frames == 15 and s.accuracy == 10 / 15 and s.switches == 0
+    assert s.frames == 15 and s.accuracy == 10 / 15 and s.track_changes == 0
     with pytest.raises(Exception, match="frames"):
         score_instrument_tracks([track_detections(frames[:5], a[:5], mode="none")], truth)
 

@@ -288,9 +288,9 @@ def _score_tracks(console, path: Path, trajectories, true_tracks: dict, truth: P
     records = []
     for name, sc in zip(true_tracks, scores):
         console.print(f"truth {name}: followed by track {sc.track_id} in {sc.followed:.3f} of its {sc.frames} "
-                      f"frames, accuracy {sc.accuracy:.3f} (< 10 px), {sc.switches} track changes")
+                      f"frames, accuracy {sc.accuracy:.3f} (< 10 px), {sc.track_changes} track changes")
         records.append({"instrument": name, "track": sc.track_id, "frames": sc.frames, "followed": sc.followed,
-                        "accuracy": sc.accuracy, "track_changes": sc.switches})
+                        "accuracy": sc.accuracy, "track_changes": sc.track_changes})
     write_text_atomic(path, json.dumps({"truth": str(truth), "instruments": records}, indent=1) + "\n")
 
 

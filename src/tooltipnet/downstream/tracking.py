@@ -768,15 +768,15 @@ class InstrumentTrackScore:
     if never); ``frames``, the frames where its two tips are on the image; ``accuracy``, the share of those frames
     where that one track's tips lie within the accuracy threshold (frame RMSE, the better jaw pairing), so a frame
     where another track has taken the instrument over counts as a miss; ``followed``, the share of those frames
-    where it is the matched track; ``switches``, how often the matched track changes from one matched frame to the
-    next (each handover counts, there and back again twice)."""
+    where it is the matched track; ``track_changes``, how often the matched track changes from one matched frame
+    to the next (each handover counts, there and back again twice)."""
 
     instrument: int
     track_id: int | None
     frames: int
     accuracy: float
     followed: float
-    switches: int
+    track_changes: int
 
 
 def score_instrument_tracks(trajectories: Sequence[Trajectory], true_tips: np.ndarray, valid: np.ndarray | None = None,

@@ -155,8 +155,8 @@ def bench_pair_tracking(args, figures: Path | None) -> None:
                 if figures is not None and s == 0 and name == "tooltipnet":
                     slug = "maps" if how == "instance maps" else "split"
                     plot_trajectories(figures / f"bench-downstream-pair-{slug}.png", tracks, seq.labels[0],
-                                      title=f"two instruments, sequence 0, tracked with the {how} "
-                                            "(one colour pair per track)")
+                                      title=f"two instruments, pair sequence 0, the bundled model, told apart "
+                                            f"by the {how} (a colour per track; jaw 2 dotted)")
             for i, alone in enumerate(seq.alone):
                 tracks, _ = track_masks(alone.frames(), det, "offline")
                 rows.setdefault((name, "alone"), []).append(

@@ -856,8 +856,9 @@ def trajectory_rows(trajectories: list[Trajectory], fps: float | None = None) ->
 
 def plot_trajectories(path: str | Path, trajectories: list[Trajectory], background: np.ndarray | None,
                       title: str = "", truth: np.ndarray | None = None) -> None:
-    """PNG: the tips' paths over the first frame's mask (colour-coded parts), jaw 1 cyan, jaw 2 magenta; the
-    detector's raw tips as faint dots. ``truth`` (F, 2, 2) optional, drawn as thin white/yellow lines."""
+    """PNG: the tips' paths over the first frame's mask (colour-coded parts), jaw 1 cyan, jaw 2 magenta (several
+    tracks: a colour per track, jaw 2 dotted); the detector's raw tips as faint dots. ``truth`` (F, 2, 2)
+    optional, drawn as thin white/yellow lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -877,12 +878,13 @@ def plot_trajectories(path: str | Path, trajectories: list[Trajectory], backgrou
         ax.imshow(colourize(background) // 2 + 30)
     else:
         ax.imshow(np.zeros((h, w, 3), np.uint8))
-    for tr in trajectories:
+    several = len(trajectories) > 1  # then a colour per track, jaw 1 solid and jaw 2 dotted
+    for n, tr in enumerate(trajectories):
         for t in range(2):
-            colour = np.array(TIP_COLOURS_PRED[t]) / 255
+            colour = plt.cm.tab10(n % 10) if several else np.array(TIP_COLOURS_PRED[t]) / 255
             ax.scatter(tr.associated[:, t, 0], tr.associated[:, t, 1], s=3, color=colour, alpha=0.35, linewidths=0)
-            ax.plot(tr.tips[:, t, 0], tr.tips[:, t, 1], color=colour, lw=1.6,
-                    label=f"instrument {tr.instance_id} jaw {t + 1}" if len(trajectories) > 1 else f"jaw {t + 1}")
+            ax.plot(tr.tips[:, t, 0], tr.tips[:, t, 1], color=colour, lw=1.6, ls=":" if several and t else "-",
+                    label=f"instrument {tr.instance_id} jaw {t + 1}" if several else f"jaw {t + 1}")
             first = np.flatnonzero(np.isfinite(tr.tips[:, t, 0]))
             if first.size:
                 ax.plot(*tr.tips[first[0], t], "o", color=colour, ms=6, mec="k")

@@ -658,6 +658,17 @@ class InstrumentAssociation:
         return ids
 
 
+def _looks_like_several(labels: np.ndarray) -> bool:
+    """The one-instrument mode's warning check; a map that is not of part labels is the detector's to judge (a
+    ``module:function`` detector may take its own), so it only goes unchecked."""
+    from tooltipnet.instances import looks_like_several_instruments
+
+    try:
+        return looks_like_several_instruments(labels)
+    except InputError:
+        return False
+
+
 def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector,
                  progress: bool = False, total: int | None = None,
                  instance_maps: Iterable[np.ndarray] | None = None, split: bool = False,
@@ -669,7 +680,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
     from the part labels and :class:`InstrumentAssociation` links them from frame to frame."""
     from tqdm import tqdm
 
-    from tooltipnet.instances import detect_instances, looks_like_several_instruments
+    from tooltipnet.instances import detect_instances
 
     if split and instance_maps is not None:
         raise InputError("instance maps or the splitter: give one way to tell the instruments apart, not both")
@@ -692,7 +703,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
             answers = [TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t)
                        for r, t in zip(results, track_ids)]
         elif maps is None:
-            if looks_like_several_instruments(labels):
+            if _looks_like_several(labels):
                 several.append(int(frame))
             answers = as_predictions(detector(labels))
         else:

@@ -277,6 +277,8 @@ def _score_tracks(console, path: Path, trajectories, true_tracks: dict, truth: P
     from tooltipnet.io.atomic import write_text_atomic
     from tooltipnet.io.keypoints import frame_key
 
+    if not trajectories:
+        raise InputError(f"--truth {truth}: no instrument was found in any frame, so there is no track to score")
     frames = trajectories[0].frames
     nan = np.full((2, 2), np.nan)
     true = np.array([[per_frame.get(frame_key(str(int(f))), nan) for per_frame in true_tracks.values()]

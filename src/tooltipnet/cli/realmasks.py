@@ -116,12 +116,10 @@ def instruments(
         if overlay.exists() and not overlay.is_dir():
             raise InputError(f"--overlay {overlay}: exists and is not a folder")
         overlay.mkdir(parents=True, exist_ok=True)
-    if method == "model" and checkpoint is None:
-        from tooltipnet.models.detector import TipDetector
+    from tooltipnet.downstream.tracking import load_detector
 
-        detector, name = TipDetector.pretrained().predict, "tooltipnet:bundled"
-    else:
-        detector, name = _detector(checkpoint)
+    detector = load_detector(method, checkpoint)  # the bundled weights where no checkpoint is given
+    name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     for path in masks:
         labels = read_mask(path)

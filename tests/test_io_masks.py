@@ -160,6 +160,24 @@ def test_instance_maps_read_as_ids_from_grey_16_bit_rgb_and_npy(tmp_path):
     assert np.array_equal(read_instance_map(tmp_path / "grey_rgb.png"), np.minimum(ids, 255))
 
 
+def test_written_instance_maps_read_back_exactly_in_8_and_16_bits(tmp_path):
+    from tooltipnet.io.masks import write_instance_map
+
+    ids = np.zeros((24, 32), np.int64)
+    ids[2:10, 3:12], ids[12:20, 5:30] = 2, 1
+    write_instance_map(tmp_path / "ids8.png", ids)
+    assert Image.open(tmp_path / "ids8.png").mode == "L"
+    assert np.array_equal(read_instance_map(tmp_path / "ids8.png"), ids)
+    ids[0, 31] = 1000
+    write_instance_map(tmp_path / "ids16.png", ids)
+    assert np.array_equal(read_instance_map(tmp_path / "ids16.png"), ids)
+    with pytest.raises(InputError, match="0..65535"):
+        write_instance_map(tmp_path / "big.png", np.full((4, 4), 70000))
+    with pytest.raises(InputError, match="integer ids"):
+        write_instance_map(tmp_path / "float.png", np.zeros((4, 4)))
+    assert not (tmp_path / "big.png").exists() and not (tmp_path / "float.png").exists()
+
+
 def test_bad_instance_maps_give_one_clear_error(tmp_path):
     Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "ids.jpg")
     with pytest.raises(InputError, match="ids.jpg: a lossy image blends"):

@@ -488,6 +488,21 @@ def read_instance_map(path_or_array: str | Path | np.ndarray) -> np.ndarray:
     return pixels.astype(np.int32)
 
 
+def write_instance_map(path: str | Path, instance_map: np.ndarray) -> None:
+    """Write an instance map atomically as the grey PNG :func:`read_instance_map` reads back: 8-bit where every id
+    is below 256, else 16-bit (ids up to 65535)."""
+    ids = np.asarray(instance_map)
+    if ids.ndim != 2 or ids.dtype.kind not in "iub":
+        raise InputError(f"{path}: an instance map is (H, W) integer ids, got {ids.dtype} of shape {ids.shape}")
+    if ids.size and (ids.min() < 0 or ids.max() > 65535):
+        raise InputError(f"{path}: instance ids must lie in 0..65535 to be written as PNG; write a .npy")
+    from PIL import Image
+
+    pixels = ids.astype(np.uint8 if not ids.size or ids.max() < 256 else np.uint16)
+    with atomic_path(path) as tmp:
+        Image.fromarray(pixels).save(tmp, format="PNG")
+
+
 def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
     """Files as given, folders expanded to their mask files (sorted); an error names what is missing."""
     files: list[Path] = []
@@ -529,5 +544,5 @@ def instance_map_path(instances: str | Path, mask: str | Path) -> Path:
 __all__: Sequence[str] = (
     "MaskRead", "Palette", "INDEXED", "ENDOVIS", "COLOUR", "ENCODINGS", "parse_palette", "palette_from_mapping",
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
-    "instance_map_path", "collect_mask_files", "MASK_SUFFIXES",
+    "write_instance_map", "instance_map_path", "collect_mask_files", "MASK_SUFFIXES",
 )

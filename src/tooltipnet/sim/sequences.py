@@ -274,11 +274,9 @@ def write_pair_sequence(out_dir: str | Path, seq: PairSequence) -> Path:
     import io
     import json
 
-    import cv2
-
-    from tooltipnet.io.atomic import write_bytes_atomic, write_text_atomic
+    from tooltipnet.io.atomic import write_text_atomic
     from tooltipnet.io.keypoints import Keypoints, write_surgpose_arms
-    from tooltipnet.io.masks import write_mask
+    from tooltipnet.io.masks import write_instance_map, write_mask
 
     out = Path(out_dir)
     (out / "masks").mkdir(parents=True, exist_ok=True)
@@ -286,7 +284,7 @@ def write_pair_sequence(out_dir: str | Path, seq: PairSequence) -> Path:
     names = [f"{k:06d}" for k in range(len(seq))]
     for k, name in enumerate(names):
         write_mask(out / "masks" / f"{name}.png", seq.labels[k])
-        write_bytes_atomic(out / "instances" / f"{name}.png", cv2.imencode(".png", seq.instances[k])[1].tobytes())
+        write_instance_map(out / "instances" / f"{name}.png", seq.instances[k])
     labelled = np.where(seq.tips_inside[..., None], seq.tips, np.nan)
     write_surgpose_arms(out / "keypoints.yaml", {arm: Keypoints(names, labelled[:, i])
                                                  for i, arm in enumerate(PAIR_ARMS)})

@@ -7,6 +7,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from tooltipnet.cli import app
@@ -184,3 +185,26 @@ def test_predict_warns_in_one_line_when_masks_hold_several_instruments(tmp_path)
     assert "tooltipnet instruments" in warned[0] and "3 of 3 masks answered" in result.output
     alone = runner.invoke(app, ["predict", *map(str, singles), "--out", str(tmp_path / "o2"), "--no-progress"])
     assert alone.exit_code == 0 and "several instruments" not in alone.output
+
+
+def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
+    import warnings
+
+    from tooltipnet.demo import SAMPLES_DIR
+    from tooltipnet.io.masks import read_mask
+    from tooltipnet.models.detector import TipDetector
+
+    _two_instrument_png(tmp_path / "pair.png")
+    pair = read_mask(tmp_path / "pair.png")
+    single = read_mask(sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[0])
+    detector = TipDetector.pretrained()
+    with pytest.warns(UserWarning, match=r"1 of 1 masks look as if they hold several instruments \(pair\)"):
+        quiet_answer = detector.predict(pair, where="pair")
+    with pytest.warns(UserWarning, match=r"1 of 2 masks .*\(pair\).*detect_instances"):
+        detector.predict_batch([single, pair], wheres=["single", "pair"], check_several=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning where it is not asked for or not due
+        unchecked = detector.predict(pair, where="pair", check_several=False)
+        detector.predict(single)
+        detector.predict_batch([single, pair])
+    np.testing.assert_array_equal(quiet_answer.tips, unchecked.tips)  # the check warns; it changes no answer

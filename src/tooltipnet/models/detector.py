@@ -95,6 +95,12 @@ def _read_json(path: Path) -> dict:
         raise InputError(f"{path}: not a readable model config ({exc})") from None
 
 
+def _several_instruments_message(names: Sequence[str], total: int) -> str:
+    shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+    return (f"{len(names)} of {total} masks look as if they hold several instruments ({shown}); the answer is for "
+            "one instrument per mask: tooltipnet.instances.detect_instances answers for each")
+
+
 class TipDetector:
     """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads)."""
 
@@ -292,14 +298,28 @@ class TipDetector:
         return {"tips": out["tips"].double().numpy(), "coarse": out["coarse"].double().numpy(),
                 "confidence": conf.double().numpy()}
 
-    def predict(self, labels: np.ndarray, where: str = "mask") -> TipPrediction:
-        """One label map ``(H, W)`` -> :class:`TipPrediction` in its own pixels."""
-        return self.predict_batch([labels], wheres=[where])[0]
+    def predict(self, labels: np.ndarray, where: str = "mask", check_several: bool = True) -> TipPrediction:
+        """One label map ``(H, W)`` -> :class:`TipPrediction` in its own pixels. The answer is for one instrument:
+        where the mask seems to hold several (:func:`tooltipnet.instances.looks_like_several_instruments`, 0.3 ms
+        on most masks) a ``UserWarning`` says so, unless ``check_several=False``;
+        :func:`tooltipnet.instances.detect_instances` answers for each."""
+        from tooltipnet.instances import looks_like_several_instruments
+
+        prediction = self.predict_batch([labels], wheres=[where])[0]
+        if check_several and looks_like_several_instruments(check_labels(labels, where)):
+            warnings.warn(_several_instruments_message([where], 1), UserWarning, stacklevel=2)
+        return prediction
 
     def predict_batch(self, masks: Sequence[np.ndarray], batch_size: int = 16,
-                      wheres: Sequence[str] | None = None) -> list[TipPrediction]:
-        """Many label maps (any sizes) -> one :class:`TipPrediction` each, run ``batch_size`` at a time."""
+                      wheres: Sequence[str] | None = None, check_several: bool = False) -> list[TipPrediction]:
+        """Many label maps (any sizes) -> one :class:`TipPrediction` each, run ``batch_size`` at a time.
+        ``check_several``: one ``UserWarning`` naming the masks that seem to hold several instruments. Off by
+        default here, unlike :meth:`predict`: evaluations and speed benchmarks call this on thousands of masks of
+        one instrument, and the check costs up to 4 ms on a flawed one."""
+        from tooltipnet.instances import looks_like_several_instruments
+
         wheres = list(wheres) if wheres is not None else [f"mask {i}" for i in range(len(masks))]
+        several: list[str] = []
         results: list[TipPrediction | None] = [None] * len(masks)
         todo: list[tuple[int, tuple[int, int]]] = []
         tensors: list[torch.Tensor] = []
@@ -319,6 +339,8 @@ class TipDetector:
 
         for i, labels in enumerate(masks):
             labels = check_labels(labels, wheres[i])
+            if check_several and looks_like_several_instruments(labels):
+                several.append(wheres[i])
             status = no_answer_status(labels)
             if status is not None:
                 results[i] = TipPrediction.no_answer(status)
@@ -329,4 +351,6 @@ class TipDetector:
             if len(tensors) >= batch_size:
                 flush()
         flush()
+        if several:
+            warnings.warn(_several_instruments_message(several, len(masks)), UserWarning, stacklevel=2)
         return results  # type: ignore[return-value]

@@ -274,6 +274,38 @@ def test_instrument_association_keeps_ids_when_the_splitters_order_swaps():
     assert assoc.assign(5, [box(54, 32)]) == [4]  # 2 was last seen 4 frames ago, beyond max_gap: a new track
 
 
+def test_instrument_association_keeps_both_ids_through_a_crossing():
+    """Two instruments enter from opposite borders; while they cross the splitter gives their union, and the
+    bodies move so far that no mask overlaps an earlier one: where each enters the image tells them apart."""
+    from tooltipnet.downstream.tracking import InstrumentAssociation
+
+    def instrument(side, x0, y0):
+        m = np.zeros((80, 160), bool)
+        if side == "left":
+            m[35:45, 0:12] = True  # the shaft's entry, within the 12-px border band
+        else:
+            m[35:45, 148:160] = True
+        m[y0:y0 + 30, x0:x0 + 30] = True  # the rest, away from the border
+        return m
+
+    def tips_at(x0, y0):
+        return np.array([[x0 + 5.0, y0 + 5.0], [x0 + 25.0, y0 + 5.0]])
+
+    for answered, expected in (("left", 1), ("right", 2)):
+        assoc = InstrumentAssociation()
+        a0, b0 = instrument("left", 20, 20), instrument("right", 110, 25)
+        assert assoc.assign(0, [a0, b0], [tips_at(20, 20), tips_at(110, 25)]) == [1, 2]
+        merged = instrument("left", 50, 15) | instrument("right", 80, 35)
+        near = tips_at(52, 15) if answered == "left" else tips_at(82, 35)
+        assert assoc.assign(1, [merged], [near]) == [expected]  # the answer goes to the instrument it is near
+        for k in range(2, 20):  # a crossing longer than max_gap (15) keeps the hidden track alive
+            assoc.assign(k, [merged], [near])
+        a2, b2 = instrument("right", 20, 40), instrument("left", 115, 20)  # parted, listed right first
+        ids = assoc.assign(20, [a2, b2], [tips_at(20, 40), tips_at(115, 20)])
+        assert ids == [2, 1]
+        assert assoc.next_id == 3  # no third track was started
+
+
 def test_cli_track_split_follows_two_instruments_without_maps(tmp_path):
     from tooltipnet.sim.multi import compose_instruments, drawn_instrument
 

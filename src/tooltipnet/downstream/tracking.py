@@ -627,35 +627,84 @@ class InstrumentAssociation:
     """Keeps the splitter's instruments apart through a video: each frame's instruments are matched to the tracks
     of the frames before by the overlap of their masks, so an id stays with its instrument where the splitter's
     own numbering (by where each shaft enters the image) would swap two. An instrument that overlaps no track's
-    last mask by ``min_iou`` starts a new track; a track unseen for ``max_gap`` frames is closed."""
+    last mask by ``min_iou`` starts a new track; a track unseen for ``max_gap`` frames is closed.
 
-    def __init__(self, min_iou: float = 0.1, max_gap: int = 15):
-        self.min_iou, self.max_gap = min_iou, max_gap
+    Where two instruments cross, the splitter sees one: their union. Matched on the whole mask alone, that union
+    went to one track and the other was lost, so that when they parted one of them started a new track (3.9 tracks
+    per two-instrument sequence, ``docs/bench-downstream.md``). So each track also remembers where its shaft
+    enters the image (its pixels within ``border_px`` of the border, from the last frame it was seen alone), which
+    moves slowly while the grippers cross. A mask whose entry covers that of two tracks is a merge: it goes to the
+    one whose last tips lie nearest its answer (or the best overlap where no tips are given), and the others stay
+    alive, unseen, with what they remembered; when the instruments part, the entries tell them apart."""
+
+    def __init__(self, min_iou: float = 0.1, max_gap: int = 15, border_px: int = 12, merged_cover: float = 0.5):
+        self.min_iou, self.max_gap, self.border_px, self.merged_cover = min_iou, max_gap, border_px, merged_cover
         self.last: dict[int, tuple[int, np.ndarray]] = {}  # track id -> (frame index last seen, its mask there)
+        self.entry: dict[int, np.ndarray] = {}  # track id -> its mask's border band, the last time it was alone
+        self.tips: dict[int, np.ndarray] = {}  # track id -> its last answered tips (2, 2)
         self.next_id = 1
 
-    def assign(self, k: int, masks: Sequence[np.ndarray]) -> list[int]:
-        """Track ids for the instruments ``masks`` (each (H, W) bool) of frame index ``k``."""
+    def _band(self, mask: np.ndarray) -> np.ndarray:
+        band = np.ones(mask.shape, bool)
+        b = self.border_px
+        band[b:-b, b:-b] = False
+        return mask & band
+
+    @staticmethod
+    def _iou(a: np.ndarray, b: np.ndarray) -> float:
+        if a.shape != b.shape:
+            return 0.0
+        union = np.count_nonzero(a | b)
+        return np.count_nonzero(a & b) / union if union else 0.0
+
+    def assign(self, k: int, masks: Sequence[np.ndarray], tips: Sequence[np.ndarray] | None = None) -> list[int]:
+        """Track ids for the instruments ``masks`` (each (H, W) bool) of frame index ``k``; ``tips``, each
+        instrument's answer (2, 2) (NaN where none), decide which track a merge of two instruments goes to."""
         from scipy.optimize import linear_sum_assignment
 
-        self.last = {t: (seen, m) for t, (seen, m) in self.last.items() if k - seen <= self.max_gap}
+        alive = {t for t, (seen, _) in self.last.items() if k - seen <= self.max_gap}
+        for store in (self.last, self.entry, self.tips):
+            for t in [t for t in store if t not in alive]:
+                del store[t]
         tracks = list(self.last)
-        iou = np.zeros((len(masks), len(tracks)))
-        for i, m in enumerate(masks):
-            for j, t in enumerate(tracks):
-                prev = self.last[t][1]
-                union = np.count_nonzero(m | prev) if prev.shape == m.shape else 0
-                iou[i, j] = np.count_nonzero(m & prev) / union if union else 0.0
+        entries = [self._band(m) for m in masks]
+        whole = np.array([[self._iou(m, self.last[t][1]) for t in tracks] for m in masks]).reshape(len(masks), -1)
+        entry = np.array([[self._iou(e, self.entry[t]) for t in tracks] for e in entries]).reshape(len(masks), -1)
+        # which tracks' remembered entry each mask's entry covers: two or more make the mask a merge
+        covers = [[t for t in tracks if np.count_nonzero(self.entry[t]) and
+                   np.count_nonzero(e & self.entry[t]) >= self.merged_cover * np.count_nonzero(self.entry[t])]
+                  for e in entries]
+        merged = [len(c) >= 2 for c in covers]
         ids = [0] * len(masks)
-        if iou.size:
-            for i, j in zip(*linear_sum_assignment(-iou)):
-                if iou[i, j] >= self.min_iou:
+        score = whole + entry
+        for i in range(len(masks)):
+            if merged[i] and tips is not None and np.isfinite(tips[i]).all():
+                known = [t for t in covers[i] if t in self.tips]
+                if known:  # the answer is for one of the crossing instruments: the track that was nearest it
+                    best = min(known, key=lambda t: _pair_distance(tips[i], self.tips[t]))
+                    score[i, tracks.index(best)] += 2.0
+        if score.size:
+            for i, j in zip(*linear_sum_assignment(-score)):
+                if whole[i, j] >= self.min_iou or entry[i, j] >= self.min_iou:
                     ids[i] = tracks[j]
         for i, m in enumerate(masks):
             if not ids[i]:
                 ids[i], self.next_id = self.next_id, self.next_id + 1
             self.last[ids[i]] = (k, m)
+            if not merged[i] or ids[i] not in self.entry:
+                self.entry[ids[i]] = entries[i]
+            if tips is not None and np.isfinite(tips[i]).all():
+                self.tips[ids[i]] = np.asarray(tips[i], float)
+            if merged[i]:  # the other crossing instruments are inside this mask: keep them, unseen, alive
+                for t in covers[i]:
+                    if t not in ids and t in self.last:
+                        self.last[t] = (k, self.last[t][1])
         return ids
+
+
+def _pair_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance between two tip pairs (2, 2), the better of the two pairings (a mask does not tell the jaws apart)."""
+    return float(min(np.linalg.norm(a - b, axis=1).sum(), np.linalg.norm(a - b[::-1], axis=1).sum()))
 
 
 def _looks_like_several(labels: np.ndarray) -> bool:
@@ -699,7 +748,8 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         frames.append(int(frame))
         if association is not None:
             results = detect_instances(labels, detector)[1]
-            track_ids = association.assign(k, [r.instance.mask for r in results])
+            track_ids = association.assign(k, [r.instance.mask for r in results],
+                                           [r.prediction.tips for r in results])
             answers = [TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t)
                        for r, t in zip(results, track_ids)]
         elif maps is None:

@@ -199,7 +199,7 @@ def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
     single = read_mask(sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[0])
     detector = TipDetector.pretrained()
     with pytest.warns(UserWarning, match=r"1 of 1 masks look as if they hold several instruments \(pair\)"):
-        quiet_answer = detector.predict(pair, where="pair")
+        warned_answer = detector.predict(pair, where="pair")
     with pytest.warns(UserWarning, match=r"1 of 2 masks .*\(pair\).*detect_instances"):
         detector.predict_batch([single, pair], wheres=["single", "pair"], check_several=True)
     with warnings.catch_warnings():
@@ -207,4 +207,4 @@ def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
         unchecked = detector.predict(pair, where="pair", check_several=False)
         detector.predict(single)
         detector.predict_batch([single, pair])
-    np.testing.assert_array_equal(quiet_answer.tips, unchecked.tips)  # the check warns; it changes no answer
+    np.testing.assert_array_equal(warned_answer.tips, unchecked.tips)  # the check warns; it changes no answer

@@ -70,7 +70,7 @@ def bench_tracking(args, figures: Path | None) -> None:
     if args.checkpoint:
         from tooltipnet.models.detector import TipDetector
 
-        detectors["tooltipnet"] = TipDetector.from_checkpoint(args.checkpoint).predict
+        detectors["tooltipnet"] = TipDetector.from_checkpoint(args.checkpoint)
     stats: dict[tuple[str, str], dict[str, list]] = {}
     t_render = t_track = 0.0
     n_track = 0
@@ -140,7 +140,7 @@ def bench_pair_tracking(args, figures: Path | None) -> None:
     camera = default_camera(640, 512, 800.0)
     config = SequenceConfig(n_frames=args.frames)
     model = TipDetector.pretrained() if args.checkpoint is None else TipDetector.from_checkpoint(args.checkpoint)
-    detectors = {"tooltipnet": model.predict, "svd": detect_tips_svd}
+    detectors = {"tooltipnet": model, "svd": detect_tips_svd}
     rows: dict[tuple[str, str], list] = {}
     t0 = time.perf_counter()
     for s in range(args.pair_sequences):
@@ -245,7 +245,7 @@ def bench_stereo_detectors(args) -> None:
     if args.checkpoint:
         from tooltipnet.models.detector import TipDetector
 
-        detectors["tooltipnet"] = TipDetector.from_checkpoint(args.checkpoint).predict
+        detectors["tooltipnet"] = TipDetector.from_checkpoint(args.checkpoint)
     samples = [sample_stereo(rng, rig) for _ in range(args.pairs)]
     print("\n| detector (both views) | 3D error median (mm) | mean (mm) | p95 (mm) | 2D RMSE left (px) | "
           "reprojection median (px) | answered |")

@@ -123,7 +123,7 @@ def _tooltipnet_detector(checkpoint: Path):
     except Exception as exc:  # noqa: BLE001 - a benchmark reports what it could not run
         print(f"ToolTipNet skipped: cannot load {checkpoint}: {exc}")
         return None
-    return model.predict
+    return model
 
 
 def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, independent: bool = False) -> dict:

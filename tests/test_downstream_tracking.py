@@ -337,6 +337,11 @@ def test_cli_track_split_follows_two_instruments_without_maps(tmp_path):
                                    str(tmp_path / "o1"), "--overlay", "none"])
     assert one.exit_code == 0, one.output
     assert "warning: 8 of 8 frames look as if they hold several instruments" in one.output and "--split" in one.output
+    # The bundled model as the detector: still one line for the run, not one more per frame from the model's API.
+    model = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--out-dir", str(tmp_path / "o2"),
+                                     "--overlay", "none"])
+    assert model.exit_code == 0, model.output
+    assert sum("several instruments" in line for line in model.output.splitlines()) == 1
     both = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--split", "--instances",
                                     str(tmp_path / "masks"), "--out-dir", str(tmp_path / "o2")])
     assert both.exit_code == 2 and "one way to tell the instruments apart" in both.output

@@ -74,7 +74,7 @@ def run_demo(out_dir: str | Path, detector: Callable[[np.ndarray], TipPrediction
     if detector is None:
         from tooltipnet.models.detector import TipDetector
 
-        detector = TipDetector.pretrained().predict
+        detector = TipDetector.pretrained()
     out_dir = Path(out_dir)
     report, truths = evaluate({MODEL_NAME: detector, BASELINE_NAME: "svd"}, sample_datasets(samples_dir),
                               split="all", progress=progress)

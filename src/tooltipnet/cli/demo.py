@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
         if checkpoint is not None:
             from tooltipnet.models.detector import TipDetector
 
-            detector = TipDetector.from_checkpoint(checkpoint).predict
+            detector = TipDetector.from_checkpoint(checkpoint)
         result = run_demo(out, detector, progress=progress)
         table = Table(title="Tips on the bundled samples (pixels of 640x512 masks)")
         table.add_column("samples")

@@ -22,7 +22,7 @@ def _detector(checkpoint: Optional[Path], calibrated: bool = True):
     from tooltipnet.models.detector import TipDetector
 
     model = TipDetector.from_checkpoint(checkpoint, calibrated=calibrated)
-    return model.predict, f"tooltipnet:{checkpoint.name}"
+    return model, f"tooltipnet:{checkpoint.name}"
 
 
 def flaws_sheet(

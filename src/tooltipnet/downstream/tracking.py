@@ -72,10 +72,10 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None) -
         except ImportError as exc:
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
         if checkpoint is None:
-            return TipDetector.pretrained().predict  # the bundled weights; a one-line error where none ship
+            return TipDetector.pretrained()  # the bundled weights; a one-line error where none ship
         if not Path(checkpoint).exists():
             raise InputError(f"{checkpoint}: no such checkpoint")
-        return TipDetector.from_checkpoint(checkpoint).predict
+        return TipDetector.from_checkpoint(checkpoint)
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib

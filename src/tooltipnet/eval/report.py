@@ -71,7 +71,7 @@ def tooltipnet_method(checkpoint: str | Path) -> Method:
         from tooltipnet.models.detector import TipDetector
     except ImportError as exc:
         raise InputError(f"--checkpoint {path}: the ToolTipNet detector cannot be loaded ({exc})") from None
-    return TipDetector.from_checkpoint(path).predict
+    return TipDetector.from_checkpoint(path)
 
 
 # ---------------------------------------------------------------------------------------------------- results

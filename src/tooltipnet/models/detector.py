@@ -298,6 +298,12 @@ class TipDetector:
         return {"tips": out["tips"].double().numpy(), "coarse": out["coarse"].double().numpy(),
                 "confidence": conf.double().numpy()}
 
+    def __call__(self, labels: np.ndarray) -> TipPrediction:
+        """The detector as the commands and evaluations call it (a mask -> :class:`TipPrediction`): :meth:`predict`
+        without its several-instrument warning, since they check frames themselves (once per run, not per frame)
+        or hand it one instrument at a time."""
+        return self.predict(labels, check_several=False)
+
     def predict(self, labels: np.ndarray, where: str = "mask", check_several: bool = True) -> TipPrediction:
         """One label map ``(H, W)`` -> :class:`TipPrediction` in its own pixels. The answer is for one instrument:
         where the mask seems to hold several (:func:`tooltipnet.instances.looks_like_several_instruments`, 0.3 ms

@@ -298,6 +298,11 @@ def test_instrument_association_keeps_both_ids_through_a_crossing():
         merged = instrument("left", 50, 15) | instrument("right", 80, 35)
         near = tips_at(52, 15) if answered == "left" else tips_at(82, 35)
         assert assoc.assign(1, [merged], [near]) == [expected]  # the answer goes to the instrument it is near
+        owners = assoc.partition(0, merged)  # each pixel of the union to the instrument last seen nearest it
+        np.testing.assert_array_equal(np.unique(owners), [0, 1, 2])
+        assert (owners[35:45, 0:12] == 1).all() and (owners[35:45, 148:160] == 2).all()
+        assert (owners[15:45, 50:65] == 1).all() and (owners[35:65, 96:110] == 2).all()
+        assert ((owners > 0) == merged).all()
         for k in range(2, 20):  # a crossing longer than max_gap (15) keeps the hidden track alive
             assoc.assign(k, [merged], [near])
         a2, b2 = instrument("right", 20, 40), instrument("left", 115, 20)  # parted, listed right first

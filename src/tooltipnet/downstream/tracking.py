@@ -635,13 +635,17 @@ class InstrumentAssociation:
     enters the image (its pixels within ``border_px`` of the border, from the last frame it was seen alone), which
     moves slowly while the grippers cross. A mask whose entry covers that of two tracks is a merge: it goes to the
     one whose last tips lie nearest its answer (or the best overlap where no tips are given), and the others stay
-    alive, unseen, with what they remembered; when the instruments part, the entries tell them apart."""
+    alive, unseen, with what they remembered; when the instruments part, the entries tell them apart.
+    :meth:`partition` then shares a merge's pixels out among its instruments, each pixel to the one whose own
+    pixels, last known, lie nearest, so that each can still be answered for while they cross."""
 
     def __init__(self, min_iou: float = 0.1, max_gap: int = 15, border_px: int = 12, merged_cover: float = 0.5):
         self.min_iou, self.max_gap, self.border_px, self.merged_cover = min_iou, max_gap, border_px, merged_cover
         self.last: dict[int, tuple[int, np.ndarray]] = {}  # track id -> (frame index last seen, its mask there)
         self.entry: dict[int, np.ndarray] = {}  # track id -> its mask's border band, the last time it was alone
         self.tips: dict[int, np.ndarray] = {}  # track id -> its last answered tips (2, 2)
+        self.own: dict[int, np.ndarray] = {}  # track id -> its own pixels, last known (alone, or its share of a merge)
+        self.merges: dict[int, list[int]] = {}  # the last frame's merges: mask index -> its tracks, its own first
         self.next_id = 1
 
     def _band(self, mask: np.ndarray) -> np.ndarray:
@@ -663,7 +667,7 @@ class InstrumentAssociation:
         from scipy.optimize import linear_sum_assignment
 
         alive = {t for t, (seen, _) in self.last.items() if k - seen <= self.max_gap}
-        for store in (self.last, self.entry, self.tips):
+        for store in (self.last, self.entry, self.tips, self.own):
             for t in [t for t in store if t not in alive]:
                 del store[t]
         tracks = list(self.last)
@@ -687,19 +691,48 @@ class InstrumentAssociation:
             for i, j in zip(*linear_sum_assignment(-score)):
                 if whole[i, j] >= self.min_iou or entry[i, j] >= self.min_iou:
                     ids[i] = tracks[j]
+        self.merges = {}
         for i, m in enumerate(masks):
             if not ids[i]:
                 ids[i], self.next_id = self.next_id, self.next_id + 1
             self.last[ids[i]] = (k, m)
             if not merged[i] or ids[i] not in self.entry:
                 self.entry[ids[i]] = entries[i]
+            if not merged[i]:
+                self.own[ids[i]] = m
             if tips is not None and np.isfinite(tips[i]).all():
                 self.tips[ids[i]] = np.asarray(tips[i], float)
             if merged[i]:  # the other crossing instruments are inside this mask: keep them, unseen, alive
-                for t in covers[i]:
-                    if t not in ids and t in self.last:
-                        self.last[t] = (k, self.last[t][1])
+                self.merges[i] = [ids[i]] + [t for t in covers[i] if t not in ids and t in self.last]
+                for t in self.merges[i][1:]:
+                    self.last[t] = (k, self.last[t][1])
         return ids
+
+    def partition(self, i: int, mask: np.ndarray) -> np.ndarray | None:
+        """For mask ``i`` of the last :meth:`assign`, where it was a merge: an id map (H, W), each of its pixels
+        given to the track whose own pixels, last known, lie nearest (0 off the mask); None where it was one
+        instrument. Each track's share becomes its own pixels for the next frame, so the shares follow the
+        instruments while they cross."""
+        import cv2
+
+        tracks = [t for t in self.merges.get(i, []) if t in self.own]
+        if len(tracks) < 2:
+            return None
+        distance = np.stack([cv2.distanceTransform((~self.own[t]).astype(np.uint8), cv2.DIST_L2, 3)
+                             for t in tracks])
+        nearest = np.argmin(distance, axis=0)
+        owners = np.zeros(mask.shape, np.int32)
+        for j, t in enumerate(tracks):
+            share = mask & (nearest == j)
+            owners[share] = t
+            if share.any():
+                self.own[t] = share
+        return owners
+
+    def remember_tips(self, track: int, tips: np.ndarray) -> None:
+        """A track's answer found after :meth:`assign` (its share of a merge), for the next merge's choice."""
+        if np.isfinite(tips).all():
+            self.tips[track] = np.asarray(tips, float)
 
 
 def _pair_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -729,7 +762,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
     from the part labels and :class:`InstrumentAssociation` links them from frame to frame."""
     from tqdm import tqdm
 
-    from tooltipnet.instances import detect_instances
+    from tooltipnet.instances import detect_instance, detect_instances, split_by_instance_map
 
     if split and instance_maps is not None:
         raise InputError("instance maps or the splitter: give one way to tell the instruments apart, not both")
@@ -750,8 +783,15 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
             results = detect_instances(labels, detector)[1]
             track_ids = association.assign(k, [r.instance.mask for r in results],
                                            [r.prediction.tips for r in results])
-            answers = [TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t)
-                       for r, t in zip(results, track_ids)]
+            answers = []
+            for i, (r, t) in enumerate(zip(results, track_ids)):
+                owners = association.partition(i, r.instance.mask)
+                if owners is None:
+                    answers.append(TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t))
+                    continue
+                for share in split_by_instance_map(labels, owners).instances:  # crossing: each its own share
+                    answers.append(detect_instance(share, detector).prediction)
+                    association.remember_tips(share.instance_id, answers[-1].tips)
         elif maps is None:
             if _looks_like_several(labels):
                 several.append(int(frame))

@@ -311,6 +311,57 @@ def test_instrument_association_keeps_both_ids_through_a_crossing():
         assert assoc.next_id == 3  # no third track was started
 
 
+def test_offline_split_goes_back_through_a_start_where_the_instruments_are_merged(monkeypatch):
+    """Frames 0-5 show the two instruments as one union (as the splitter does where they cross), 6-8 apart. Offline,
+    the tracker goes back from frame 6 and answers for each in 0-5 too; online it cannot (it would change answers
+    already given), and those frames keep the union's one answer."""
+    import tooltipnet.instances as instances_module
+    from tooltipnet.downstream.tracking import run_detector
+    from tooltipnet.instances import Instance, InstanceResult
+
+    def body(side, x0):
+        m = np.zeros((80, 160), np.uint8)
+        if side == "left":
+            m[35:45, 0:12] = Part.SHAFT  # the shaft's entry, within the border band
+        else:
+            m[35:45, 148:160] = Part.SHAFT
+        m[25:55, x0:x0 + 20] = Part.GRIPPER
+        return m
+
+    def centre_detector(labels):
+        rows, cols = np.nonzero(labels == Part.GRIPPER)
+        tip = [cols.mean(), rows.mean()]
+        return TipPrediction(np.array([tip, tip]), np.ones(2))
+
+    def result(labels, instance_id):
+        mask = labels > 0
+        return InstanceResult(Instance(instance_id, mask, labels, np.full(2, np.nan), "ok"),
+                              TipPrediction(centre_detector(labels).tips, np.ones(2), "ok", instance_id))
+
+    frames = []
+    for k in range(9):
+        left, right = body("left", 40 + 2 * k), body("right", 100 - 2 * k)
+        frames.append((k, np.maximum(left, right), left, right))
+
+    def fake_split(labels, detector, config=None, instance_map=None):
+        k = next(i for i, f in enumerate(frames) if np.array_equal(f[1], labels))
+        if k < 6:
+            return None, [result(labels, 1)]
+        return None, [result(frames[k][2], 1), result(frames[k][3], 2)]
+
+    monkeypatch.setattr(instances_module, "detect_instances", fake_split)
+    video = [(k, labels) for k, labels, _, _ in frames]
+    _, offline, _ = run_detector(video, centre_detector, split=True, rewind=True)
+    _, online, _ = run_detector(video, centre_detector, split=True, rewind=False)
+    assert sorted(offline) == sorted(online) == [1, 2]
+    for k in range(9):
+        for track, side in ((1, 2), (2, 3)):
+            expected = centre_detector(frames[k][side]).tips[0]
+            np.testing.assert_allclose(offline[track]["tips"][k][0], expected, atol=1.0)
+    assert all(np.isnan(online[2]["tips"][k]).all() for k in range(6))  # online: one answer while merged
+    assert all(np.isfinite(online[2]["tips"][k]).all() for k in range(6, 9))
+
+
 def test_cli_track_split_follows_two_instruments_without_maps(tmp_path):
     from tooltipnet.sim.multi import compose_instruments, drawn_instrument
 

@@ -711,8 +711,8 @@ class InstrumentAssociation:
     def partition(self, i: int, mask: np.ndarray) -> np.ndarray | None:
         """For mask ``i`` of the last :meth:`assign`, where it was a merge: an id map (H, W), each of its pixels
         given to the track whose own pixels, last known, lie nearest (0 off the mask); None where it was one
-        instrument. Each track's share becomes its own pixels for the next frame, so the shares follow the
-        instruments while they cross."""
+        instrument. Each track's share becomes its own pixels for the next frame, and its border pixels its entry,
+        so the shares follow the instruments while they cross."""
         import cv2
 
         tracks = [t for t in self.merges.get(i, []) if t in self.own]
@@ -727,6 +727,8 @@ class InstrumentAssociation:
             owners[share] = t
             if share.any():
                 self.own[t] = share
+                if self._band(share).any():  # the shafts slide along the border while the grippers cross
+                    self.entry[t] = self._band(share)
         return owners
 
     def remember_tips(self, track: int, tips: np.ndarray) -> None:
@@ -751,25 +753,74 @@ def _looks_like_several(labels: np.ndarray) -> bool:
         return False
 
 
+#: Frames ``run_detector`` holds, at most, to go back through where a video starts with its instruments merged.
+MAX_REWIND_FRAMES = 150
+
+
+def _split_frame_answers(association: InstrumentAssociation, k: int, labels: np.ndarray, results: list,
+                         detector: Detector) -> list[TipPrediction]:
+    """One frame's instruments as the splitter found them (``results``), each answer under its track id; a union
+    of crossing instruments is shared out among them and each share detected alone."""
+    from tooltipnet.instances import detect_instance, split_by_instance_map
+
+    track_ids = association.assign(k, [r.instance.mask for r in results], [r.prediction.tips for r in results])
+    answers = []
+    for i, (r, t) in enumerate(zip(results, track_ids)):
+        owners = association.partition(i, r.instance.mask)
+        if owners is None:
+            answers.append(TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t))
+            continue
+        for share in split_by_instance_map(labels, owners).instances:  # crossing: each its own share
+            answers.append(detect_instance(share, detector).prediction)
+            association.remember_tips(share.instance_id, answers[-1].tips)
+    return answers
+
+
+def _rewind(forward: InstrumentAssociation, k: int, held: list[tuple[int, np.ndarray]],
+            answers_by_frame: list[list[TipPrediction]], detector: Detector) -> None:
+    """Go back from frame index ``k``, the first to show the instruments apart, through the ``held`` frames before
+    it, which showed one: a second association, started from frame ``k``'s instruments, shares their unions out.
+    Its answers replace the forward ones for those frames, under the same ids. The splitter runs again on them:
+    holding its results too would double the memory held (two maps a frame), for about 20 ms a frame, once."""
+    from tooltipnet.instances import detect_instances
+
+    backward = InstrumentAssociation(forward.min_iou, forward.max_gap, forward.border_px, forward.merged_cover)
+    seen_now = [t for t, (seen, _) in forward.last.items() if seen == k]
+    for t in seen_now:
+        backward.last[t] = forward.last[t]
+        for name in ("entry", "tips", "own"):
+            if t in getattr(forward, name):
+                getattr(backward, name)[t] = getattr(forward, name)[t]
+    backward.next_id = forward.next_id
+    for kj, labels in reversed(held):
+        results = detect_instances(labels, detector)[1]
+        answers_by_frame[kj] = _split_frame_answers(backward, 2 * k - kj, labels, results, detector)
+    forward.next_id = backward.next_id
+
+
 def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector,
                  progress: bool = False, total: int | None = None,
-                 instance_maps: Iterable[np.ndarray] | None = None, split: bool = False,
+                 instance_maps: Iterable[np.ndarray] | None = None, split: bool = False, rewind: bool = False,
                  ) -> tuple[np.ndarray, dict[int, dict[str, list]], np.ndarray | None]:
     """Detect tips on each mask -> frame numbers (F,), per instrument ``{"tips", "confidence", "status"}`` lists
     of length F, and the first mask (for plots). With ``instance_maps`` (one (H, W) id map per frame, in the same
     order; e.g. SAM 2's object ids) each frame's instruments are the map's and each id is one track
     (:func:`tooltipnet.instances.detect_instances`). With ``split`` the splitter finds each frame's instruments
-    from the part labels and :class:`InstrumentAssociation` links them from frame to frame."""
+    from the part labels and :class:`InstrumentAssociation` links them from frame to frame. ``rewind`` (offline
+    only: it changes answers already given) goes back through a video that starts with its instruments merged,
+    once it first shows them apart (up to :data:`MAX_REWIND_FRAMES` frames), so that the union can be shared out
+    there too."""
     from tqdm import tqdm
 
-    from tooltipnet.instances import detect_instance, detect_instances, split_by_instance_map
+    from tooltipnet.instances import detect_instances
 
     if split and instance_maps is not None:
         raise InputError("instance maps or the splitter: give one way to tell the instruments apart, not both")
     maps = iter(instance_maps) if instance_maps is not None else None
     association = InstrumentAssociation() if split else None
+    held: list[tuple[int, np.ndarray]] | None = [] if split and rewind else None  # frames showing one
     frames: list[int] = []
-    per_instance: dict[int, dict[str, list]] = {}
+    answers_by_frame: list[list[TipPrediction]] = []
     first_mask = None
     several: list[int] = []  # one-instrument mode: frames that seem to hold more
     for k, (frame, labels) in enumerate(tqdm(frames_and_masks, desc="detect", unit="frame", total=total,
@@ -781,38 +832,25 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         frames.append(int(frame))
         if association is not None:
             results = detect_instances(labels, detector)[1]
-            track_ids = association.assign(k, [r.instance.mask for r in results],
-                                           [r.prediction.tips for r in results])
-            answers = []
-            for i, (r, t) in enumerate(zip(results, track_ids)):
-                owners = association.partition(i, r.instance.mask)
-                if owners is None:
-                    answers.append(TipPrediction(r.prediction.tips, r.prediction.confidence, r.prediction.status, t))
-                    continue
-                for share in split_by_instance_map(labels, owners).instances:  # crossing: each its own share
-                    answers.append(detect_instance(share, detector).prediction)
-                    association.remember_tips(share.instance_id, answers[-1].tips)
+            answers_by_frame.append(_split_frame_answers(association, k, labels, results, detector))
+            if held is not None:
+                if len(results) >= 2:
+                    if held:
+                        _rewind(association, k, held, answers_by_frame, detector)
+                    held = None  # from here on the association has seen the instruments apart
+                else:
+                    held.append((k, labels))
+                    del held[:-MAX_REWIND_FRAMES]
         elif maps is None:
             if _looks_like_several(labels):
                 several.append(int(frame))
-            answers = as_predictions(detector(labels))
+            answers_by_frame.append(as_predictions(detector(labels)))
         else:
             instance_map = next(maps, None)
             if instance_map is None:
                 raise InputError(f"frame {frame}: no instance map left (fewer maps than frames)")
-            answers = [r.prediction for r in detect_instances(labels, detector, instance_map=instance_map)[1]]
-        for pred in answers:
-            entry = per_instance.setdefault(pred.instance_id, {
-                "tips": [np.full((2, 2), np.nan)] * k, "confidence": [np.full(2, np.nan)] * k,
-                "status": ["not_seen"] * k})
-            entry["tips"].append(pred.tips)
-            entry["confidence"].append(pred.confidence)
-            entry["status"].append(pred.status)
-        for entry in per_instance.values():
-            while len(entry["tips"]) < len(frames):
-                entry["tips"].append(np.full((2, 2), np.nan))
-                entry["confidence"].append(np.full(2, np.nan))
-                entry["status"].append("not_seen")
+            answers_by_frame.append([r.prediction for r in
+                                     detect_instances(labels, detector, instance_map=instance_map)[1]])
     if not frames:
         raise InputError("no frames to track")
     if several:
@@ -820,6 +858,13 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         warnings.warn(f"{len(several)} of {len(frames)} frames look as if they hold several instruments (frames "
                       f"{shown}); one track follows whichever the detector answers for: track them apart with "
                       f"--split or --instances", UserWarning, stacklevel=2)
+    per_instance: dict[int, dict[str, list]] = {}
+    for k, answers in enumerate(answers_by_frame):
+        for pred in answers:
+            entry = per_instance.setdefault(pred.instance_id, {
+                "tips": [np.full((2, 2), np.nan)] * len(frames), "confidence": [np.full(2, np.nan)] * len(frames),
+                "status": ["not_seen"] * len(frames)})
+            entry["tips"][k], entry["confidence"][k], entry["status"][k] = pred.tips, pred.confidence, pred.status
     return np.array(frames), per_instance, first_mask
 
 
@@ -830,8 +875,10 @@ def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: De
                 ) -> tuple[list[Trajectory], np.ndarray | None]:
     """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask.
     ``instance_maps``: which instrument each pixel is, one map per frame; ``split``: find the instruments with the
-    splitter and link them across frames (:func:`run_detector`)."""
-    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps, split)
+    splitter and link them across frames (:func:`run_detector`; offline, it also goes back through a start where
+    the instruments are merged)."""
+    frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps, split,
+                                               rewind=mode == "offline")
     trajectories = []
     for instance_id in sorted(per_instance):
         e = per_instance[instance_id]

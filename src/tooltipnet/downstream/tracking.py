@@ -632,8 +632,8 @@ class InstrumentAssociation:
     Where two instruments cross, the splitter sees one: their union. Matched on the whole mask alone, that union
     went to one track and the other was lost, so that when they parted one of them started a new track (3.9 tracks
     per two-instrument sequence, ``docs/bench-downstream.md``). So each track also remembers where its shaft
-    enters the image (its pixels within ``border_px`` of the border, from the last frame it was seen alone), which
-    moves slowly while the grippers cross. A mask whose entry covers that of two tracks is a merge: it goes to the
+    enters the image (its pixels within ``border_px`` of the border, from the last frame it was seen alone or its
+    share of a merge), which moves slowly while the grippers cross. A mask whose entry covers that of two tracks is a merge: it goes to the
     one whose last tips lie nearest its answer (or the best overlap where no tips are given), and the others stay
     alive, unseen, with what they remembered; when the instruments part, the entries tell them apart.
     :meth:`partition` then shares a merge's pixels out among its instruments, each pixel to the one whose own

@@ -309,11 +309,9 @@ class TipDetector:
         where the mask seems to hold several (:func:`tooltipnet.instances.looks_like_several_instruments`, 0.3 ms
         on most masks) a ``UserWarning`` says so, unless ``check_several=False``;
         :func:`tooltipnet.instances.detect_instances` answers for each."""
-        from tooltipnet.instances import looks_like_several_instruments
-
-        prediction = self.predict_batch([labels], wheres=[where])[0]
-        if check_several and looks_like_several_instruments(check_labels(labels, where)):
-            warnings.warn(_several_instruments_message([where], 1), UserWarning, stacklevel=2)
+        (prediction,), several = self._predict_batch([labels], 16, [where], check_several)
+        if several:
+            warnings.warn(_several_instruments_message(several, 1), UserWarning, stacklevel=2)
         return prediction
 
     def predict_batch(self, masks: Sequence[np.ndarray], batch_size: int = 16,
@@ -322,6 +320,15 @@ class TipDetector:
         ``check_several``: one ``UserWarning`` naming the masks that seem to hold several instruments. Off by
         default here, unlike :meth:`predict`: evaluations and speed benchmarks call this on thousands of masks of
         one instrument, and the check costs up to 4 ms on a flawed one."""
+        results, several = self._predict_batch(masks, batch_size, wheres, check_several)
+        if several:
+            warnings.warn(_several_instruments_message(several, len(masks)), UserWarning, stacklevel=2)
+        return results
+
+    def _predict_batch(self, masks: Sequence[np.ndarray], batch_size: int, wheres: Sequence[str] | None,
+                       check_several: bool) -> tuple[list[TipPrediction], list[str]]:
+        """:meth:`predict_batch`'s work, and the names of the masks that seem to hold several instruments (each
+        public caller warns itself, so that the warning points at the user's line)."""
         from tooltipnet.instances import looks_like_several_instruments
 
         wheres = list(wheres) if wheres is not None else [f"mask {i}" for i in range(len(masks))]
@@ -357,6 +364,4 @@ class TipDetector:
             if len(tensors) >= batch_size:
                 flush()
         flush()
-        if several:
-            warnings.warn(_several_instruments_message(several, len(masks)), UserWarning, stacklevel=2)
-        return results  # type: ignore[return-value]
+        return results, several  # type: ignore[return-value]

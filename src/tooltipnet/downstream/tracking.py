@@ -666,6 +666,8 @@ class InstrumentAssociation:
         instrument's answer (2, 2) (NaN where none), decide which track a merge of two instruments goes to."""
         from scipy.optimize import linear_sum_assignment
 
+        from tooltipnet.eval.metrics import frame_rmse
+
         alive = {t for t, (seen, _) in self.last.items() if k - seen <= self.max_gap}
         for store in (self.last, self.entry, self.tips, self.own):
             for t in [t for t in store if t not in alive]:
@@ -685,7 +687,7 @@ class InstrumentAssociation:
             if merged[i] and tips is not None and np.isfinite(tips[i]).all():
                 known = [t for t in covers[i] if t in self.tips]
                 if known:  # the answer is for one of the crossing instruments: the track that was nearest it
-                    best = min(known, key=lambda t: _pair_distance(tips[i], self.tips[t]))
+                    best = min(known, key=lambda t: float(frame_rmse(tips[i], self.tips[t])[0]))
                     score[i, tracks.index(best)] += 2.0
         if score.size:
             for i, j in zip(*linear_sum_assignment(-score)):
@@ -735,11 +737,6 @@ class InstrumentAssociation:
         """A track's answer found after :meth:`assign` (its share of a merge), for the next merge's choice."""
         if np.isfinite(tips).all():
             self.tips[track] = np.asarray(tips, float)
-
-
-def _pair_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Distance between two tip pairs (2, 2), the better of the two pairings (a mask does not tell the jaws apart)."""
-    return float(min(np.linalg.norm(a - b, axis=1).sum(), np.linalg.norm(a - b[::-1], axis=1).sum()))
 
 
 def _looks_like_several(labels: np.ndarray) -> bool:

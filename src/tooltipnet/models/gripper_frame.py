@@ -90,10 +90,16 @@ def _gripper_pixels(labels: np.ndarray) -> np.ndarray | None:
 
 
 def _centroid(labels: np.ndarray, part: Part) -> np.ndarray | None:
-    moments = cv2.moments((labels == int(part)).view(np.uint8), binaryImage=True)
+    present = (labels == int(part)).view(np.uint8)
+    # The moments of the part's bounding box only: over the whole 640x512 image they cost 0.9 ms a mask, in the
+    # box 0.2 ms (the sample masks' wrists, AVX2 CPU, one run); the sums are of whole numbers, so the centroid
+    # comes out the same to the bit.
+    x, y, w, h = cv2.boundingRect(present)
+    moments = cv2.moments(present[y:y + h, x:x + w], binaryImage=True)
     if moments["m00"] < MIN_AXIS_PIXELS:
         return None
-    return np.array([moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]])
+    mass = moments["m00"]
+    return np.array([(moments["m10"] + x * mass) / mass, (moments["m01"] + y * mass) / mass])
 
 
 def gripper_extent(labels: np.ndarray, min_extent_px: float = 12.0) -> tuple[np.ndarray, float] | None:

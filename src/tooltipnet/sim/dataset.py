@@ -26,6 +26,7 @@ import numpy as np
 
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.io.atomic import write_bytes_atomic, write_text_atomic
+from tooltipnet.io.masks import encode_png
 from tooltipnet.labels import Part
 from tooltipnet.sim.scene import SceneConfig
 
@@ -120,19 +121,6 @@ def _init_worker(out: str, spec: DatasetSpec, single_thread_gl: bool = False) ->
     _WORKER.update(out=Path(out), spec=spec, instrument=_load_instrument(spec.instrument), renderer=Renderer())
 
 
-def _encode_png(image: np.ndarray) -> bytes:
-    import cv2
-
-    # No PNG row filter + zlib RLE: label maps are long runs of one value, so this is both the fastest encoding
-    # (~1 ms at 640 x 512, 3x faster than the default filters) and the smallest (~1 KiB).
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
-                                           cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER,
-                                           cv2.IMWRITE_PNG_FILTER_NONE])
-    if not ok:
-        raise TooltipnetError("PNG encoding failed")
-    return buf.tobytes()
-
-
 def instrument_bbox(labels: np.ndarray) -> tuple[list[float], int]:
     """COCO ``[x, y, w, h]`` of the instrument's pixels in the project convention (pixel edges), and its area."""
     rows = np.flatnonzero(labels.any(axis=1))
@@ -165,8 +153,8 @@ def _write_maps(index: int, labels: np.ndarray, jaws: np.ndarray) -> tuple[np.nd
                                       dtype=np.uint8)
         jaws = np.where(labels == Part.GRIPPER, jaws, 0).astype(np.uint8)
     name = _name(index)
-    write_bytes_atomic(out / "masks" / f"{name}.png", _encode_png(labels))
-    write_bytes_atomic(out / "jaws" / f"{name}.png", _encode_png(jaws))
+    write_bytes_atomic(out / "masks" / f"{name}.png", encode_png(labels))
+    write_bytes_atomic(out / "jaws" / f"{name}.png", encode_png(jaws))
     return labels, {"id": index, "file_name": f"masks/{name}.png", "jaws_file": f"jaws/{name}.png",
                     "width": int(labels.shape[1]), "height": int(labels.shape[0])}
 
@@ -184,7 +172,7 @@ def _write_pair_sample(index: int) -> int:
     labels, record = _write_maps(index, pair.labels, pair.jaws)
     ids = carry_instance_ids(pair.instances, labels) if spec.realistic else pair.instances
     name = _name(index)
-    write_bytes_atomic(out / "instances" / f"{name}.png", _encode_png(np.ascontiguousarray(ids, dtype=np.uint8)))
+    write_bytes_atomic(out / "instances" / f"{name}.png", encode_png(np.ascontiguousarray(ids, dtype=np.uint8)))
     scene = Scene(frame.camera, frame.placed)
     instances, instrument_meta = [], []
     for k in range(len(frame.placed)):

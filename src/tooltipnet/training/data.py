@@ -99,7 +99,7 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
 
 
 def _real_samples(folder: Path, split: str) -> list[Sample]:
-    from tooltipnet.io.keypoints import frame_key, read_keypoints
+    from tooltipnet.io.keypoints import frame_key, read_instrument_tips, read_keypoints
 
     candidates = [p for p in folder.iterdir() if p.suffix.lower() in KEYPOINT_SUFFIXES and p.name != "split.json"]
     named = [p for p in candidates if p.stem in ("keypoints", "tips", "annotations")]
@@ -111,11 +111,10 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
         raise InputError(f"{folder}: expected one keypoint file (keypoints.json/.csv/.yaml), found "
                          f"{len(candidates)}")
     kps = read_keypoints(kp_path)
-    several: set[str] = set()
-    if kp_path.suffix.lower() == ".json":  # COCO may hold several instruments per image; the reader keeps the first
-        from tooltipnet.io.coco import read_coco
-
-        several = {frame_key(im.file_name) for im in read_coco(kp_path) if len(im.instances) > 1}
+    # read_keypoints keeps one instrument per frame (COCO's first annotation, SurgPose's PSM1); a frame that labels
+    # more (COCO, or SurgPose's PSM1 and PSM3 in one view) shows them all in its mask, so it cannot teach one.
+    per_instrument, _ = read_instrument_tips(kp_path)
+    several = {key for key, tips in per_instrument.items() if len(tips) > 1}
     mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
     masks = {frame_key(p.name): p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES}
     ids = _read_split(folder)

@@ -169,6 +169,19 @@ def test_video_of_colour_masks_reads_as_labels(tmp_path):
         assert np.mean(a == b) > 0.97  # MJPG blurs edges; snapping recovers the labels elsewhere
 
 
+def test_a_folder_its_listed_files_and_a_single_listed_file_read_alike(tmp_path):
+    _write_sequence(tmp_path / "m", n=3)
+    files = sorted((tmp_path / "m").iterdir())
+    from_folder = list(iter_mask_frames(tmp_path / "m"))
+    from_files = list(iter_mask_frames(files))
+    assert [n for n, _ in from_folder] == [n for n, _ in from_files] == [0, 1, 2]
+    for (_, a), (_, b) in zip(from_folder, from_files):
+        np.testing.assert_array_equal(a, b)
+    (number, labels), = iter_mask_frames(files[2:])  # a folder of one mask is listed as one file
+    assert number == 2
+    np.testing.assert_array_equal(labels, from_folder[2][1])
+
+
 def test_cli_track_end_to_end(tmp_path):
     _write_sequence(tmp_path / "masks", n=24)
     out = tmp_path / "out"

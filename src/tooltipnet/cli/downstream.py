@@ -206,6 +206,8 @@ def track_cmd(
         check_file_order(sources)  # before any detector is loaded
     source = sources if len(sources) > 1 else sources[0]
     folder_files = list_mask_frames(source) if len(sources) == 1 and source.is_dir() else None
+    # A folder is listed once: the frames detected, their instance maps and the overlay's frames are one list.
+    frames = folder_files if folder_files is not None else source
     instance_maps = None
     if split and instances is not None:
         raise InputError("--split and --instances: give one way to tell the instruments apart")
@@ -227,7 +229,7 @@ def track_cmd(
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
-        trajectories, first = track_masks(iter_mask_frames(source, mask_encoding), detector, smoothing,
+        trajectories, first = track_masks(iter_mask_frames(frames, mask_encoding), detector, smoothing,
                                           measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
                                           total=total, instance_maps=instance_maps, split=split)
     for w in caught:  # one line each, as the other commands print theirs
@@ -251,7 +253,7 @@ def track_cmd(
         _score_tracks(console, out_dir / "track_scores.json", trajectories, true_tracks, truth)
     console.print(f"wrote {out_dir / 'trajectory.csv'} and {out_dir / 'trajectories.png'}")
     if overlay.lower() != "none":
-        path = write_overlay(out_dir / overlay, iter_mask_frames(source, mask_encoding), trajectories, fps or 15.0,
+        path = write_overlay(out_dir / overlay, iter_mask_frames(frames, mask_encoding), trajectories, fps or 15.0,
                              progress=True, total=total)
         console.print(f"wrote {path}")
 

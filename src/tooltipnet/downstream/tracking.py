@@ -159,7 +159,7 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
     from tooltipnet.io.masks import read_mask, read_mask_detailed
 
     if isinstance(source, (list, tuple)):
-        if len(source) == 1:
+        if len(source) == 1 and (Path(source[0]).is_dir() or Path(source[0]).suffix.lower() in VIDEO_SUFFIXES):
             source = source[0]
         else:
             numbers = check_file_order(source)

@@ -447,3 +447,29 @@ def test_cli_track_scores_each_true_instrument_of_a_simulated_two_instrument_vid
     bad = CliRunner().invoke(app, ["track", str(seq_dir / "masks"), "--truth", str(tmp_path / "none.yaml"),
                                    "--out-dir", str(tmp_path / "bad")])
     assert bad.exit_code == 2 and "none.yaml" in bad.output and not (tmp_path / "bad").exists()
+
+
+def test_cli_track_truth_meets_masks_by_the_number_in_their_names(tmp_path):
+    seq = tmp_path / "seq"
+    r = CliRunner().invoke(app, ["simulate-sequence", str(seq), "--frames", "5", "--size", "320x256", "--focal", "400"])
+    assert r.exit_code == 0, r.output
+    named = tmp_path / "named"
+    named.mkdir()
+    for f in (seq / "masks").iterdir():
+        (named / f"frame_{f.name}").write_bytes(f.read_bytes())
+    rows = list(csv.reader((seq / "ground_truth.csv").open()))
+    with (tmp_path / "truth.csv").open("w", newline="") as fh:  # frames named as their mask files are
+        csv.writer(fh).writerows([rows[0]] + [[f"frame_{int(r[0]):06d}.png", *r[1:]] for r in rows[1:]])
+    scores = []
+    for masks, truth in ((seq / "masks", seq / "ground_truth.csv"), (named, tmp_path / "truth.csv")):
+        out = tmp_path / f"out_{masks.name}"
+        r = CliRunner().invoke(app, ["track", str(masks), "--method", "svd", "--truth", str(truth), "--out-dir",
+                                     str(out), "--overlay", "none"])
+        assert r.exit_code == 0, r.output
+        scores.append(json.loads((out / "track_scores.json").read_text())["instruments"])
+    assert scores[0] == scores[1] and scores[0][0]["frames"] == 5
+    with (tmp_path / "twice.csv").open("w", newline="") as fh:  # two names, one frame number
+        csv.writer(fh).writerows([rows[0]] + [[name, *r[1:]] for name in ("a_1", "b_1") for r in rows[1:3]])
+    r = CliRunner().invoke(app, ["track", str(named), "--method", "svd", "--truth", str(tmp_path / "twice.csv"),
+                                 "--out-dir", str(tmp_path / "bad"), "--overlay", "none"])
+    assert r.exit_code == 2 and "both have the frame number 1" in r.output

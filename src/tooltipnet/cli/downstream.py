@@ -184,7 +184,8 @@ def track_cmd(
                                                      "the overlap of their masks."),
     truth: Optional[Path] = typer.Option(None, "--truth", help="Keypoints of the true tips (SurgPose YAML with "
                                          "PSM1/PSM3, COCO with track_id, or CSV): score each true instrument's "
-                                         "following track; writes track_scores.json."),
+                                         "following track; writes track_scores.json. Its frames meet the masks by the "
+                                         "last number in their names, as the masks are ordered."),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -274,17 +275,29 @@ def _score_tracks(console, path: Path, trajectories, true_tracks: dict, truth: P
     """Print and write how well the tracks follow each true instrument (``score_instrument_tracks``)."""
     import numpy as np
 
-    from tooltipnet.downstream.tracking import score_instrument_tracks
+    from tooltipnet.downstream.tracking import frame_number, score_instrument_tracks
     from tooltipnet.errors import InputError
     from tooltipnet.io.atomic import write_text_atomic
-    from tooltipnet.io.keypoints import frame_key
 
     if not trajectories:
         raise InputError(f"--truth {truth}: no instrument was found in any frame, so there is no track to score")
+    # The tracked frames are numbered by the last number in each mask's name, so the truth's frames are too:
+    # 'frame_0012.png' in a CSV meets the mask frame_0012.png, as '12' or 'masks/000012.png' do.
+    by_number: list[dict[int, np.ndarray]] = []
+    for per_frame in true_tracks.values():
+        numbered: dict[int, tuple[str, np.ndarray]] = {}
+        for key, tips in per_frame.items():
+            number = frame_number(key, None)
+            if number is None:
+                continue
+            if number in numbered:
+                raise InputError(f"--truth {truth}: frames {numbered[number][0]!r} and {key!r} both have the frame "
+                                 f"number {number}; cannot tell which tracked frame each is")
+            numbered[number] = (key, tips)
+        by_number.append({n: tips for n, (_, tips) in numbered.items()})
     frames = trajectories[0].frames
     nan = np.full((2, 2), np.nan)
-    true = np.array([[per_frame.get(frame_key(str(int(f))), nan) for per_frame in true_tracks.values()]
-                     for f in frames])
+    true = np.array([[per_frame.get(int(f), nan) for per_frame in by_number] for f in frames])
     if not np.isfinite(true).any():
         raise InputError(f"--truth {truth}: none of its frames is among the {len(frames)} tracked (matched by "
                          f"frame number)")

@@ -130,8 +130,10 @@ def list_mask_frames(folder: str | Path) -> list[Path]:
     return [by_number[n] for n in sorted(by_number)]
 
 
-def frame_number(path: Path, default: int) -> int:
-    m = _NUMBER.search(path.stem)
+def frame_number(name: Path | str, default: int | None) -> int | None:
+    """The frame number of a mask file (the last number in its stem) or of a frame name as keypoint files give it
+    (:func:`tooltipnet.io.keypoints.frame_key`); ``default`` where it holds none."""
+    m = _NUMBER.search(name.stem if isinstance(name, Path) else str(name))
     return int(m.group(1)) if m else default
 
 

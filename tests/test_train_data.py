@@ -228,16 +228,17 @@ def test_surgpose_frames_labelling_two_arms_are_left_out_of_training(tmp_path, c
     from tooltipnet.io.keypoints import Keypoints, write_surgpose_arms
 
     (tmp_path / "masks").mkdir()
-    for k in range(3):
+    for k in range(4):
         cv2.imwrite(str(tmp_path / "masks" / f"{k:06d}.png"), np.zeros((32, 32), np.uint8))
-    frames = [f"{k:06d}" for k in range(3)]
-    psm1 = Keypoints(frames, np.tile([[5.0, 6.0], [7.0, 8.0]], (3, 1, 1)), np.full((3, 2), np.nan), [""] * 3, "psm1")
-    psm3_tips = np.full((3, 2, 2), np.nan)
+    frames = [f"{k:06d}" for k in range(4)]
+    psm1 = Keypoints(frames, np.tile([[5.0, 6.0], [7.0, 8.0]], (4, 1, 1)), np.full((4, 2), np.nan), [""] * 4, "psm1")
+    psm3_tips = np.full((4, 2, 2), np.nan)
     psm3_tips[1] = [[20.0, 21.0], [22.0, 23.0]]  # frame 1 shows the second arm too
-    psm3 = Keypoints(frames, psm3_tips, np.full((3, 2), np.nan), [""] * 3, "psm3")
+    psm3_tips[3, 0] = [20.0, 21.0]  # and frame 3, with one of its tips labelled
+    psm3 = Keypoints(frames, psm3_tips, np.full((4, 2), np.nan), [""] * 4, "psm3")
     write_surgpose_arms(tmp_path / "keypoints.yaml", {"PSM1": psm1, "PSM3": psm3})
     with caplog.at_level("WARNING", logger="tooltipnet.train"):
         samples = load_samples(tmp_path, "train")
     assert [s.path.name for s in samples] == ["000000.png", "000002.png"]
     np.testing.assert_allclose(samples[0].tips, [[5.0, 6.0], [7.0, 8.0]])
-    assert "1 images hold several instruments" in caplog.text
+    assert "2 images hold several instruments" in caplog.text

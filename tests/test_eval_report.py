@@ -202,6 +202,26 @@ def test_bad_options_are_one_line_errors(tmp_path):
     assert r.exit_code == 2 and "x.ckpt" in r.output
 
 
+def test_masks_whose_names_meet_no_frame_of_the_truth_are_one_error_before_any_work(tmp_path):
+    (tmp_path / "ev").mkdir()
+    tips = {}
+    for i in range(3):
+        lab, tips[str(i)] = instrument(shift=2 * i)
+        write_mask(tmp_path / "ev" / f"frame_{i:04d}.png", lab)  # named otherwise than the truth's frames 0, 1, 2
+    write_keypoints(tmp_path / "truth.yaml", Keypoints(list(tips), np.array(list(tips.values()))))
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["evaluate", "--masks", f"ev={tmp_path / 'ev'}", "--truth",
+                                      f"ev={tmp_path / 'truth.yaml'}", "-m", "svd", "-o", str(out), "--no-progress"])
+    assert result.exit_code == 2 and "none of its 3 frames matches one of the 3 masks" in result.output
+    assert "'frame_0000'" in result.output and not out.exists()
+    for i in range(3):  # one mask that meets a frame is enough: the others are reported, not refused
+        (tmp_path / "ev" / f"frame_{i:04d}.png").rename(tmp_path / "ev" / (f"{i:06d}.png" if i == 0 else
+                                                                          f"frame_{i:04d}.png"))
+    result = CliRunner().invoke(app, ["evaluate", "--masks", f"ev={tmp_path / 'ev'}", "--truth",
+                                      f"ev={tmp_path / 'truth.yaml'}", "-m", "svd", "-o", str(out), "--no-progress"])
+    assert result.exit_code == 0, result.output
+
+
 def test_baseline_command_writes_predictions(tmp_path):
     ds = make_dataset(tmp_path / "ds")
     out = tmp_path / "svd.csv"

@@ -93,7 +93,7 @@ def instruments(
     from tooltipnet.eval.instruments import InstrumentEvaluation
     from tooltipnet.instances import detect_instances
     from tooltipnet.io.atomic import write_text_atomic
-    from tooltipnet.io.keypoints import frame_key, read_instrument_tips
+    from tooltipnet.io.keypoints import check_frames_meet, frame_key, read_instrument_tips
     from tooltipnet.io.masks import collect_mask_files, instance_map_path, read_instance_map, read_mask
 
     if method not in ("model", "svd"):
@@ -105,6 +105,9 @@ def instruments(
         raise InputError(f"--instances {instances} is one file but {len(masks)} masks were given: pass a folder")
     maps = {path: instance_map_path(instances, path) for path in masks} if instances is not None else {}
     true_tips, truth_issues = read_instrument_tips(truth) if truth is not None else ({}, [])
+    if truth is not None:  # before any detection: masks that meet none of the truth's frames would all go unscored
+        check_frames_meet([p.name for p in masks], list(true_tips), str(masks[0].parent) if masks else "",
+                          str(truth))
     evaluation = InstrumentEvaluation() if truth is not None else None
     unscored = []
     if overlay is not None:

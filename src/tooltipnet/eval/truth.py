@@ -20,7 +20,7 @@ import numpy as np
 from tooltipnet.coords import inside_image
 from tooltipnet.errors import InputError
 from tooltipnet.io.coco import V_VISIBLE, read_coco
-from tooltipnet.io.keypoints import FrameIssue, frame_key, read_keypoints
+from tooltipnet.io.keypoints import FrameIssue, check_frames_meet, frame_key, read_keypoints
 from tooltipnet.io.masks import MASK_SUFFIXES, Palette, read_mask_detailed
 
 SPLITS = ("test", "train", "all")
@@ -149,6 +149,7 @@ def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = No
             if key in mask_files:
                 raise InputError(f"{folder}: {mask_files[key].name} and {p.name} are the same frame {key!r}")
             mask_files[key] = p
+    check_frames_meet([p.name for p in mask_files.values()], kps.frames, str(folder), str(truth))
     index = kps.index()
     frames = []
     for key, p in mask_files.items():

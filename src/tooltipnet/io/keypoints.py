@@ -50,6 +50,22 @@ def frame_key(name: object) -> str:
     return str(int(stem)) if stem.isdigit() else stem
 
 
+def check_frames_meet(mask_names: Sequence[object], truth_frames: Sequence[object], masks_where: str,
+                      truth_where: str) -> None:
+    """:class:`InputError` where not one mask meets a frame of the truth by :func:`frame_key`: the names follow
+    two conventions (``frame_0012.png`` against ``12``), and every mask would go unscored. Said before anything
+    is detected, with an example of each side."""
+    if not mask_names or not truth_frames:
+        return
+    truth_keys = {frame_key(f) for f in truth_frames}
+    if any(frame_key(m) in truth_keys for m in mask_names):
+        return
+    raise InputError(f"{truth_where}: none of its {len(truth_keys)} frames matches one of the {len(mask_names)} "
+                     f"masks in {masks_where} (a mask meets a frame by its file name without folders, extension or "
+                     f"leading zeros: mask {frame_key(mask_names[0])!r}, frame {frame_key(truth_frames[0])!r}); "
+                     f"name the frames as the mask files are")
+
+
 @dataclass
 class FrameIssue:
     """A frame that could not be used, and why (kept for the report)."""

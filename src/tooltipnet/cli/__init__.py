@@ -51,8 +51,9 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
-    # Plain help text: Typer's "rich" mode keeps every line break of a docstring, so the command list broke
-    # sentences where the source lines end ("... and an" / "overlay."); no help text here uses rich markup.
+    # Typer's "rich" mode keeps every line break of a docstring, so the command list broke sentences where the
+    # source lines end ("... and an" / "overlay."); "markdown" joins them (no help text here uses rich markup, and
+    # plain click help would cut each command's line short).
     rich_markup_mode="markdown",
 )
 

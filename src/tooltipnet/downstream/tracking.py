@@ -635,11 +635,11 @@ class InstrumentAssociation:
     went to one track and the other was lost, so that when they parted one of them started a new track (3.9 tracks
     per two-instrument sequence, ``docs/bench-downstream.md``). So each track also remembers where its shaft
     enters the image (its pixels within ``border_px`` of the border, from the last frame it was seen alone or its
-    share of a merge), which moves slowly while the grippers cross. A mask whose entry covers that of two tracks is a merge: it goes to the
-    one whose last tips lie nearest its answer (or the best overlap where no tips are given), and the others stay
-    alive, unseen, with what they remembered; when the instruments part, the entries tell them apart.
-    :meth:`partition` then shares a merge's pixels out among its instruments, each pixel to the one whose own
-    pixels, last known, lie nearest, so that each can still be answered for while they cross."""
+    share of a merge), which moves slowly while the grippers cross. A mask whose entry covers that of two tracks
+    is a merge: it goes to the one whose last tips lie nearest its answer (or the best overlap where no tips are
+    given), and the others stay alive, unseen, with what they remembered; when the instruments part, the entries
+    tell them apart. :meth:`partition` then shares a merge's pixels out among its instruments, each pixel to the
+    one whose own pixels, last known, lie nearest, so that each can still be answered for while they cross."""
 
     def __init__(self, min_iou: float = 0.1, max_gap: int = 15, border_px: int = 12, merged_cover: float = 0.5):
         self.min_iou, self.max_gap, self.border_px, self.merged_cover = min_iou, max_gap, border_px, merged_cover

@@ -113,12 +113,10 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
     kps = read_keypoints(kp_path)
     # read_keypoints keeps one instrument per frame (COCO's first annotation, SurgPose's PSM1); a frame that labels
     # more (COCO, or SurgPose's PSM1 and PSM3 in one view) shows them all in its mask, so it cannot teach one. An
-    # instrument with one tip labelled comes back as an issue, not as tips, and counts too.
-    per_instrument, partly_labelled = read_instrument_tips(kp_path)
-    count = {key: len(tips) for key, tips in per_instrument.items()}
-    for issue in partly_labelled:
-        count[frame_key(issue.frame)] = count.get(frame_key(issue.frame), 0) + 1
-    several = {key for key, n in count.items() if n > 1}
+    # instrument with one tip labelled comes back as an issue, not as tips: beside a whole one it is a second.
+    per_instrument, issues = read_instrument_tips(kp_path)
+    with_issue = {frame_key(issue.frame) for issue in issues}
+    several = {key for key, tips in per_instrument.items() if len(tips) > 1 or (len(tips) == 1 and key in with_issue)}
     mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
     masks = {frame_key(p.name): p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES}
     ids = _read_split(folder)

@@ -214,9 +214,8 @@ def test_masks_whose_names_meet_no_frame_of_the_truth_are_one_error_before_any_w
                                       f"ev={tmp_path / 'truth.yaml'}", "-m", "svd", "-o", str(out), "--no-progress"])
     assert result.exit_code == 2 and "none of its 3 frames matches one of the 3 masks" in result.output
     assert "'frame_0000'" in result.output and not out.exists()
-    for i in range(3):  # one mask that meets a frame is enough: the others are reported, not refused
-        (tmp_path / "ev" / f"frame_{i:04d}.png").rename(tmp_path / "ev" / (f"{i:06d}.png" if i == 0 else
-                                                                          f"frame_{i:04d}.png"))
+    # One mask that meets a frame is enough: the others are reported, not refused.
+    (tmp_path / "ev" / "frame_0000.png").rename(tmp_path / "ev" / "000000.png")
     result = CliRunner().invoke(app, ["evaluate", "--masks", f"ev={tmp_path / 'ev'}", "--truth",
                                       f"ev={tmp_path / 'truth.yaml'}", "-m", "svd", "-o", str(out), "--no-progress"])
     assert result.exit_code == 0, result.output

@@ -650,6 +650,20 @@ class InstrumentAssociation:
         self.merges: dict[int, list[int]] = {}  # the last frame's merges: mask index -> its tracks, its own first
         self.next_id = 1
 
+    def _track_stores(self) -> tuple[dict, ...]:
+        """What the association remembers per track id: last seen, entry, tips, own pixels."""
+        return self.last, self.entry, self.tips, self.own
+
+    def restarted_from(self, k: int) -> "InstrumentAssociation":
+        """A new association with these settings that knows only the tracks seen at frame index ``k``, with all
+        they remember, and numbers new tracks on from here (the rewind's start)."""
+        other = InstrumentAssociation(self.min_iou, self.max_gap, self.border_px, self.merged_cover)
+        seen_now = {t for t, (seen, _) in self.last.items() if seen == k}
+        for mine, theirs in zip(self._track_stores(), other._track_stores()):
+            theirs.update({t: v for t, v in mine.items() if t in seen_now})
+        other.next_id = self.next_id
+        return other
+
     def _band(self, mask: np.ndarray) -> np.ndarray:
         band = np.ones(mask.shape, bool)
         b = self.border_px
@@ -671,7 +685,7 @@ class InstrumentAssociation:
         from tooltipnet.eval.metrics import frame_rmse
 
         alive = {t for t, (seen, _) in self.last.items() if k - seen <= self.max_gap}
-        for store in (self.last, self.entry, self.tips, self.own):
+        for store in self._track_stores():
             for t in [t for t in store if t not in alive]:
                 del store[t]
         tracks = list(self.last)
@@ -783,14 +797,7 @@ def _rewind(forward: InstrumentAssociation, k: int, held: list[tuple[int, np.nda
     holding its results too would double the memory held (two maps a frame), for about 20 ms a frame, once."""
     from tooltipnet.instances import detect_instances
 
-    backward = InstrumentAssociation(forward.min_iou, forward.max_gap, forward.border_px, forward.merged_cover)
-    seen_now = [t for t, (seen, _) in forward.last.items() if seen == k]
-    for t in seen_now:
-        backward.last[t] = forward.last[t]
-        for name in ("entry", "tips", "own"):
-            if t in getattr(forward, name):
-                getattr(backward, name)[t] = getattr(forward, name)[t]
-    backward.next_id = forward.next_id
+    backward = forward.restarted_from(k)
     for kj, labels in reversed(held):
         results = detect_instances(labels, detector)[1]
         answers_by_frame[kj] = _split_frame_answers(backward, 2 * k - kj, labels, results, detector)

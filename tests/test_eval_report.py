@@ -202,22 +202,34 @@ def test_bad_options_are_one_line_errors(tmp_path):
     assert r.exit_code == 2 and "x.ckpt" in r.output
 
 
-def test_masks_whose_names_meet_no_frame_of_the_truth_are_one_error_before_any_work(tmp_path):
+def _evaluate_folder(masks, truth, out):
+    return CliRunner().invoke(app, ["evaluate", "--masks", f"ev={masks}", "--truth", f"ev={truth}", "-m", "svd", "-o",
+                                    str(out), "--no-progress"])
+
+
+def test_masks_meet_the_truth_by_name_else_by_number_else_one_error_before_any_work(tmp_path):
     (tmp_path / "ev").mkdir()
     tips = {}
     for i in range(3):
         lab, tips[str(i)] = instrument(shift=2 * i)
         write_mask(tmp_path / "ev" / f"frame_{i:04d}.png", lab)  # named otherwise than the truth's frames 0, 1, 2
-    write_keypoints(tmp_path / "truth.yaml", Keypoints(list(tips), np.array(list(tips.values()))))
+    truth = tmp_path / "truth.yaml"
+    write_keypoints(truth, Keypoints(list(tips), np.array(list(tips.values()))))
+    # No name meets a frame, but each holds a number of its own: frame_0002.png is frame 2.
+    result = _evaluate_folder(tmp_path / "ev", truth, tmp_path / "by_number")
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "by_number" / "report.json").read_text())["results"]["ev"]["svd"]["summary"]
+    assert summary["n_frames"] == 3 and summary["accuracy"] == 1.0
+    # Names that meet neither way: one error, and nothing written.
+    for i in range(3):
+        (tmp_path / "ev" / f"frame_{i:04d}.png").rename(tmp_path / "ev" / f"frame_{i + 10:04d}.png")
     out = tmp_path / "out"
-    result = CliRunner().invoke(app, ["evaluate", "--masks", f"ev={tmp_path / 'ev'}", "--truth",
-                                      f"ev={tmp_path / 'truth.yaml'}", "-m", "svd", "-o", str(out), "--no-progress"])
+    result = _evaluate_folder(tmp_path / "ev", truth, out)
     assert result.exit_code == 2 and "none of its 3 frames matches one of the 3 masks" in result.output
-    assert "'frame_0000'" in result.output and not out.exists()
-    # One mask that meets a frame is enough: the others are reported, not refused.
-    (tmp_path / "ev" / "frame_0000.png").rename(tmp_path / "ev" / "000000.png")
-    result = CliRunner().invoke(app, ["evaluate", "--masks", f"ev={tmp_path / 'ev'}", "--truth",
-                                      f"ev={tmp_path / 'truth.yaml'}", "-m", "svd", "-o", str(out), "--no-progress"])
+    assert "'frame_0010'" in result.output and not out.exists()
+    # One mask that meets a frame by name is enough: the others are reported, not refused (nor met by number).
+    (tmp_path / "ev" / "frame_0010.png").rename(tmp_path / "ev" / "000000.png")
+    result = _evaluate_folder(tmp_path / "ev", truth, out)
     assert result.exit_code == 0, result.output
 
 

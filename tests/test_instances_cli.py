@@ -108,11 +108,17 @@ def test_instruments_scores_every_true_instrument_against_surgpose_truth(tmp_pat
         assert result.exit_code == 0, result.output
         assert "4 true instruments in 2 masks" in result.output and "1 masks have no ground truth" in result.output
         scores[label] = json.loads(out.read_text())["evaluation"]
-    # Truth frames named otherwise than the masks (12 against frame_12): one error before anything is detected.
+    # Masks named otherwise than the truth's frames (frame_000001 against 000001) meet them by their numbers.
     (tmp_path / "renamed").mkdir()
     for f in (tmp_path / "masks").iterdir():
         (tmp_path / "renamed" / f"frame_{f.name}").write_bytes(f.read_bytes())
     result = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "renamed"), "--truth", str(truth)])
+    assert result.exit_code == 0 and "4 true instruments in 2 masks" in result.output, result.output
+    # Names that meet neither way: one error before anything is detected.
+    (tmp_path / "lettered").mkdir()
+    for f, letter in zip(sorted((tmp_path / "masks").iterdir()), "abc"):
+        (tmp_path / "lettered" / f"take_{letter}.png").write_bytes(f.read_bytes())
+    result = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "lettered"), "--truth", str(truth)])
     assert result.exit_code == 2 and "none of its 2 frames matches one of the 3 masks" in result.output
     assert "instrument 1" not in result.output
     # The splitter runs the interlocked pair together: one of its true instruments has nothing matched to it.

@@ -7,6 +7,8 @@ from tooltipnet.errors import InputError
 from tooltipnet.io.keypoints import (
     Keypoints,
     frame_key,
+    frame_matcher,
+    frame_number,
     read_keypoints,
     read_surgpose,
     write_keypoints,
@@ -53,6 +55,20 @@ def test_frame_keys_meet_across_names():
     assert frame_key("clip3/frame_a.png") == "frame_a"
     k = Keypoints(["masks/000007.png"], np.zeros((1, 2, 2)))
     assert k.find("7") == 0 and k.find("000007.png") == 0 and k.find("8") is None
+
+
+def test_masks_meet_frames_by_key_else_by_the_number_in_their_names():
+    by_key = frame_matcher(["000012.png", "frame_5.png"], ["12", "5"], "masks", "truth.csv")
+    assert by_key("000012.png") == "12" and by_key("frame_5.png") is None  # one meets by key: the rule for all
+    by_number = frame_matcher(["frame_0012.png", "frame_0013.png"], ["img_12", "13", "14"], "masks", "truth.csv")
+    assert by_number("frame_0012.png") == "img_12" and by_number("frame_0013.png") == "13"
+    assert by_number("frame_0099.png") is None and frame_number("masks/cam1_frame_0012.png") == 12
+    # Two names with one number (two cameras' frame 12) leave no rule to meet by: a one-line error naming both sides.
+    with pytest.raises(InputError, match=r"truth.csv: none of its 1 frames matches one of the 2 masks in masks"
+                                         r".*mask 'left_12', frame '12'"):
+        frame_matcher(["left_12.png", "right_12.png"], ["12"], "masks", "truth.csv")
+    with pytest.raises(InputError, match="none of its"):
+        frame_matcher(["a.png"], ["b"], "masks", "truth.csv")
 
 
 def test_csv_non_numeric_names_file_and_frame(tmp_path):

@@ -242,3 +242,20 @@ def test_surgpose_frames_labelling_two_arms_are_left_out_of_training(tmp_path, c
     assert [s.path.name for s in samples] == ["000000.png", "000002.png"]
     np.testing.assert_allclose(samples[0].tips, [[5.0, 6.0], [7.0, 8.0]])
     assert "2 images hold several instruments" in caplog.text
+
+
+def test_real_masks_meet_their_keypoints_by_the_number_in_their_names(tmp_path):
+    from tooltipnet.io.keypoints import Keypoints
+
+    (tmp_path / "masks").mkdir()
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / "masks" / f"frame_{k:04d}.png"), np.zeros((32, 32), np.uint8))
+    tips = np.stack([[[5.0 + k, 6.0], [7.0, 8.0]] for k in range(3)])
+    write_keypoints(tmp_path / "keypoints.csv", Keypoints(["0", "1", "2"], tips))
+    samples = load_samples(tmp_path, "train")
+    assert [s.path.name for s in samples] == ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
+    np.testing.assert_allclose(samples[2].tips, tips[2])
+    for k in range(3):
+        (tmp_path / "masks" / f"frame_{k:04d}.png").rename(tmp_path / "masks" / f"take_{'abc'[k]}.png")
+    with pytest.raises(InputError, match="none of its 3 frames matches one of the 3 masks"):
+        load_samples(tmp_path, "train")

@@ -275,9 +275,10 @@ def _score_tracks(console, path: Path, trajectories, true_tracks: dict, truth: P
     """Print and write how well the tracks follow each true instrument (``score_instrument_tracks``)."""
     import numpy as np
 
-    from tooltipnet.downstream.tracking import frame_number, score_instrument_tracks
+    from tooltipnet.downstream.tracking import score_instrument_tracks
     from tooltipnet.errors import InputError
     from tooltipnet.io.atomic import write_text_atomic
+    from tooltipnet.io.keypoints import frame_number
 
     if not trajectories:
         raise InputError(f"--truth {truth}: no instrument was found in any frame, so there is no track to score")

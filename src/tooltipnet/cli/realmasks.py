@@ -93,7 +93,7 @@ def instruments(
     from tooltipnet.eval.instruments import InstrumentEvaluation
     from tooltipnet.instances import detect_instances
     from tooltipnet.io.atomic import write_text_atomic
-    from tooltipnet.io.keypoints import check_frames_meet, frame_key, read_instrument_tips
+    from tooltipnet.io.keypoints import frame_matcher, read_instrument_tips
     from tooltipnet.io.masks import collect_mask_files, instance_map_path, read_instance_map, read_mask
 
     if method not in ("model", "svd"):
@@ -105,9 +105,9 @@ def instruments(
         raise InputError(f"--instances {instances} is one file but {len(masks)} masks were given: pass a folder")
     maps = {path: instance_map_path(instances, path) for path in masks} if instances is not None else {}
     true_tips, truth_issues = read_instrument_tips(truth) if truth is not None else ({}, [])
-    if truth is not None:  # before any detection: masks that meet none of the truth's frames would all go unscored
-        check_frames_meet([p.name for p in masks], list(true_tips), str(masks[0].parent) if masks else "",
-                          str(truth))
+    # Before any detection: masks that meet none of the truth's frames would all go unscored.
+    match = frame_matcher([p.name for p in masks], list(true_tips) + [i.frame for i in truth_issues if i.frame],
+                          str(masks[0].parent) if masks else "", str(truth)) if truth is not None else None
     evaluation = InstrumentEvaluation() if truth is not None else None
     unscored = []
     if overlay is not None:
@@ -137,8 +137,8 @@ def instruments(
                 cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
         matched: dict[int, object] = {}
         if evaluation is not None:
-            if frame_key(path.name) in true_tips:
-                for m in evaluation.add_frame(path.name, results, true_tips[frame_key(path.name)]):
+            if match(path.name) in true_tips:
+                for m in evaluation.add_frame(path.name, results, true_tips[match(path.name)]):
                     if m.instance_id is not None:
                         matched[m.instance_id] = m
             else:

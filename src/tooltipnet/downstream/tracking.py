@@ -22,7 +22,6 @@ strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with i
 
 from __future__ import annotations
 
-import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from tooltipnet.errors import InputError
+from tooltipnet.io.keypoints import frame_number
 from tooltipnet.io.masks import MASK_SUFFIXES
 from tooltipnet.prediction import TipPrediction
 
@@ -102,9 +102,6 @@ def as_predictions(answer) -> list[TipPrediction]:
 
 # --------------------------------------------------------------------------------------------- frame sources
 
-_NUMBER = re.compile(r"(\d+)(?!.*\d)")
-
-
 def list_mask_frames(folder: str | Path) -> list[Path]:
     """Mask files of a folder in frame order: by the last number in each name (``frame_2`` before ``frame_10``),
     or by name when no file name holds a number. Raises :class:`InputError` on two files with one number."""
@@ -114,27 +111,19 @@ def list_mask_frames(folder: str | Path) -> list[Path]:
     files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MASK_SUFFIXES]
     if not files:
         raise InputError(f"{folder}: no mask files ({', '.join(MASK_SUFFIXES)})")
-    numbers = [_NUMBER.search(p.stem) for p in files]
-    if all(m is None for m in numbers):
+    numbers = [frame_number(p) for p in files]
+    if all(n is None for n in numbers):
         return sorted(files)
-    if any(m is None for m in numbers):
-        odd = next(p for p, m in zip(files, numbers) if m is None)
+    if any(n is None for n in numbers):
+        odd = next(p for p, n in zip(files, numbers) if n is None)
         raise InputError(f"{odd}: has no frame number while the other masks in {folder} do; "
                          "cannot tell where it goes in the sequence")
     by_number: dict[int, Path] = {}
-    for p, m in zip(files, numbers):
-        n = int(m.group(1))
+    for p, n in zip(files, numbers):
         if n in by_number:
             raise InputError(f"{by_number[n].name} and {p.name} both claim frame {n}; frames must be unique")
         by_number[n] = p
     return [by_number[n] for n in sorted(by_number)]
-
-
-def frame_number(name: Path | str, default: int | None) -> int | None:
-    """The frame number of a mask file (the last number in its stem) or of a frame name as keypoint files give it
-    (:func:`tooltipnet.io.keypoints.frame_key`); ``default`` where it holds none."""
-    m = _NUMBER.search(name.stem if isinstance(name, Path) else str(name))
-    return int(m.group(1)) if m else default
 
 
 def check_file_order(files: Sequence[str | Path]) -> list[int]:

@@ -20,7 +20,7 @@ import numpy as np
 from tooltipnet.coords import inside_image
 from tooltipnet.errors import InputError
 from tooltipnet.io.coco import V_VISIBLE, read_coco
-from tooltipnet.io.keypoints import FrameIssue, check_frames_meet, frame_key, read_keypoints
+from tooltipnet.io.keypoints import FrameIssue, frame_key, frame_matcher, read_keypoints
 from tooltipnet.io.masks import MASK_SUFFIXES, Palette, read_mask_detailed
 
 SPLITS = ("test", "train", "all")
@@ -149,15 +149,20 @@ def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = No
             if key in mask_files:
                 raise InputError(f"{folder}: {mask_files[key].name} and {p.name} are the same frame {key!r}")
             mask_files[key] = p
-    check_frames_meet([p.name for p in mask_files.values()], kps.frames, str(folder), str(truth))
+    with_issue = [i.frame for i in kps.issues if i.frame]
+    match = frame_matcher([p.name for p in mask_files.values()], list(kps.frames) + with_issue, str(folder),
+                          str(truth))
     index = kps.index()
     frames = []
-    for key, p in mask_files.items():
-        row = index.get(key)
+    met: set[str] = set()
+    for p in mask_files.values():
+        truth_key = match(p.name)
+        row = index.get(truth_key)
         if row is None:
-            if key not in {frame_key(i.frame) for i in kps.issues}:
+            if truth_key not in {frame_key(f) for f in with_issue}:
                 _note(issues, FrameIssue(str(truth), p.name, "no ground truth for this mask"), strict)
             continue
+        met.add(truth_key)
         tips = kps.tips[row]
         if not np.isfinite(tips).all():
             _note(issues, FrameIssue(str(truth), kps.frames[row], "a true tip is not labelled (null)"), strict)
@@ -165,7 +170,7 @@ def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = No
         frames.append(TruthFrame(p.name, tips.copy(), p, size=kps.sizes[row],
                                  visible=None if kps.visible is None else kps.visible[row].copy()))
     for key, row in index.items():
-        if key not in mask_files:
+        if key not in met:
             _note(issues, FrameIssue(str(folder), kps.frames[row], "no mask file for this frame"), strict)
     if limit is not None:
         frames = frames[:limit]

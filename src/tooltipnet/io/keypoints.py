@@ -24,7 +24,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 import yaml
@@ -42,28 +42,57 @@ CSV_COLUMNS = ("frame", "tip", "x", "y", "confidence")
 _TIP_NAMES = {"1": 0, "2": 1, "jaw1_tip": 0, "jaw2_tip": 1, "jaw1": 0, "jaw2": 1}
 
 
+def _frame_stem(name: object) -> str:
+    text = PurePosixPath(str(name).replace("\\", "/")).name
+    return text.rsplit(".", 1)[0] if re.search(r"\.[A-Za-z][A-Za-z0-9]{0,4}$", text) else text
+
+
 def frame_key(name: object) -> str:
     """The key under which a frame is matched across files: the file stem without folders, and a number without
     its leading zeros, so ``masks/000012.png``, ``000012.png``, ``000012`` and ``12`` all meet."""
-    text = PurePosixPath(str(name).replace("\\", "/")).name
-    stem = text.rsplit(".", 1)[0] if re.search(r"\.[A-Za-z][A-Za-z0-9]{0,4}$", text) else text
+    stem = _frame_stem(name)
     return str(int(stem)) if stem.isdigit() else stem
 
 
-def check_frames_meet(mask_names: Sequence[object], truth_frames: Sequence[object], masks_where: str,
-                      truth_where: str) -> None:
-    """:class:`InputError` where not one mask meets a frame of the truth by :func:`frame_key`: the names follow
-    two conventions (``frame_0012.png`` against ``12``), and every mask would go unscored. Said before anything
-    is detected, with an example of each side."""
-    if not mask_names or not truth_frames:
-        return
+_LAST_NUMBER = re.compile(r"(\d+)(?!.*\d)")
+
+
+def frame_number(name: object, default: int | None = None) -> int | None:
+    """A frame's number: the last number in its name without folders or extension (``masks/frame_0012.png`` and
+    ``12`` are frame 12); ``default`` where the name holds none."""
+    m = _LAST_NUMBER.search(_frame_stem(name))
+    return int(m.group(1)) if m else default
+
+
+def _unique_numbers(names: Sequence[object]) -> dict[int, object] | None:
+    numbers: dict[int, object] = {}
+    for name in names:
+        n = frame_number(name)
+        if n is None or n in numbers:
+            return None
+        numbers[n] = name
+    return numbers
+
+
+def frame_matcher(mask_names: Sequence[object], truth_frames: Sequence[object], masks_where: str,
+                  truth_where: str) -> Callable[[object], str | None]:
+    """How mask files meet the frames of a keypoint file: ``match(mask_name) -> frame_key`` of its truth frame,
+    or ``None`` where it has none. Masks meet frames by :func:`frame_key` wherever one of them does so; where none
+    does, by the number in their names (``frame_0012.png`` meets ``12`` or ``img_12``), if every name on both
+    sides holds a number of its own. :class:`InputError` where they meet neither way, since every mask would go
+    unscored; said before anything is detected, with an example of each side."""
+    truth_frames = list({frame_key(f): f for f in truth_frames}.values())
     truth_keys = {frame_key(f) for f in truth_frames}
-    if any(frame_key(m) in truth_keys for m in mask_names):
-        return
+    if not mask_names or not truth_frames or any(frame_key(m) in truth_keys for m in mask_names):
+        return lambda name: key if (key := frame_key(name)) in truth_keys else None
+    mask_numbers, truth_numbers = _unique_numbers(mask_names), _unique_numbers(truth_frames)
+    if mask_numbers is not None and truth_numbers is not None and mask_numbers.keys() & truth_numbers.keys():
+        by_number = {n: frame_key(f) for n, f in truth_numbers.items()}
+        return lambda name: by_number.get(frame_number(name))
     raise InputError(f"{truth_where}: none of its {len(truth_keys)} frames matches one of the {len(mask_names)} "
                      f"masks in {masks_where} (a mask meets a frame by its file name without folders, extension or "
-                     f"leading zeros: mask {frame_key(mask_names[0])!r}, frame {frame_key(truth_frames[0])!r}); "
-                     f"name the frames as the mask files are")
+                     f"leading zeros, or else by the last number in each name: mask {frame_key(mask_names[0])!r}, "
+                     f"frame {frame_key(truth_frames[0])!r}); name the frames as the mask files are")
 
 
 @dataclass

@@ -99,7 +99,7 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
 
 
 def _real_samples(folder: Path, split: str) -> list[Sample]:
-    from tooltipnet.io.keypoints import frame_key, read_instrument_tips, read_keypoints
+    from tooltipnet.io.keypoints import frame_key, frame_matcher, read_instrument_tips, read_keypoints
 
     candidates = [p for p in folder.iterdir() if p.suffix.lower() in KEYPOINT_SUFFIXES and p.name != "split.json"]
     named = [p for p in candidates if p.stem in ("keypoints", "tips", "annotations")]
@@ -118,7 +118,10 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
     with_issue = {frame_key(issue.frame) for issue in issues}
     several = {key for key, tips in per_instrument.items() if len(tips) > 1 or (len(tips) == 1 and key in with_issue)}
     mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
-    masks = {frame_key(p.name): p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES}
+    mask_files = [p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES]
+    match = frame_matcher([p.name for p in mask_files], list(kps.frames) + [i.frame for i in issues if i.frame],
+                          str(mask_dir), str(kp_path))
+    masks = {key: p for p in mask_files if (key := match(p.name)) is not None}
     ids = _read_split(folder)
     out = []
     for i, name in enumerate(kps.frames):

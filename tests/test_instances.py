@@ -305,6 +305,26 @@ def test_one_instrument_whose_wrist_cuts_its_shaft_in_two_at_the_border(name):
     assert (split.instances[0].labels == Part.SHAFT).sum() == (frame == Part.SHAFT).sum()
 
 
+def test_a_wrist_cut_in_two_by_its_own_shaft_is_not_a_second_instrument():
+    """A rendered pair-video frame (`tests/data/own_shaft_over_its_wrist.*.png`, pair sequence 7, frame 2 of
+    bench_downstream): the near instrument is seen from behind its wrist, so its own shaft covers the wrist's
+    middle and leaves a wrist piece on either side, one of them with no gripper; its shaft and the far
+    instrument's touch at the border. The gripperless piece had fitted a shaft line of its own and cut the near
+    shaft into a third, `no_gripper` instrument."""
+    data = Path(__file__).parent / "data"
+    frame = cv2.imread(str(data / "own_shaft_over_its_wrist.labels.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(data / "own_shaft_over_its_wrist.instances.png"), cv2.IMREAD_UNCHANGED)
+    near_wrist = (frame == Part.WRIST) & (truth == 1)
+    assert cv2.connectedComponents(near_wrist.astype(np.uint8), connectivity=8)[0] - 1 == 2
+    split = split_instruments(frame)
+    assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
+    for inst in split.instances:
+        ids = np.unique(truth[inst.labels == Part.GRIPPER])
+        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
+        if ids[0] == 1:
+            assert inst.mask[near_wrist].all(), "both pieces of the near wrist stay with its gripper"
+
+
 def _crossed_pair(over_pivot, over_angle):
     under = drawn_instrument(SIZE, pivot=(150, 128), shaft_angle=0.0, shaft_width=30, opening=0.5)
     over = drawn_instrument(SIZE, pivot=over_pivot, shaft_angle=over_angle, shaft_width=30, opening=0.6)

@@ -484,6 +484,23 @@ def _gripper_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> i
     return len(families)
 
 
+def _riding_wrists(wrists: list[_Piece], pieces: list[_Piece], touching, fg: np.ndarray, w: float
+                   ) -> dict[int, _Piece]:
+    """Wrist pieces that touch no gripper and lie within half an instrument width of one that does, with no
+    background between them: one wrist that its own shaft, nearer the camera, cuts in two. Returns ``{piece
+    index: the wrist piece it follows}``. Such a piece takes no shaft line of its own: fitted from a sliver of a
+    wrist, the line would cut the instrument's own shaft into a second instrument."""
+    with_gripper = [p for p in wrists if any(pieces[b].part == Part.GRIPPER for b in touching(p.index))]
+    riders: dict[int, _Piece] = {}
+    for p in wrists:
+        if p in with_gripper or not with_gripper:
+            continue
+        distance, host = min(((_piece_distance(p, q), q) for q in with_gripper), key=lambda t: t[0])
+        if distance <= 0.5 * w and _background_between(p, host, fg) == 0.0:
+            riders[p.index] = host
+    return riders
+
+
 def _piece_on_border(piece: _Piece, shape: tuple[int, int]) -> bool:
     h, w = shape
     return bool((piece.rows == 0).any() or (piece.rows == h - 1).any() or (piece.cols == 0).any()
@@ -672,7 +689,9 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             # One instrument's wrist, broken by its own gripper or clevis lying over it: nothing to cut.
             continue
         shaft_pieces = [p for p in pieces if p.part == Part.SHAFT and p.owner == g]
-        strips = _split_shaft_by_wrists(shaft_pieces, ws, contacts, labels.shape, config)
+        riders = _riding_wrists(ws, pieces, touching, fg, w)
+        strips = _split_shaft_by_wrists(shaft_pieces, [p for p in ws if p.index not in riders], contacts,
+                                        labels.shape, config)
         if strips is None:
             apart = any(_background_between(a, b, fg) > 0.5 for i, a in enumerate(ws) for b in ws[i + 1:])
             if apart:
@@ -694,6 +713,8 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             piece_map[rows, cols] = strip.index + 1
             for wp in strip_wrists:
                 wp.owner = owner
+        for rider, host in riders.items():
+            pieces[rider].owner = host.owner
         resplit = True
         cut.add(g)
     # A wrist that only lies against a shaft's side while another wrist meets that shaft's free end belongs to

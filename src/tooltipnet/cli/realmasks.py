@@ -9,22 +9,6 @@ from typing import List, Optional
 import typer
 
 
-def _detector(checkpoint: Optional[Path], calibrated: bool = True):
-    """The SVD baseline, or ToolTipNet from a checkpoint (``calibrated=False``: its raw confidence)."""
-    if checkpoint is None:
-        from tooltipnet.baseline.svd import detect_tips_svd
-
-        return detect_tips_svd, "svd"
-    from tooltipnet.errors import InputError
-
-    if not checkpoint.exists():
-        raise InputError(f"--checkpoint {checkpoint}: no such file or folder")
-    from tooltipnet.models.detector import TipDetector
-
-    model = TipDetector.from_checkpoint(checkpoint, calibrated=calibrated)
-    return model, f"tooltipnet:{checkpoint.name}"
-
-
 def flaws_sheet(
     out: Path = typer.Option(..., "--out", help="PNG to write."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A clean dataset folder to take masks from "
@@ -215,9 +199,11 @@ def calibrate(
 
     if confidence not in ("shape", "consistency"):
         raise InputError(f"--confidence {confidence!r}: choose shape or consistency")
-    detector, name = _detector(checkpoint, calibrated=False)  # the map is fitted to the raw confidence
-    if checkpoint is None:
-        name = f"svd+{confidence}"
+    from tooltipnet.downstream.tracking import load_detector
+
+    # The SVD baseline where no checkpoint is given; the map is fitted to the model's raw confidence.
+    detector = load_detector("svd" if checkpoint is None else "model", checkpoint, calibrated=False)
+    name = f"svd+{confidence}" if checkpoint is None else f"tooltipnet:{checkpoint.name}"
     if (dataset is None) == (masks is None) or (masks is None) != (truth is None):
         raise InputError("give --dataset DIR, or --masks DIR with --truth FILE")
     if dataset is not None:

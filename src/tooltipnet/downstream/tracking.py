@@ -58,10 +58,11 @@ ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
 # --------------------------------------------------------------------------------------------- detectors
 
 
-def load_detector(method: str = "model", checkpoint: str | Path | None = None) -> Detector:
-    """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights),
-    ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable mask ->
-    TipPrediction). Imported only when asked for, so tracking works without torch."""
+def load_detector(method: str = "model", checkpoint: str | Path | None = None, calibrated: bool = True) -> Detector:
+    """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights;
+    ``calibrated=False``: its raw confidence, which a calibration is fitted to), ``"svd"`` (the principal-axis
+    baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction). Imported only when asked
+    for, so tracking works without torch."""
     if method == "svd":
         from tooltipnet.baseline.svd import detect_tips_svd
 
@@ -72,10 +73,10 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None) -
         except ImportError as exc:
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
         if checkpoint is None:
-            return TipDetector.pretrained()  # the bundled weights; a one-line error where none ship
+            return TipDetector.pretrained(calibrated=calibrated)  # the bundled weights; an error where none ship
         if not Path(checkpoint).exists():
             raise InputError(f"{checkpoint}: no such checkpoint")
-        return TipDetector.from_checkpoint(checkpoint)
+        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated)
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib

@@ -491,9 +491,12 @@ def _riding_wrists(wrists: list[_Piece], pieces: list[_Piece], touching, fg: np.
     index: the wrist piece it follows}``. Such a piece takes no shaft line of its own: fitted from a sliver of a
     wrist, the line would cut the instrument's own shaft into a second instrument."""
     with_gripper = [p for p in wrists if any(pieces[b].part == Part.GRIPPER for b in touching(p.index))]
+    hosts = {p.index for p in with_gripper}
     riders: dict[int, _Piece] = {}
+    if not with_gripper:
+        return riders
     for p in wrists:
-        if p in with_gripper or not with_gripper:
+        if p.index in hosts:
             continue
         distance, host = min(((_piece_distance(p, q), q) for q in with_gripper), key=lambda t: t[0])
         if distance <= 0.5 * w and _background_between(p, host, fg) == 0.0:

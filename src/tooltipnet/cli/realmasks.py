@@ -90,8 +90,8 @@ def instruments(
     maps = {path: instance_map_path(instances, path) for path in masks} if instances is not None else {}
     true_tips, truth_issues = read_instrument_tips(truth) if truth is not None else ({}, [])
     # Before any detection: masks that meet none of the truth's frames would all go unscored.
-    match = frame_matcher([p.name for p in masks], list(true_tips) + [i.frame for i in truth_issues if i.frame],
-                          str(masks[0].parent) if masks else "", str(truth)) if truth is not None else None
+    match = frame_matcher([p.name for p in masks], true_tips, str(masks[0].parent) if masks else "", str(truth),
+                          truth_issues) if truth is not None else None
     evaluation = InstrumentEvaluation() if truth is not None else None
     unscored = []
     if overlay is not None:
@@ -121,8 +121,9 @@ def instruments(
                 cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
         matched: dict[int, object] = {}
         if evaluation is not None:
-            if match(path.name) in true_tips:
-                for m in evaluation.add_frame(path.name, results, true_tips[match(path.name)]):
+            truth_key = match(path.name)
+            if truth_key in true_tips:
+                for m in evaluation.add_frame(path.name, results, true_tips[truth_key]):
                     if m.instance_id is not None:
                         matched[m.instance_id] = m
             else:

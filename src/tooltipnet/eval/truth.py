@@ -149,9 +149,8 @@ def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = No
             if key in mask_files:
                 raise InputError(f"{folder}: {mask_files[key].name} and {p.name} are the same frame {key!r}")
             mask_files[key] = p
-    with_issue = [i.frame for i in kps.issues if i.frame]
-    match = frame_matcher([p.name for p in mask_files.values()], list(kps.frames) + with_issue, str(folder),
-                          str(truth))
+    match = frame_matcher([p.name for p in mask_files.values()], kps.frames, str(folder), str(truth), kps.issues)
+    with_issue = {frame_key(i.frame) for i in kps.issues if i.frame}
     index = kps.index()
     frames = []
     met: set[str] = set()
@@ -159,7 +158,7 @@ def load_mask_folder(masks: str | Path, truth: str | Path, name: str | None = No
         truth_key = match(p.name)
         row = index.get(truth_key)
         if row is None:
-            if truth_key not in {frame_key(f) for f in with_issue}:
+            if truth_key not in with_issue:
                 _note(issues, FrameIssue(str(truth), p.name, "no ground truth for this mask"), strict)
             continue
         met.add(truth_key)

@@ -74,14 +74,17 @@ def _unique_numbers(names: Sequence[object]) -> dict[int, object] | None:
     return numbers
 
 
-def frame_matcher(mask_names: Sequence[object], truth_frames: Sequence[object], masks_where: str,
-                  truth_where: str) -> Callable[[object], str | None]:
+def frame_matcher(mask_names: Sequence[object], truth_frames: Iterable[object], masks_where: str,
+                  truth_where: str, issues: Iterable["FrameIssue"] = ()) -> Callable[[object], str | None]:
     """How mask files meet the frames of a keypoint file: ``match(mask_name) -> frame_key`` of its truth frame,
     or ``None`` where it has none. Masks meet frames by :func:`frame_key` wherever one of them does so; where none
     does, by the number in their names (``frame_0012.png`` meets ``12`` or ``img_12``), if every name on both
-    sides holds a number of its own. :class:`InputError` where they meet neither way, since every mask would go
-    unscored; said before anything is detected, with an example of each side."""
-    truth_frames = list({frame_key(f): f for f in truth_frames}.values())
+    sides holds a number of its own. The frames of ``issues`` (those a reader left out) count as the truth's
+    frames too, so that their masks meet them and are not reported as lacking a truth. :class:`InputError` where
+    they meet neither way, since every mask would go unscored; said before anything is detected, with an example
+    of each side."""
+    named = [*truth_frames, *(issue.frame for issue in issues if issue.frame)]
+    truth_frames = list({frame_key(f): f for f in named}.values())
     truth_keys = {frame_key(f) for f in truth_frames}
     if not mask_names or not truth_frames or any(frame_key(m) in truth_keys for m in mask_names):
         return lambda name: key if (key := frame_key(name)) in truth_keys else None

@@ -119,8 +119,7 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
     several = {key for key, tips in per_instrument.items() if len(tips) > 1 or (len(tips) == 1 and key in with_issue)}
     mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
     mask_files = [p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES]
-    match = frame_matcher([p.name for p in mask_files], list(kps.frames) + [i.frame for i in issues if i.frame],
-                          str(mask_dir), str(kp_path))
+    match = frame_matcher([p.name for p in mask_files], kps.frames, str(mask_dir), str(kp_path), issues)
     masks = {key: p for p in mask_files if (key := match(p.name)) is not None}
     ids = _read_split(folder)
     out = []

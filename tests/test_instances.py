@@ -397,3 +397,23 @@ def test_instrument_evaluation_scores_each_true_instrument_once():
     # Answers with no true instrument to match are counted apart, not as misses.
     evaluation.add_frame("g", results, right.tips[None])
     assert evaluation.extra == 1 and evaluation.summary.n_frames == 4
+
+
+def test_two_shafts_run_together_in_a_v_are_cut_where_they_enter_the_image():
+    """A rendered pair-video frame (`tests/data/two_shafts_in_a_v.*.png`, pair sequence 0, frame 70 of
+    bench_downstream): the far instrument's shaft enters at the top and runs behind the near one's, which enters at
+    the right, so the two shafts form one piece that meets the border twice; the far instrument's jaws show below
+    the near shaft, touching nothing but it. The splitter had answered one instrument holding both grippers."""
+    data = Path(__file__).parent / "data"
+    frame = cv2.imread(str(data / "two_shafts_in_a_v.labels.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(data / "two_shafts_in_a_v.instances.png"), cv2.IMREAD_UNCHANGED)
+    assert cv2.connectedComponents((frame == Part.SHAFT).astype(np.uint8), connectivity=8)[0] - 1 == 1
+    split = split_instruments(frame)
+    assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
+    for inst in split.instances:
+        ids = np.unique(truth[inst.labels == Part.GRIPPER])
+        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
+        own_shaft = (frame == Part.SHAFT) & (truth == ids[0])
+        assert inst.mask[own_shaft].mean() > 0.9, "each instance holds its own instrument's shaft"
+        entry = tuple(np.round(inst.entry).astype(int))
+        assert truth[entry[1], entry[0]] == ids[0], "each shaft enters where its instrument does"

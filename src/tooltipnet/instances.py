@@ -3,9 +3,10 @@
 A frame may hold no instrument, one, or several (SurgPose has PSM1 and PSM3 in one view), and real masks add
 specks and breaks. The splitter works on *pieces*: the 8-connected components of each part label. An instrument
 is a shaft (one or more collinear shaft pieces: a shaft crossed by another instrument shows as two pieces on one
-line), the wrist piece that meets the shaft's free end, and the gripper pieces that meet that wrist. Pieces that
-join nothing with a shaft form instruments of their own when they are large enough (a shaft hidden or out of
-view), otherwise they are specks and are dropped.
+line; two shafts that run together into one piece from two places on the border are cut apart along the lines by
+which they enter), the wrist piece that meets the shaft's free end, and the gripper pieces that meet that wrist.
+Pieces that join nothing with a shaft form instruments of their own when they are large enough (a shaft hidden or
+out of view), otherwise they are specks and are dropped.
 
 Each instrument gets a *case*, a status word of :mod:`tooltipnet.prediction`:
 
@@ -459,6 +460,150 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
     return out
 
 
+@dataclass
+class _ShaftLine:
+    """A shaft's centre line as it enters the image: from ``start`` on the border along ``direction`` (unit, into
+    the image), ``half_width`` px across; its sides run straight for ``length`` px (the longer of the two)."""
+
+    start: np.ndarray
+    direction: np.ndarray
+    half_width: float
+    length: float
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        rel = points - self.start
+        return np.abs(rel[:, 0] * self.direction[1] - rel[:, 1] * self.direction[0])
+
+
+def _straight_start(points: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
+    """The longest leading stretch of an ordered run of outline points (N, 2) that keeps within ``tolerance`` px of
+    one straight line: its unit direction (from the first point on) and its length. Zero length if under 3 points."""
+    best = (np.zeros(2), 0.0)
+    for k in range(3, len(points) + 1, 2):
+        seg = points[:k]
+        ax = _axis(seg)
+        normal = np.array([-ax.direction[1], ax.direction[0]])
+        if np.max(np.abs((seg - ax.centre) @ normal)) > tolerance:
+            break
+        d = ax.direction if float((seg[-1] - seg[0]) @ ax.direction) >= 0 else -ax.direction
+        best = (d, float(ax.t_max - ax.t_min))
+    return best
+
+
+def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
+    """The centre lines of the straight bands by which a region (H, W) bool enters the image: for each stretch of
+    the border the region's outline runs along, the outline's two edges leaving it are the band's sides; the line
+    runs from the stretch's middle along their mean direction, weighted by how far each stays straight (the inner
+    side of a V soon meets the other band). Stretches joined by a shallow excursion of the outline (a ragged edge, a
+    hole at the border, a corner cut off) are one; where the two edges part ways, the stretch is a band's side grazing the border and gives no line."""
+    h, w = region.shape
+    contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    lines = []
+    for contour in contours:
+        pts = contour[:, 0, :].astype(np.float64)
+        n = len(pts)
+        on = (pts[:, 0] == 0) | (pts[:, 1] == 0) | (pts[:, 0] == w - 1) | (pts[:, 1] == h - 1)
+        if n < 8 or not on.any() or on.all():
+            continue
+        # Rotate so that the outline starts off the border, then find the stretches on it.
+        shift = int(np.flatnonzero(~on)[0])
+        pts, on = np.roll(pts, -shift, axis=0), np.roll(on, -shift)
+        edges = np.flatnonzero(np.diff(on.astype(np.int8)))
+        starts, ends = list(edges[::2] + 1), list(edges[1::2])  # on[s..e] is a stretch
+        if len(ends) < len(starts):
+            ends.append(n - 1)
+        def close(a: list[int], b: list[int]) -> bool:
+            # The outline between two stretches keeps near the border (a hole or a dent at the border, a corner of
+            # the image cut off by a wide band), against the gap or the stretches themselves; two bands part
+            # deep into the picture.
+            between = pts[np.arange(a[1] + 1, b[0] + (n if b[0] <= a[1] else 0)) % n]
+            depth = float(np.max(np.minimum(np.minimum(between[:, 0], between[:, 1]),
+                                            np.minimum(w - 1 - between[:, 0], h - 1 - between[:, 1]))))
+            return depth < max(min_gap, 0.5 * max(a[1] - a[0] + 1, b[1] - b[0] + 1))
+
+        merged: list[list[int]] = []
+        for s, e in zip(starts, ends):
+            if merged and close(merged[-1], [s, e]):
+                merged[-1][1] = e
+            else:
+                merged.append([s, e])
+        if len(merged) > 1 and close(merged[-1], merged[0]):
+            last = merged.pop()  # joined round the start of the outline
+            merged[0] = [last[0] - n, merged[0][1]]
+        for s, e in merged:
+            stretch = pts[np.arange(s, e + 1) % n]
+            if len(stretch) < 3:
+                continue
+            ahead = pts[np.arange(e + 1, e + 1 + n // 2) % n]
+            behind = pts[np.arange(s - 1, s - 1 - n // 2, -1) % n]
+            sides = [_straight_start(side, max(1.5, 0.05 * len(stretch))) for side in (ahead, behind)]
+            if min(length for _, length in sides) > 0 and float(sides[0][0] @ sides[1][0]) < 0.5:
+                continue  # the sides part ways: a band's side grazing the border, not a band entering
+            direction = sum(d * length for d, length in sides)
+            norm = float(np.linalg.norm(direction))
+            if norm < 1e-9:
+                continue
+            direction = direction / norm
+            start = stretch[len(stretch) // 2]
+            crossing = abs(float(direction @ _inward_normal(start, (h, w))))
+            half_width = max(1.0, 0.5 * len(stretch) * crossing)
+            lines.append(_ShaftLine(start, direction, half_width, max(length for _, length in sides)))
+    return lines
+
+
+def _inward_normal(point: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    distances = (point[1], (w - 1) - point[0], (h - 1) - point[1], point[0])  # top, right, bottom, left
+    return np.array(((0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 0.0))[int(np.argmin(distances))])
+
+
+def _cut_shafts_entering_apart(group_pieces: list[_Piece], shape: tuple[int, int], config: SplitConfig
+                               ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None:
+    """Cut a shaft region that enters the image at two or more places along different lines into one straight
+    strip per line: two shafts that run together in a V (one partly behind the other), which share the shaft label
+    and so form one piece. A shaft enters the image once, and it is straight, so stretches of border whose lines
+    coincide are one shaft seen through (both of its ends out of view). Returns, per line, the ``rows, cols`` of
+    its strip (pixels inside two strips, where the shafts cross, go to both) and the ``rows, cols`` nearest its
+    line (by which other pieces touch it); ``None`` where the region is one shaft."""
+    points = np.concatenate([p.points for p in group_pieces])
+    region = np.zeros(shape, bool)
+    region[points[:, 1].astype(np.intp), points[:, 0].astype(np.intp)] = True
+    rough_half_width = max(1.0, _ridge_half_width(shape, group_pieces))
+    # A band, not a nub: the shaft's sides run straight into the picture for most of its half-width.
+    lines = [line for line in _lines_from_border(region, min_gap=rough_half_width)
+             if line.length >= 0.75 * line.half_width]
+    kept: list[_ShaftLine] = []
+    for line in sorted(lines, key=lambda ln: -ln.length):
+        # Parallel lines whose bands overlap are one shaft (both of its ends out of view, or its side meeting a
+        # second stretch of border).
+        if not any(abs(float(line.direction @ k.direction)) > np.cos(np.radians(config.shaft_angle_tolerance_deg))
+                   and min(float(k.distance(line.start[None])[0]), float(line.distance(k.start[None])[0]))
+                   <= max(line.half_width + k.half_width, 2.0 * rough_half_width)
+                   for k in kept):
+            kept.append(line)
+    # A second shaft shows pixels of its own outside every other band, a band's worth at least; a stretch of one
+    # shaft's outline that meets the border again (its end, in a corner) does not. The bands are taken at least as
+    # wide as the region's own ridge says, since the width read off a stretch of border is only as good as its angle.
+    while len(kept) >= 2:
+        distances = np.stack([line.distance(points) for line in kept])
+        nearest = np.argmin(distances, axis=0)
+        outside = distances > np.array([max(line.half_width, rough_half_width) + 1.0 for line in kept])[:, None]
+        own = [int(np.count_nonzero((nearest == k) & np.delete(outside, k, axis=0).all(axis=0)))
+               for k in range(len(kept))]
+        weakest = int(np.argmin(own))
+        if own[weakest] >= max(rough_half_width, kept[weakest].half_width) ** 2:
+            break
+        kept.pop(weakest)
+    if len(kept) < 2:
+        return None
+    rows, cols = points[:, 1].astype(np.intp), points[:, 0].astype(np.intp)
+    strips = []
+    for k, line in enumerate(kept):
+        mine = (nearest == k) | (distances[k] <= line.half_width + 1.0)
+        strips.append((rows[mine], cols[mine], rows[nearest == k], cols[nearest == k]))
+    return strips
+
+
 def _thickness(piece: _Piece, shape: tuple[int, int]) -> float:
     """Twice the largest distance from a pixel of the piece to its outside (the border of the image counts as
     outside): the width of a band-like piece, in pixels."""
@@ -610,16 +755,52 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     groups: dict[int, list[_Piece]] = {}
     for p in shafts:
         groups.setdefault(uf.find(p.index), []).append(p)
+    # Two shafts that run together in a V (one partly behind the other) form one piece: cut it along the lines by
+    # which they enter the image.
+    cut_of_strip: dict[int, int] = {}  # strip piece -> the shaft group it was cut from
+    for root in list(groups):
+        cut_up = _cut_shafts_entering_apart(groups[root], labels.shape, config)
+        if cut_up is None:
+            continue
+        for p in groups.pop(root):
+            p.rows, p.cols, p.owner = p.rows[:0], p.cols[:0], -2
+            big.remove(p)
+        for rows, cols, near_rows, near_cols in cut_up:
+            strip = _Piece(len(pieces), int(Part.SHAFT), rows, cols)
+            pieces.append(strip)
+            big.append(strip)
+            piece_map[near_rows, near_cols] = strip.index + 1  # where the strips cross, the nearer line's
+            groups[strip.index] = [strip]
+            cut_of_strip[strip.index] = root
+    if cut_of_strip:
+        contacts = _contacts(piece_map)
+        neighbour_index = _neighbours(contacts)
+        for i, host in list(fragment_of.items()):
+            if pieces[host].owner != -2:
+                continue
+            if pieces[i].part == Part.GRIPPER:
+                # The far instrument's jaws showing past the near one's shaft: placed by where the shafts end.
+                del fragment_of[i]
+                big.append(pieces[i])
+                continue
+            strips = {b: n for b, n in touching(i).items() if b in cut_of_strip}
+            if strips:  # its shaft was cut: it follows the strip it touches most
+                fragment_of[i] = max(strips, key=strips.get)
     group_ids = list(groups)
     for g, root in enumerate(group_ids):
         for p in groups[root]:
             p.owner = g
     notes: dict[int, list[str]] = {g: [] for g in range(len(group_ids))}
+    cut_of_group = {g: cut_of_strip[root] for g, root in enumerate(group_ids) if root in cut_of_strip}
+    for g in cut_of_group:
+        notes[g].append("shaft ran into another instrument's shaft from where they enter; cut along its line")
     shared: set[int] = set()
 
     # Wrists: to the shaft whose free end they meet (not a shaft they lie across). A wrist piece that meets the
     # free ends of two shafts about equally is two wrists run together: its pixels go to the nearer shaft.
     ends = {g: _shaft_ends(groups[root], labels.shape) for g, root in enumerate(group_ids)}
+    free_end = {g: ends[g].axis.centre + ends[g].axis.direction * (
+        ends[g].axis.t_max if "max" in ends[g].free else ends[g].axis.t_min) for g in cut_of_group}
     wrists = [p for p in big if p.part == Part.WRIST]
     wrists_of: dict[int, list[_Piece]] = {}
     unowned_wrists = []
@@ -776,6 +957,12 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             if not use:
                 continue
             best = max(use, key=use.get)
+            cuts = {cut_of_group[g] for g in scores if g in cut_of_group}
+            if not wrist_scores and cuts:
+                # A gripper on shafts cut apart, with no wrist in view: the instrument whose shaft ends nearest it
+                # (the far instrument's jaws can show past the near one's shaft, touching only that one's side).
+                best = min((g for g, c in cut_of_group.items() if c in cuts),
+                           key=lambda g: float(np.min(np.linalg.norm(gp.points - free_end[g], axis=1))))
             # Two shaftless wrist groups on one gripper are one instrument (they are merged below by touch).
             contest = sorted((n for g, n in wrist_scores.items() if g < n_shaft_groups), reverse=True)
             if len(contest) > 1 and contest[1] >= config.shared_contact_share * contest[0]:

@@ -17,6 +17,7 @@ from tooltipnet.instances import (
     FRAME_OVERLAPPING,
     FRAME_SEPARATE,
     FRAME_SINGLE,
+    SplitConfig,
     detect_instances,
     looks_like_several_instruments,
     match_instances,
@@ -417,3 +418,5 @@ def test_two_shafts_run_together_in_a_v_are_cut_where_they_enter_the_image():
         assert inst.mask[own_shaft].mean() > 0.9, "each instance holds its own instrument's shaft"
         entry = tuple(np.round(inst.entry).astype(int))
         assert truth[entry[1], entry[0]] == ids[0], "each shaft enters where its instrument does"
+    # Tracking keeps such a merge whole and shares it out by the instruments it already follows.
+    assert len(split_instruments(frame, SplitConfig(cut_v_shafts=False)).instances) == 1

@@ -73,6 +73,10 @@ class SplitConfig:
     orphan_reach: float = 0.75  # a gripper meeting no wrist joins the nearest instrument within this * w
     shared_contact_share: float = 0.3  # a piece touching two instruments this evenly is shared by both
     max_pieces: int = 64  # more large pieces than this is not a mask of instruments: one inseparable answer
+    # Cut two shafts that run together in a V along the lines by which they enter the image. A tracker that knows
+    # the instruments from earlier frames shares such a merge out better than the cut guesses it
+    # (downstream.tracking, which turns this off: docs/bench-downstream.md, session 17).
+    cut_v_shafts: bool = True
 
 
 @dataclass
@@ -758,7 +762,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     # Two shafts that run together in a V (one partly behind the other) form one piece: cut it along the lines by
     # which they enter the image.
     cut_of_strip: dict[int, int] = {}  # strip piece -> the shaft group it was cut from
-    for root in list(groups):
+    for root in list(groups) if config.cut_v_shafts else []:
         cut_up = _cut_shafts_entering_apart(groups[root], labels.shape, config)
         if cut_up is None:
             continue

@@ -760,6 +760,16 @@ def _looks_like_several(labels: np.ndarray) -> bool:
 MAX_REWIND_FRAMES = 150
 
 
+def _tracking_split():
+    """The splitter as tracking runs it: two shafts run together in a V stay one merged instrument, which the
+    association shares out by the instruments it knows from earlier frames. That follows them better than the
+    splitter's cut from the labels alone (0.651 against 0.642 of instrument-frames on the pair videos of
+    benchmarks/bench_downstream.py; docs/bench-downstream.md, session 17)."""
+    from tooltipnet.instances import SplitConfig
+
+    return SplitConfig(cut_v_shafts=False)
+
+
 def _split_frame_answers(association: InstrumentAssociation, k: int, labels: np.ndarray, results: list,
                          detector: Detector) -> list[TipPrediction]:
     """One frame's instruments as the splitter found them (``results``), each answer under its track id; a union
@@ -789,7 +799,7 @@ def _rewind(forward: InstrumentAssociation, k: int, held: list[tuple[int, np.nda
 
     backward = forward.restarted_from(k)
     for kj, labels in reversed(held):
-        results = detect_instances(labels, detector)[1]
+        results = detect_instances(labels, detector, _tracking_split())[1]
         answers_by_frame[kj] = _split_frame_answers(backward, 2 * k - kj, labels, results, detector)
     forward.next_id = backward.next_id
 
@@ -827,7 +837,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
             first_mask = labels
         frames.append(int(frame))
         if association is not None:
-            results = detect_instances(labels, detector)[1]
+            results = detect_instances(labels, detector, _tracking_split())[1]
             answers_by_frame.append(_split_frame_answers(association, k, labels, results, detector))
             if held is not None:
                 if len(results) >= 2:

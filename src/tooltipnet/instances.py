@@ -481,16 +481,35 @@ class _ShaftLine:
 
 def _straight_start(points: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
     """The longest leading stretch of an ordered run of outline points (N, 2) that keeps within ``tolerance`` px of
-    one straight line: its unit direction (from the first point on) and its length. Zero length if under 3 points."""
+    one straight line: its unit direction (from the first point on) and its length. Zero length if under 3 points.
+    Prefixes of 3, 5, 7, ... points are fitted (principal axis, as :func:`_axis`) until the first that strays; the
+    fits come from running sums, a block of prefixes at a time, which costs a tenth of fitting each afresh."""
+    n = len(points)
+    if n < 3:
+        return np.zeros(2), 0.0
+    cumulative = np.cumsum(points, axis=0)
+    cumulative_outer = np.cumsum(points[:, :, None] * points[:, None, :], axis=0)
     best = (np.zeros(2), 0.0)
-    for k in range(3, len(points) + 1, 2):
-        seg = points[:k]
-        ax = _axis(seg)
-        normal = np.array([-ax.direction[1], ax.direction[0]])
-        if np.max(np.abs((seg - ax.centre) @ normal)) > tolerance:
+    lo, block = 3, 32
+    while lo <= n:
+        ks = np.arange(lo, min(n, lo + block) + 1, 2)
+        centre = cumulative[ks - 1] / ks[:, None]
+        cov = cumulative_outer[ks - 1] / ks[:, None, None] - centre[:, :, None] * centre[:, None, :]
+        direction = np.linalg.eigh(cov)[1][:, :, 1]  # (K, 2), the major axis
+        normal = np.stack([-direction[:, 1], direction[:, 0]], axis=1)
+        rel = points[None, : ks[-1]] - centre[:, None]  # (K, ks[-1], 2)
+        inside = np.arange(ks[-1])[None] < ks[:, None]
+        deviation = np.where(inside, np.abs(np.einsum("kij,kj->ki", rel, normal)), 0.0).max(axis=1)
+        strays = np.flatnonzero(deviation > tolerance)
+        last = (strays[0] if strays.size else len(ks)) - 1
+        if last >= 0:
+            k, d = int(ks[last]), direction[last]
+            t = rel[last, :k] @ d
+            d = d if float((points[k - 1] - points[0]) @ d) >= 0 else -d
+            best = (d, float(t.max() - t.min()))
+        if strays.size:
             break
-        d = ax.direction if float((seg[-1] - seg[0]) @ ax.direction) >= 0 else -ax.direction
-        best = (d, float(ax.t_max - ax.t_min))
+        lo, block = int(ks[-1]) + 2, 2 * block
     return best
 
 
@@ -499,7 +518,8 @@ def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
     the border the region's outline runs along, the outline's two edges leaving it are the band's sides; the line
     runs from the stretch's middle along their mean direction, weighted by how far each stays straight (the inner
     side of a V soon meets the other band). Stretches joined by a shallow excursion of the outline (a ragged edge, a
-    hole at the border, a corner cut off) are one; where the two edges part ways, the stretch is a band's side grazing the border and gives no line."""
+    hole at the border, a corner cut off: shallower than ``min_gap`` px or half the longer stretch) are one; where
+    the two edges part ways, the stretch is a band's side grazing the border and gives no line."""
     h, w = region.shape
     contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     lines = []
@@ -516,6 +536,7 @@ def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
         starts, ends = list(edges[::2] + 1), list(edges[1::2])  # on[s..e] is a stretch
         if len(ends) < len(starts):
             ends.append(n - 1)
+
         def close(a: list[int], b: list[int]) -> bool:
             # The outline between two stretches keeps near the border (a hole or a dent at the border, a corner of
             # the image cut off by a wide band), against the gap or the stretches themselves; two bands part

@@ -483,7 +483,7 @@ def _straight_start(points: np.ndarray, tolerance: float) -> tuple[np.ndarray, f
     """The longest leading stretch of an ordered run of outline points (N, 2) that keeps within ``tolerance`` px of
     one straight line: its unit direction (from the first point on) and its length. Zero length if under 3 points.
     Prefixes of 3, 5, 7, ... points are fitted (principal axis, as :func:`_axis`) until the first that strays; the
-    fits come from running sums, a block of prefixes at a time, which costs a tenth of fitting each afresh."""
+    fits come from running sums, a block of prefixes at a time: a fifth of the cost of fitting each afresh."""
     n = len(points)
     if n < 3:
         return np.zeros(2), 0.0

@@ -300,7 +300,7 @@ def _shaft_ends(group_pieces: list[_Piece], shape: tuple[int, int]) -> _ShaftEnd
     points = np.concatenate([p.points for p in group_pieces])
     ax = _axis(points)
     h, w = shape
-    on_border = (points[:, 0] == 0) | (points[:, 1] == 0) | (points[:, 0] == w - 1) | (points[:, 1] == h - 1)
+    on_border = _near_border(points, (w, h), 1.0)
     if not on_border.any():
         return _ShaftEnd(ax, ("min", "max"), enters=False)
     t_border = float(np.median((points[on_border] - ax.centre) @ ax.direction))
@@ -431,7 +431,7 @@ def _split_shaft_by_wrists(shaft_pieces: list[_Piece], wrists: list[_Piece], con
         # Each shaft enters the image: its line must leave the image where this shaft group meets the border,
         # and two shafts must leave it apart (a single foreshortened shaft can fit two lines, not two exits).
         h, w = shape
-        on_border = (points[:, 0] == 0) | (points[:, 1] == 0) | (points[:, 0] == w - 1) | (points[:, 1] == h - 1)
+        on_border = _near_border(points, (w, h), 1.0)
         border_points = points[on_border]
         exits = []
         for cluster in clusters:
@@ -526,7 +526,7 @@ def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
     for contour in contours:
         pts = contour[:, 0, :].astype(np.float64)
         n = len(pts)
-        on = (pts[:, 0] == 0) | (pts[:, 1] == 0) | (pts[:, 0] == w - 1) | (pts[:, 1] == h - 1)
+        on = _near_border(pts, (w, h), 1.0)
         if n < 8 or not on.any() or on.all():
             continue
         # Rotate so that the outline starts off the border, then find the stretches on it.
@@ -542,8 +542,7 @@ def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
             # the image cut off by a wide band), against the gap or the stretches themselves; two bands part
             # deep into the picture.
             between = pts[np.arange(a[1] + 1, b[0] + (n if b[0] <= a[1] else 0)) % n]
-            depth = float(np.max(np.minimum(np.minimum(between[:, 0], between[:, 1]),
-                                            np.minimum(w - 1 - between[:, 0], h - 1 - between[:, 1]))))
+            depth = float(np.max(_side_distances(between, (h, w)).min(axis=-1)))
             return depth < max(min_gap, 0.5 * max(a[1] - a[0] + 1, b[1] - b[0] + 1))
 
         merged: list[list[int]] = []
@@ -576,10 +575,17 @@ def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
     return lines
 
 
-def _inward_normal(point: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def _side_distances(points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Distances (..., 4) of points (..., 2) from the image's top, right, bottom and left rows of pixels."""
     h, w = shape
-    distances = (point[1], (w - 1) - point[0], (h - 1) - point[1], point[0])  # top, right, bottom, left
-    return np.array(((0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 0.0))[int(np.argmin(distances))])
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([y, (w - 1) - x, (h - 1) - y, x], axis=-1)
+
+
+def _inward_normal(point: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The unit normal into the image at the side nearest ``point`` (2,)."""
+    side = int(np.argmin(_side_distances(point, shape)))
+    return np.array(((0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 0.0))[side])
 
 
 def _cut_shafts_entering_apart(group_pieces: list[_Piece], shape: tuple[int, int], config: SplitConfig

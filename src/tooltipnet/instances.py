@@ -513,29 +513,40 @@ def _straight_start(points: np.ndarray, tolerance: float) -> tuple[np.ndarray, f
     return best
 
 
-def _lines_from_border(region: np.ndarray, min_gap: float) -> list[_ShaftLine]:
-    """The centre lines of the straight bands by which a region (H, W) bool enters the image: for each stretch of
-    the border the region's outline runs along, the outline's two edges leaving it are the band's sides; the line
-    runs from the stretch's middle along their mean direction, weighted by how far each stays straight (the inner
-    side of a V soon meets the other band). Stretches joined by a shallow excursion of the outline (a ragged edge, a
-    hole at the border, a corner cut off: shallower than ``min_gap`` px or half the longer stretch) are one; where
-    the two edges part ways, the stretch is a band's side grazing the border and gives no line."""
+def _border_stretches(region: np.ndarray) -> list[tuple[np.ndarray, list[int], list[int]]]:
+    """Where a region (H, W) bool meets the border: per outer outline that both meets and leaves it, its points
+    (N, 2), starting off the border, and the first and last index of each run of points on it (a stretch)."""
     h, w = region.shape
     contours, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    lines = []
+    out = []
     for contour in contours:
         pts = contour[:, 0, :].astype(np.float64)
-        n = len(pts)
         on = _near_border(pts, (w, h), 1.0)
-        if n < 8 or not on.any() or on.all():
+        if len(pts) < 8 or not on.any() or on.all():
             continue
-        # Rotate so that the outline starts off the border, then find the stretches on it.
         shift = int(np.flatnonzero(~on)[0])
         pts, on = np.roll(pts, -shift, axis=0), np.roll(on, -shift)
         edges = np.flatnonzero(np.diff(on.astype(np.int8)))
         starts, ends = list(edges[::2] + 1), list(edges[1::2])  # on[s..e] is a stretch
         if len(ends) < len(starts):
-            ends.append(n - 1)
+            ends.append(len(pts) - 1)
+        out.append((pts, starts, ends))
+    return out
+
+
+def _lines_from_border(outlines: list[tuple[np.ndarray, list[int], list[int]]], shape: tuple[int, int],
+                       min_gap: float) -> list[_ShaftLine]:
+    """The centre lines of the straight bands by which a region enters the image, from its
+    :func:`_border_stretches`: for each stretch of the border the region's outline runs along, the outline's two
+    edges leaving it are the band's sides; the line runs from the stretch's middle along their mean direction,
+    weighted by how far each stays straight (the inner side of a V soon meets the other band). Stretches joined by
+    a shallow excursion of the outline (a ragged edge, a hole at the border, a corner cut off: shallower than
+    ``min_gap`` px or half the longer stretch) are one; where the two edges part ways, the stretch is a band's side
+    grazing the border and gives no line. At most one line per stretch."""
+    h, w = shape
+    lines = []
+    for pts, starts, ends in outlines:
+        n = len(pts)
 
         def close(a: list[int], b: list[int]) -> bool:
             # The outline between two stretches keeps near the border (a hole or a dent at the border, a corner of
@@ -599,9 +610,12 @@ def _cut_shafts_entering_apart(group_pieces: list[_Piece], shape: tuple[int, int
     points = np.concatenate([p.points for p in group_pieces])
     region = np.zeros(shape, bool)
     region[points[:, 1].astype(np.intp), points[:, 0].astype(np.intp)] = True
+    outlines = _border_stretches(region)
+    if sum(len(starts) for _, starts, _ in outlines) < 2:
+        return None  # a line per stretch at most, and two lines are needed: most frames end here, cheaply
     rough_half_width = max(1.0, _ridge_half_width(shape, group_pieces))
     # A band, not a nub: the shaft's sides run straight into the picture for most of its half-width.
-    lines = [line for line in _lines_from_border(region, min_gap=rough_half_width)
+    lines = [line for line in _lines_from_border(outlines, shape, min_gap=rough_half_width)
              if line.length >= 0.75 * line.half_width]
     kept: list[_ShaftLine] = []
     for line in sorted(lines, key=lambda ln: -ln.length):

@@ -142,7 +142,7 @@ class _Piece:
     part: int
     rows: np.ndarray
     cols: np.ndarray
-    owner: int = -1  # index of the instrument group, -1 = none yet
+    owner: int = -1  # index of the instrument group, -1 = none yet (_CUT_UP: cut into other pieces)
 
     @property
     def area(self) -> int:
@@ -151,6 +151,24 @@ class _Piece:
     @property
     def points(self) -> np.ndarray:
         return np.stack([self.cols, self.rows], axis=1).astype(np.float64)
+
+
+_CUT_UP = -2  # the owner of a piece whose pixels were handed to the pieces cut from it
+
+
+def _add_cut_piece(pieces: list[_Piece], piece_map: np.ndarray, part: int, rows: np.ndarray, cols: np.ndarray,
+                   owner: int = -1, mapped: tuple[np.ndarray, np.ndarray] | None = None) -> _Piece:
+    """Append a piece cut from others and name it in the piece map: on its own pixels, or on ``mapped`` (rows,
+    cols) where pieces cut apart share pixels (each shared pixel then names one of them)."""
+    piece = _Piece(len(pieces), int(part), rows, cols, owner)
+    pieces.append(piece)
+    piece_map[mapped if mapped is not None else (rows, cols)] = piece.index + 1
+    return piece
+
+
+def _retire(piece: _Piece) -> None:
+    """Empty a piece that was cut up: its pixels now belong to the pieces cut from it."""
+    piece.rows, piece.cols, piece.owner = piece.rows[:0], piece.cols[:0], _CUT_UP
 
 
 @dataclass
@@ -333,8 +351,8 @@ def _free_end_scores(wp: _Piece, pieces: list[_Piece], contacts, neighbours: dic
 
 
 def _split_by_nearest_shaft(wp: _Piece, groups: list[int], pieces: list[_Piece], shape: tuple[int, int]
-                            ) -> list[tuple[_Piece, int]]:
-    """Split a wrist piece's pixels by which shaft group's pixels lie nearest."""
+                            ) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """Split a wrist piece's pixels by which shaft group's pixels lie nearest: ``rows, cols`` per group."""
     from scipy import ndimage
 
     distances = []
@@ -349,7 +367,7 @@ def _split_by_nearest_shaft(wp: _Piece, groups: list[int], pieces: list[_Piece],
     for k, g in enumerate(groups):
         sel = nearest == k
         if sel.any():
-            out.append((_Piece(-1, wp.part, wp.rows[sel], wp.cols[sel]), g))
+            out.append((wp.rows[sel], wp.cols[sel], g))
     return out
 
 
@@ -808,20 +826,19 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         if cut_up is None:
             continue
         for p in groups.pop(root):
-            p.rows, p.cols, p.owner = p.rows[:0], p.cols[:0], -2
+            _retire(p)
             big.remove(p)
         for rows, cols, near_rows, near_cols in cut_up:
-            strip = _Piece(len(pieces), int(Part.SHAFT), rows, cols)
-            pieces.append(strip)
+            # Where the strips cross, the piece map names the nearer line's.
+            strip = _add_cut_piece(pieces, piece_map, Part.SHAFT, rows, cols, mapped=(near_rows, near_cols))
             big.append(strip)
-            piece_map[near_rows, near_cols] = strip.index + 1  # where the strips cross, the nearer line's
             groups[strip.index] = [strip]
             cut_of_strip[strip.index] = root
     if cut_of_strip:
         contacts = _contacts(piece_map)
         neighbour_index = _neighbours(contacts)
         for i, host in list(fragment_of.items()):
-            if pieces[host].owner != -2:
+            if pieces[host].owner != _CUT_UP:
                 continue
             if pieces[i].part == Part.GRIPPER:
                 # The far instrument's jaws showing past the near one's shaft: placed by where the shafts end.
@@ -882,16 +899,13 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                 ranked = ranked[:1]
                 contested = False
         if contested:
-            for part_piece, g in _split_by_nearest_shaft(wp, [g for g, _ in ranked], pieces, labels.shape):
-                part_piece.index = len(pieces)
-                part_piece.owner = g
-                pieces.append(part_piece)
+            for rows, cols, g in _split_by_nearest_shaft(wp, [g for g, _ in ranked], pieces, labels.shape):
+                part_piece = _add_cut_piece(pieces, piece_map, wp.part, rows, cols, g)
                 big.append(part_piece)
-                piece_map[part_piece.rows, part_piece.cols] = part_piece.index + 1
                 wrists_of.setdefault(g, []).append(part_piece)
                 notes[g].append("wrist run together with another instrument's, split by the nearer shaft")
             big.remove(wp)
-            wp.rows, wp.cols, wp.owner = wp.rows[:0], wp.cols[:0], -2
+            _retire(wp)
             split_any = True
             continue
         best = ranked[0][0]
@@ -930,16 +944,14 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         if len(strips) == 1:
             continue  # every wrist piece continues the same shaft: one wrist broken by something over it
         for p in shaft_pieces:
-            p.rows, p.cols, p.owner = p.rows[:0], p.cols[:0], -2
+            _retire(p)
         for k, (strip_wrists, rows, cols) in enumerate(strips):
             owner = g if k == 0 else n_shaft_groups
             if k:
                 n_shaft_groups += 1
                 notes[owner] = []
             notes[owner].append("shaft runs into another instrument's shaft; cut along its line")
-            strip = _Piece(len(pieces), int(Part.SHAFT), rows, cols, owner)
-            pieces.append(strip)
-            piece_map[rows, cols] = strip.index + 1
+            _add_cut_piece(pieces, piece_map, Part.SHAFT, rows, cols, owner)
             for wp in strip_wrists:
                 wp.owner = owner
         for rider, host in riders.items():
@@ -961,7 +973,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             shared.discard(g)
             notes[g] = [n for n in notes[g] if "cannot be cut into straight shafts" not in n]
     if resplit:
-        big = [p for p in pieces if p.index not in fragment_of and p.owner != -2]
+        big = [p for p in pieces if p.index not in fragment_of and p.owner != _CUT_UP]
         contacts = _contacts(piece_map)
         neighbour_index = _neighbours(contacts)
 
@@ -1066,7 +1078,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         # (Alone in the tissue, such a blob is a flaw's speck and keeps the frame's scale.)
         own = [thickness.get(p.index, w) for p in members if p.part == Part.WRIST]
         against = own and Part.GRIPPER in parts and not has_shaft and any(
-            pieces[b].owner not in (g, -1, -2) for p in members for b in touching(p.index))
+            pieces[b].owner not in (g, -1, _CUT_UP) for p in members for b in touching(p.index))
         scale = min(w, max(own)) if against else w
         small = mask.sum() < config.min_instance_area * scale * scale
         speck = (not _touches_border(mask) and (

@@ -420,3 +420,22 @@ def test_two_shafts_run_together_in_a_v_are_cut_where_they_enter_the_image():
         assert truth[entry[1], entry[0]] == ids[0], "each shaft enters where its instrument does"
     # Tracking keeps such a merge whole and shares it out by the instruments it already follows.
     assert len(split_instruments(frame, SplitConfig(cut_v_shafts=False)).instances) == 1
+
+
+def test_a_wrist_cut_in_two_by_its_own_gripper_on_a_shared_shaft_takes_one_shaft_line():
+    """A rendered pair-video frame (`tests/data/wrist_cut_by_its_gripper_on_a_shared_shaft.*.png`, pair sequence
+    7, frame 52 of bench_downstream): the far instrument's shaft runs into the near one's, and the far instrument's
+    gripper lies across its own wrist, cutting it into two pieces. Each piece had fitted a shaft line of its own,
+    so the shared shaft was cut into three strips and the frame answered three instruments."""
+    data = Path(__file__).parent / "data"
+    frame = cv2.imread(str(data / "wrist_cut_by_its_gripper_on_a_shared_shaft.labels.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(data / "wrist_cut_by_its_gripper_on_a_shared_shaft.instances.png"), cv2.IMREAD_UNCHANGED)
+    assert cv2.connectedComponents((frame == Part.SHAFT).astype(np.uint8), connectivity=8)[0] - 1 == 1
+    far_wrist = ((frame == Part.WRIST) & (truth == 2)).astype(np.uint8)
+    assert cv2.connectedComponents(far_wrist, connectivity=8)[0] - 1 >= 2
+    split = split_instruments(frame)
+    assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
+    for inst in split.instances:
+        ids = np.unique(truth[inst.labels == Part.GRIPPER])
+        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
+        assert inst.mask[(frame == Part.WRIST) & (truth == ids[0])].all(), "and all of that instrument's wrist"

@@ -677,38 +677,43 @@ def _thickness(piece: _Piece, shape: tuple[int, int]) -> float:
     return 2.0 * float(cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).max())
 
 
-def _gripper_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> int:
-    """How many instruments a set of wrist pieces on one shaft shows, judged by their grippers: wrist pieces that
-    touch a common gripper piece are one wrist; a wrist piece touching no gripper belongs with the others. Two or
-    more families of wrists, each with a gripper of its own, are two or more instruments."""
-    families: list[set[int]] = []
+def _wrist_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> list[list[_Piece]]:
+    """The wrist pieces on one shaft grouped by their grippers: pieces that touch a common gripper piece (or one
+    that another piece of the group touches) are one wrist, broken by its own gripper lying over it. Two or more
+    families, each with a gripper of its own, are two or more instruments. Pieces that touch no gripper are left
+    out."""
+    families: list[tuple[set[int], list[_Piece]]] = []
     for wp in wrists:
         grippers = {b for b in touching(wp.index) if pieces[b].part == Part.GRIPPER}
         if not grippers:
             continue
-        joined = [f for f in families if f & grippers]
-        merged = set(grippers).union(*joined) if joined else set(grippers)
-        families = [f for f in families if not (f & grippers)] + [merged]
-    return len(families)
+        joined = [f for f in families if f[0] & grippers]
+        merged = (grippers.union(*(g for g, _ in joined)), [q for _, ws in joined for q in ws] + [wp])
+        families = [f for f in families if not (f[0] & grippers)] + [merged]
+    return [ws for _, ws in families]
 
 
 def _riding_wrists(wrists: list[_Piece], pieces: list[_Piece], touching, fg: np.ndarray, w: float
                    ) -> dict[int, _Piece]:
-    """Wrist pieces that touch no gripper and lie within half an instrument width of one that does, with no
-    background between them: one wrist that its own shaft, nearer the camera, cuts in two. Returns ``{piece
-    index: the wrist piece it follows}``. Such a piece takes no shaft line of its own: fitted from a sliver of a
-    wrist, the line would cut the instrument's own shaft into a second instrument."""
-    with_gripper = [p for p in wrists if any(pieces[b].part == Part.GRIPPER for b in touching(p.index))]
-    hosts = {p.index for p in with_gripper}
-    riders: dict[int, _Piece] = {}
+    """Wrist pieces that take no shaft line of their own, since fitted from a piece of a wrist, the line would cut
+    the instrument's own shaft into a second instrument. Returns ``{piece index: the wrist piece it follows}``:
+    - in a family of :func:`_wrist_families` (one wrist that its gripper cuts in two), every piece but the largest
+      follows the largest;
+    - a piece that touches no gripper and lies within half an instrument width of one that does, with no
+      background between them (one wrist that its own shaft, nearer the camera, cuts in two), follows that one's
+      family."""
+    host_of = {q.index: max(family, key=lambda p: p.area)
+               for family in _wrist_families(wrists, pieces, touching) for q in family}
+    riders = {i: host for i, host in host_of.items() if host.index != i}
+    with_gripper = [p for p in wrists if p.index in host_of]
     if not with_gripper:
         return riders
     for p in wrists:
-        if p.index in hosts:
+        if p.index in host_of:
             continue
-        distance, host = min(((_piece_distance(p, q), q) for q in with_gripper), key=lambda t: t[0])
-        if distance <= 0.5 * w and _background_between(p, host, fg) == 0.0:
-            riders[p.index] = host
+        distance, near = min(((_piece_distance(p, q), q) for q in with_gripper), key=lambda t: t[0])
+        if distance <= 0.5 * w and _background_between(p, near, fg) == 0.0:
+            riders[p.index] = host_of[near.index]
     return riders
 
 
@@ -928,7 +933,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         # Two wrist pieces on one shaft are one wrist broken by something lying over it when instrument fills the
         # gap between them; with background between them they are two instruments whose shafts run together
         # (crossing shafts share the shaft label, so they form one piece): try to cut it into straight strips.
-        if len(ws) < 2 or _gripper_families(ws, pieces, touching) < 2:
+        if len(ws) < 2 or len(_wrist_families(ws, pieces, touching)) < 2:
             # One instrument's wrist, broken by its own gripper or clevis lying over it: nothing to cut.
             continue
         shaft_pieces = [p for p in pieces if p.part == Part.SHAFT and p.owner == g]

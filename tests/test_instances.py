@@ -439,3 +439,28 @@ def test_a_wrist_cut_in_two_by_its_own_gripper_on_a_shared_shaft_takes_one_shaft
         ids = np.unique(truth[inst.labels == Part.GRIPPER])
         assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
         assert inst.mask[(frame == Part.WRIST) & (truth == ids[0])].all(), "and all of that instrument's wrist"
+
+
+def test_a_clevis_glimpsed_past_its_wrist_is_not_a_shaft_of_its_own():
+    """A rendered pair-video frame (`tests/data/clevis_glimpsed_past_its_wrist.*.png`, pair sequence 7, frame 73):
+    a thin sliver of shaft label shows past the far instrument's wrist, inside the picture, touching only a piece of
+    that wrist. It had been taken for a shaft with the wrist piece at its end, so the far instrument's gripper met
+    two instruments' wrists and the frame answered three instruments, two of them inseparable."""
+    data = Path(__file__).parent / "data"
+    frame = cv2.imread(str(data / "clevis_glimpsed_past_its_wrist.labels.png"), cv2.IMREAD_UNCHANGED)
+    truth = cv2.imread(str(data / "clevis_glimpsed_past_its_wrist.instances.png"), cv2.IMREAD_UNCHANGED)
+    n_shaft, shaft_pieces, stats, _ = cv2.connectedComponentsWithStats((frame == Part.SHAFT).astype(np.uint8),
+                                                                       connectivity=8)
+    assert n_shaft - 1 == 2 and stats[1:, cv2.CC_STAT_AREA].min() < 100, "a big shaft piece and a sliver"
+    split = split_instruments(frame)
+    assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
+    sliver = shaft_pieces == 1 + int(np.argmin(stats[1:, cv2.CC_STAT_AREA]))
+    far = int(np.bincount(truth[sliver]).argmax())
+    holder = {}
+    for inst in split.instances:
+        ids = np.unique(truth[inst.labels == Part.GRIPPER])
+        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
+        holder[int(ids[0])] = inst
+    assert set(holder) == {1, 2}
+    assert holder[far].mask[(frame == Part.WRIST) & (truth == far)].all(), "the far instrument's wrist is whole"
+    assert holder[far].mask[sliver].all(), "and the sliver goes with it"

@@ -801,8 +801,15 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
                 pieces[b].part in (Part.WRIST, Part.GRIPPER) and pieces[b].part != p.part for b in touching(p.index)):
             continue  # a wrist and a gripper that meet, lying on a shaft: a far instrument's end, not a sliver
         scale = max(thickness[b] for b in larger)
-        if p.area < config.min_piece_area * scale * scale:
-            fragment_of[p.index] = max(larger, key=larger.get)
+        host = max(larger, key=larger.get)
+        # A thin shaft sliver inside the picture, touching only a wrist or gripper that meets a shaft ten times its
+        # size, is the clevis glimpsed past that wrist: a shaft seen whole is about as thick as its wrist. (Where
+        # the wrist's other shaft piece is not much larger, the two are one shaft seen on both sides of its wrist.)
+        glimpse = p.part == Part.SHAFT and thickness[p.index] < scale / 3 and p.area < scale * scale and all(
+            pieces[b].part != Part.SHAFT for b in touching(p.index)) and not _piece_on_border(p, labels.shape) and any(
+            pieces[b].part == Part.SHAFT and pieces[b].area >= 10 * p.area for b in touching(host))
+        if glimpse or p.area < config.min_piece_area * scale * scale:
+            fragment_of[p.index] = host
     # A fragment of a fragment follows the piece its chain ends at.
     for i in list(fragment_of):
         j, seen = fragment_of[i], {i}

@@ -108,6 +108,12 @@ def test_two_separate_drawn_instruments_get_their_own_tips_and_stable_ids():
     assert [i.entry.tolist() for i in again.instances] == [i.instance.entry.tolist() for i in results]
 
 
+def _rendered_frame(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A rendered frame kept in `tests/data/`: its part labels and the renderer's instance ids."""
+    data = Path(__file__).parent / "data"
+    return tuple(cv2.imread(str(data / f"{name}.{kind}.png"), cv2.IMREAD_UNCHANGED) for kind in ("labels", "instances"))
+
+
 def _assert_split_into(frame, truths, case):
     split, results = detect_instances(frame, far_end_detector)
     assert split.case == case and len(results) == len(truths)
@@ -279,9 +285,7 @@ def test_a_far_instrument_against_a_near_shaft_is_an_instrument_of_its_own(name)
     the near shaft's side, far from the free end where the near wrist sits: not a second wrist of the near one.
     In the second the far wrist and gripper are small beside a 170-px shaft: not slivers of it, and not a speck
     (measured against their own wrist's width). Each made the frame one instrument before."""
-    data = Path(__file__).parent / "data"
-    frame = cv2.imread(str(data / f"{name}.labels.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(data / f"{name}.instances.png"), cv2.IMREAD_UNCHANGED)
+    frame, truth = _rendered_frame(name)
     split = split_instruments(frame)
     assert split.case == FRAME_OVERLAPPING and len(split.instances) == 2
     for inst in split.instances:
@@ -312,9 +316,7 @@ def test_a_wrist_cut_in_two_by_its_own_shaft_is_not_a_second_instrument():
     middle and leaves a wrist piece on either side, one of them with no gripper; its shaft and the far
     instrument's touch at the border. The gripperless piece had fitted a shaft line of its own and cut the near
     shaft into a third, `no_gripper` instrument."""
-    data = Path(__file__).parent / "data"
-    frame = cv2.imread(str(data / "own_shaft_over_its_wrist.labels.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(data / "own_shaft_over_its_wrist.instances.png"), cv2.IMREAD_UNCHANGED)
+    frame, truth = _rendered_frame("own_shaft_over_its_wrist")
     near_wrist = (frame == Part.WRIST) & (truth == 1)
     assert cv2.connectedComponents(near_wrist.astype(np.uint8), connectivity=8)[0] - 1 == 2
     split = split_instruments(frame)
@@ -405,9 +407,7 @@ def test_two_shafts_run_together_in_a_v_are_cut_where_they_enter_the_image():
     bench_downstream): the far instrument's shaft enters at the top and runs behind the near one's, which enters at
     the right, so the two shafts form one piece that meets the border twice; the far instrument's jaws show below
     the near shaft, touching nothing but it. The splitter had answered one instrument holding both grippers."""
-    data = Path(__file__).parent / "data"
-    frame = cv2.imread(str(data / "two_shafts_in_a_v.labels.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(data / "two_shafts_in_a_v.instances.png"), cv2.IMREAD_UNCHANGED)
+    frame, truth = _rendered_frame("two_shafts_in_a_v")
     assert cv2.connectedComponents((frame == Part.SHAFT).astype(np.uint8), connectivity=8)[0] - 1 == 1
     split = split_instruments(frame)
     assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
@@ -427,9 +427,7 @@ def test_a_wrist_cut_in_two_by_its_own_gripper_on_a_shared_shaft_takes_one_shaft
     7, frame 52 of bench_downstream): the far instrument's shaft runs into the near one's, and the far instrument's
     gripper lies across its own wrist, cutting it into two pieces. Each piece had fitted a shaft line of its own,
     so the shared shaft was cut into three strips and the frame answered three instruments."""
-    data = Path(__file__).parent / "data"
-    frame = cv2.imread(str(data / "wrist_cut_by_its_gripper_on_a_shared_shaft.labels.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(data / "wrist_cut_by_its_gripper_on_a_shared_shaft.instances.png"), cv2.IMREAD_UNCHANGED)
+    frame, truth = _rendered_frame("wrist_cut_by_its_gripper_on_a_shared_shaft")
     assert cv2.connectedComponents((frame == Part.SHAFT).astype(np.uint8), connectivity=8)[0] - 1 == 1
     far_wrist = ((frame == Part.WRIST) & (truth == 2)).astype(np.uint8)
     assert cv2.connectedComponents(far_wrist, connectivity=8)[0] - 1 >= 2
@@ -446,9 +444,7 @@ def test_a_clevis_glimpsed_past_its_wrist_is_not_a_shaft_of_its_own():
     a thin sliver of shaft label shows past the far instrument's wrist, inside the picture, touching only a piece of
     that wrist. It had been taken for a shaft with the wrist piece at its end, so the far instrument's gripper met
     two instruments' wrists and the frame answered three instruments, two of them inseparable."""
-    data = Path(__file__).parent / "data"
-    frame = cv2.imread(str(data / "clevis_glimpsed_past_its_wrist.labels.png"), cv2.IMREAD_UNCHANGED)
-    truth = cv2.imread(str(data / "clevis_glimpsed_past_its_wrist.instances.png"), cv2.IMREAD_UNCHANGED)
+    frame, truth = _rendered_frame("clevis_glimpsed_past_its_wrist")
     n_shaft, shaft_pieces, stats, _ = cv2.connectedComponentsWithStats((frame == Part.SHAFT).astype(np.uint8),
                                                                        connectivity=8)
     assert n_shaft - 1 == 2 and stats[1:, cv2.CC_STAT_AREA].min() < 100, "a big shaft piece and a sliver"

@@ -693,17 +693,16 @@ def _wrist_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> lis
     return [ws for _, ws in families]
 
 
-def _riding_wrists(wrists: list[_Piece], pieces: list[_Piece], touching, fg: np.ndarray, w: float
+def _riding_wrists(wrists: list[_Piece], families: list[list[_Piece]], fg: np.ndarray, w: float
                    ) -> dict[int, _Piece]:
     """Wrist pieces that take no shaft line of their own, since fitted from a piece of a wrist, the line would cut
     the instrument's own shaft into a second instrument. Returns ``{piece index: the wrist piece it follows}``:
-    - in a family of :func:`_wrist_families` (one wrist that its gripper cuts in two), every piece but the largest
-      follows the largest;
+    - in one of ``families``, the wrists' :func:`_wrist_families` (one wrist that its gripper cuts in two), every
+      piece but the largest follows the largest;
     - a piece that touches no gripper and lies within half an instrument width of one that does, with no
       background between them (one wrist that its own shaft, nearer the camera, cuts in two), follows that one's
       family."""
-    host_of = {q.index: max(family, key=lambda p: p.area)
-               for family in _wrist_families(wrists, pieces, touching) for q in family}
+    host_of = {q.index: max(family, key=lambda p: p.area) for family in families for q in family}
     riders = {i: host for i, host in host_of.items() if host.index != i}
     with_gripper = [p for p in wrists if p.index in host_of]
     if not with_gripper:
@@ -940,11 +939,12 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         # Two wrist pieces on one shaft are one wrist broken by something lying over it when instrument fills the
         # gap between them; with background between them they are two instruments whose shafts run together
         # (crossing shafts share the shaft label, so they form one piece): try to cut it into straight strips.
-        if len(ws) < 2 or len(_wrist_families(ws, pieces, touching)) < 2:
+        families = _wrist_families(ws, pieces, touching) if len(ws) >= 2 else []
+        if len(families) < 2:
             # One instrument's wrist, broken by its own gripper or clevis lying over it: nothing to cut.
             continue
         shaft_pieces = [p for p in pieces if p.part == Part.SHAFT and p.owner == g]
-        riders = _riding_wrists(ws, pieces, touching, fg, w)
+        riders = _riding_wrists(ws, families, fg, w)
         strips = _split_shaft_by_wrists(shaft_pieces, [p for p in ws if p.index not in riders], contacts,
                                         labels.shape, config)
         if strips is None:

@@ -460,3 +460,15 @@ def test_a_clevis_glimpsed_past_its_wrist_is_not_a_shaft_of_its_own():
     assert set(holder) == {1, 2}
     assert holder[far].mask[(frame == Part.WRIST) & (truth == far)].all(), "the far instrument's wrist is whole"
     assert holder[far].mask[sliver].all(), "and the sliver goes with it"
+
+
+def test_a_gripper_across_its_own_wrist_is_not_shared_out_as_two_instruments_jaws():
+    """A simulated one-instrument mask (`tests/data/gripper_across_its_own_wrist.labels.png`, sim9915 mask 959): the
+    gripper lies across its own wrist and cuts it in two, and each wrist piece goes with a shaft piece of its own. To
+    the labels this is two instruments whose jaws touch, so the splitter must not share the gripper out between two
+    answered instruments: that would put two wrong answers where it now admits it cannot tell (sharing it out along
+    each jaw was tried and dropped, `docs/bench-downstream.md`, session 19)."""
+    frame = cv2.imread(str(Path(__file__).parent / "data" / "gripper_across_its_own_wrist.labels.png"),
+                       cv2.IMREAD_UNCHANGED)
+    split = split_instruments(frame)
+    assert sum(inst.case == OK and (inst.labels == Part.GRIPPER).any() for inst in split.instances) <= 1

@@ -110,6 +110,9 @@ def export_onnx(detector: TipDetector, path: str | Path) -> Path:
     model = _OnnxPipeline(detector).eval().to(memory_format=torch.contiguous_format)
     dummy = torch.zeros(1, 3, h, w)
     dummy[:, 2, h // 2 - 8: h // 2 + 8, w // 2 - 4: w // 2 + 4] = 1.0
+    # The TorchScript exporter (dynamo=False), deprecated since torch 2.9 but working in the pinned 2.14.1. The
+    # torch.export one exports this pipeline too (outputs within 2e-5 px of PyTorch's, checked in session 19), but
+    # only at opset 18, and it names nodes node_conv2d_N where float_convolutions reads module paths.
     with atomic_path(path) as tmp, torch.inference_mode():
         torch.onnx.export(model, (dummy,), str(tmp), input_names=["parts"],
                           output_names=["tips", "confidence", "coarse"],

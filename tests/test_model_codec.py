@@ -38,7 +38,9 @@ def test_single_peak_decodes_within_a_hundredth_of_a_pixel(codec, point):
     # Gaussian is not cut by the map's edge (3 sigma = 4.5 cells = 18 input pixels).
     if not (20 < point[0] < 140 and 20 < point[1] < 108):
         return
-    soft, heat = codec.soft_argmax(torch.from_numpy(np.log(heatmap)))
+    with np.errstate(divide="ignore"):  # cells the truncated Gaussian leaves at 0 are -inf logits: weight 0
+        logits = np.log(heatmap)
+    soft, heat = codec.soft_argmax(torch.from_numpy(logits))
     assert np.abs(soft.numpy() - np.array(point)).max() < 0.01
     assert np.abs(heat.numpy() - heatmap).max() < 0.02
 

@@ -108,10 +108,14 @@ def test_two_separate_drawn_instruments_get_their_own_tips_and_stable_ids():
     assert [i.entry.tolist() for i in again.instances] == [i.instance.entry.tolist() for i in results]
 
 
+def _kept_image(name: str, kind: str = "labels") -> np.ndarray:
+    """An image kept in `tests/data/` as `NAME.KIND.png`, as stored (part labels, or a renderer's instance ids)."""
+    return cv2.imread(str(Path(__file__).parent / "data" / f"{name}.{kind}.png"), cv2.IMREAD_UNCHANGED)
+
+
 def _rendered_frame(name: str) -> tuple[np.ndarray, np.ndarray]:
     """A rendered frame kept in `tests/data/`: its part labels and the renderer's instance ids."""
-    data = Path(__file__).parent / "data"
-    return tuple(cv2.imread(str(data / f"{name}.{kind}.png"), cv2.IMREAD_UNCHANGED) for kind in ("labels", "instances"))
+    return _kept_image(name, "labels"), _kept_image(name, "instances")
 
 
 def _assert_split_into(frame, truths, case):
@@ -303,7 +307,7 @@ def test_one_instrument_whose_wrist_cuts_its_shaft_in_two_at_the_border(name):
     shaft where it enters, so the shaft shows as two pieces that both meet the wrist. In the first the wrist carries
     one gripper piece (it was split into an `ok` and a `no_gripper` instrument), in the second, seen end-on, its two
     jaws are separate pieces but the wrist reaches the border itself (it was split into two `ok` ones)."""
-    frame = cv2.imread(str(Path(__file__).parent / "data" / f"{name}.labels.png"), cv2.IMREAD_UNCHANGED)
+    frame = _kept_image(name)
     split = split_instruments(frame)
     assert split.case == FRAME_SINGLE and len(split.instances) == 1 and split.instances[0].case == OK
     assert (split.instances[0].labels > 0).sum() >= (frame > 0).sum() - split.dropped_px
@@ -468,7 +472,6 @@ def test_a_gripper_across_its_own_wrist_is_not_shared_out_as_two_instruments_jaw
     the labels this is two instruments whose jaws touch, so the splitter must not share the gripper out between two
     answered instruments: that would put two wrong answers where it now admits it cannot tell (sharing it out along
     each jaw was tried and dropped, `docs/bench-downstream.md`, session 19)."""
-    frame = cv2.imread(str(Path(__file__).parent / "data" / "gripper_across_its_own_wrist.labels.png"),
-                       cv2.IMREAD_UNCHANGED)
+    frame = _kept_image("gripper_across_its_own_wrist")
     split = split_instruments(frame)
     assert sum(inst.case == OK and (inst.labels == Part.GRIPPER).any() for inst in split.instances) <= 1

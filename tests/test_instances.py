@@ -118,6 +118,13 @@ def _rendered_frame(name: str) -> tuple[np.ndarray, np.ndarray]:
     return _kept_image(name, "labels"), _kept_image(name, "instances")
 
 
+def _rendered_gripper_id(inst, truth: np.ndarray) -> int:
+    """The one rendered instrument whose gripper an instance holds (asserted: a gripper of two is a wrong split)."""
+    ids = np.unique(truth[inst.labels == Part.GRIPPER])
+    assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
+    return int(ids[0])
+
+
 def _assert_split_into(frame, truths, case):
     split, results = detect_instances(frame, far_end_detector)
     assert split.case == case and len(results) == len(truths)
@@ -326,9 +333,7 @@ def test_a_wrist_cut_in_two_by_its_own_shaft_is_not_a_second_instrument():
     split = split_instruments(frame)
     assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
     for inst in split.instances:
-        ids = np.unique(truth[inst.labels == Part.GRIPPER])
-        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
-        if ids[0] == 1:
+        if _rendered_gripper_id(inst, truth) == 1:
             assert inst.mask[near_wrist].all(), "both pieces of the near wrist stay with its gripper"
 
 
@@ -416,12 +421,11 @@ def test_two_shafts_run_together_in_a_v_are_cut_where_they_enter_the_image():
     split = split_instruments(frame)
     assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
     for inst in split.instances:
-        ids = np.unique(truth[inst.labels == Part.GRIPPER])
-        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
-        own_shaft = (frame == Part.SHAFT) & (truth == ids[0])
+        own = _rendered_gripper_id(inst, truth)
+        own_shaft = (frame == Part.SHAFT) & (truth == own)
         assert inst.mask[own_shaft].mean() > 0.9, "each instance holds its own instrument's shaft"
         entry = tuple(np.round(inst.entry).astype(int))
-        assert truth[entry[1], entry[0]] == ids[0], "each shaft enters where its instrument does"
+        assert truth[entry[1], entry[0]] == own, "each shaft enters where its instrument does"
     # Tracking keeps such a merge whole and shares it out by the instruments it already follows.
     assert len(split_instruments(frame, SplitConfig(cut_v_shafts=False)).instances) == 1
 
@@ -438,9 +442,8 @@ def test_a_wrist_cut_in_two_by_its_own_gripper_on_a_shared_shaft_takes_one_shaft
     split = split_instruments(frame)
     assert len(split.instances) == 2 and all(inst.case == OK for inst in split.instances)
     for inst in split.instances:
-        ids = np.unique(truth[inst.labels == Part.GRIPPER])
-        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
-        assert inst.mask[(frame == Part.WRIST) & (truth == ids[0])].all(), "and all of that instrument's wrist"
+        own = _rendered_gripper_id(inst, truth)
+        assert inst.mask[(frame == Part.WRIST) & (truth == own)].all(), "and all of that instrument's wrist"
 
 
 def test_a_clevis_glimpsed_past_its_wrist_is_not_a_shaft_of_its_own():
@@ -458,9 +461,7 @@ def test_a_clevis_glimpsed_past_its_wrist_is_not_a_shaft_of_its_own():
     far = int(np.bincount(truth[sliver]).argmax())
     holder = {}
     for inst in split.instances:
-        ids = np.unique(truth[inst.labels == Part.GRIPPER])
-        assert len(ids) == 1, "each instance holds one rendered instrument's gripper"
-        holder[int(ids[0])] = inst
+        holder[_rendered_gripper_id(inst, truth)] = inst
     assert set(holder) == {1, 2}
     assert holder[far].mask[(frame == Part.WRIST) & (truth == far)].all(), "the far instrument's wrist is whole"
     assert holder[far].mask[sliver].all(), "and the sliver goes with it"

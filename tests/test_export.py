@@ -314,3 +314,51 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_in_the_python_api(monkeypatch):
         detector.precision = "bf16"
         detector.precision = "32"
     assert detector.precision == "32"
+
+
+def test_a_device_the_machine_lacks_is_a_one_line_error_and_the_detector_stays_where_it_was(trained, masks):
+    detector = TipDetector.from_checkpoint(trained[2])
+    before = detector.predict(masks[0]).tips
+    assert detector.to("cpu") is detector and detector.device == torch.device("cpu")
+    lacking = ["tpu", "cuda:99"] + ([] if torch.cuda.is_available() else ["cuda"])
+    for device in lacking:
+        with pytest.raises(InputError, match=f"device '{device}'"):
+            detector.to(device)
+        assert detector.device == torch.device("cpu")
+        assert np.array_equal(detector.predict(masks[0]).tips, before)
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="no CUDA GPU"):
+            TipDetector.from_checkpoint(trained[2], device="cuda")
+        bad = _cli("predict", str(sorted((trained[1] / "masks").glob("*.png"))[0]), "--checkpoint", str(trained[2]),
+                   "--out", str(trained[0] / "gpu"), "--no-progress", "--device", "cuda")
+        assert bad.returncode == 2 and "--device 'cuda'" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+        assert not (trained[0] / "gpu").exists()  # refused before anything was written
+
+
+def test_the_onnx_runtimes_refuse_a_gpu(trained, monkeypatch):
+    """onnxruntime runs the exported files on the CPU (the package asks for its CPU provider only). The rule is
+    checked here as a machine with a GPU would meet it: the device check made to report one."""
+    from tooltipnet import hardware
+    from tooltipnet.models.detector import check_runtime_device
+
+    assert check_runtime_device("onnx-int8", "cpu") == torch.device("cpu")
+    monkeypatch.setattr(hardware, "check_device", lambda device, name="device": torch.device("cuda", 0))
+    assert check_runtime_device("torch", "cuda") == torch.device("cuda", 0)
+    with pytest.raises(InputError, match="--device 'cuda': --runtime onnx runs its ONNX file on the CPU"):
+        check_runtime_device("onnx", "cuda", "--runtime", "--device")
+    with pytest.raises(InputError, match="runtime onnx-int8 runs its ONNX file on the CPU"):
+        TipDetector.pretrained(runtime="onnx-int8", device="cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_the_bundled_model_on_a_gpu_agrees_with_the_cpu():
+    from tooltipnet.io.masks import read_mask
+
+    files = sorted((ASSET_DIR.parent / "samples" / "flawed" / "masks").glob("*.png"))[:8]
+    labels = [read_mask(f) for f in files]
+    cpu = TipDetector.pretrained().predict_batch(labels, batch_size=4)
+    gpu = TipDetector.pretrained(device="cuda").predict_batch(labels, batch_size=4)
+    assert [a.status for a in cpu] == [b.status for b in gpu]
+    # cuDNN convolves in TF32 by default, so the two differ by more than rounding, but not by a tip's width
+    shift = np.linalg.norm(np.array([a.tips for a in cpu]) - np.array([b.tips for b in gpu]), axis=-1)
+    assert np.median(shift) < 0.05 and shift.max() < 0.5, shift

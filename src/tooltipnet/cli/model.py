@@ -50,13 +50,15 @@ def register(app: typer.Typer) -> None:
         runtime: str = typer.Option("torch", "--runtime", help="torch, onnx or onnx-int8 (onnxruntime on the "
                                     "model.onnx / model.int8.onnx beside the weights; the bundled model ships "
                                     "the int8 one)."),
+        device: str = typer.Option("cpu", "--device", help="Where the torch runtime runs the network: cpu, "
+                                   "cuda, cuda:N or mps."),
     ) -> None:
         """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a
         calibrated confidence per tip when the model carries a calibration (the bundled one does)."""
         from tooltipnet.models.predict import predict_files
 
         summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
-                                progress, min_confidence, precision, runtime)
+                                progress, min_confidence, precision, runtime, device)
         typer.echo(summary)
 
     @app.command()

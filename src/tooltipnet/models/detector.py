@@ -57,6 +57,20 @@ def check_runtime(runtime: str, name: str = "runtime") -> str:
     return runtime
 
 
+def check_runtime_device(runtime: str, device: str | torch.device, runtime_name: str = "runtime",
+                         device_name: str = "device") -> torch.device:
+    """The ``torch.device`` for ``device`` (:func:`tooltipnet.hardware.check_device`) if ``runtime`` can run there,
+    else a one-line :class:`InputError`: onnxruntime runs the ONNX files on the CPU."""
+    from tooltipnet.hardware import check_device
+
+    onnx_file = RUNTIMES[check_runtime(runtime, runtime_name)]
+    chosen = check_device(device, device_name)
+    if onnx_file is not None and chosen.type != "cpu":
+        raise InputError(f"{device_name} {str(device)!r}: {runtime_name} {runtime} runs its ONNX file on the CPU; "
+                         f"use {runtime_name} torch on a GPU")
+    return chosen
+
+
 def check_labels(labels: np.ndarray, where: str = "mask") -> np.ndarray:
     """A part label map ``(H, W)`` as uint8, or an :class:`InputError` saying what kind of thing it is instead."""
     a = np.asarray(labels)
@@ -102,12 +116,15 @@ def _several_instruments_message(names: Sequence[str], total: int) -> str:
 
 
 class TipDetector:
-    """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads)."""
+    """A trained ToolTipNet ready for inference (eval mode, ``threads`` CPU threads, on the CPU unless moved to a
+    GPU with :meth:`to`)."""
 
     def __init__(self, net: ToolTipNet, meta: dict | None = None, threads: int | None = 2, fuse: bool = True,
                  calibration: TipCalibration | None = None, min_frame_confidence: float | None = None,
                  precision: str = "32"):
         self.net = net.eval()
+        #: Where :meth:`run` runs the network (:meth:`to`); the mask's frame is built on the CPU either way.
+        self.device = torch.device("cpu")
         self.precision = precision  # checked by the property below
         self.threads = threads
         self.runtime = "torch"
@@ -154,12 +171,22 @@ class TipDetector:
     @precision.setter
     def precision(self, value: str) -> None:
         self._precision = check_precision(value)
-        if value == "bf16":
+        if value == "bf16" and self.device.type == "cpu":
             from tooltipnet.hardware import slow_bf16_warning
 
             slow = slow_bf16_warning("TipDetector.precision 'bf16'")
             if slow:
                 warnings.warn(slow, RuntimeWarning, stacklevel=2)
+
+    def to(self, device: str | torch.device) -> "TipDetector":
+        """Run the network on ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``) from now on; returns the
+        detector, as ``torch.nn.Module.to`` does. The gripper frame is still cut from the mask on the CPU and the
+        answers come back as numpy arrays. A device this machine lacks is an :class:`InputError`, and the model
+        stays where it was; so is a GPU for a detector that runs its ONNX file (onnxruntime runs it on the CPU)."""
+        chosen = check_runtime_device(self.runtime, device)
+        self.net = self.net.to(chosen)
+        self.device = chosen
+        return self
 
     def use_onnx(self, path: str | Path, runtime: str = "onnx") -> "TipDetector":
         """Run the network in onnxruntime from ``path``, an ONNX pipeline exported from these same weights
@@ -170,6 +197,7 @@ class TipDetector:
         from tooltipnet.models.weights import weights_fingerprint
 
         path = Path(path)
+        check_runtime_device(runtime, self.device)
         model = OnnxTipModel(path, threads=self.threads or 2)
         ours, theirs = weights_fingerprint(self.original_net), onnx_fingerprint(path)
         if theirs != ours:
@@ -201,14 +229,16 @@ class TipDetector:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, threads: int | None = 2, fuse: bool = True,
-                        calibrated: bool = True, runtime: str = "torch") -> "TipDetector":
+                        calibrated: bool = True, runtime: str = "torch",
+                        device: str | torch.device = "cpu") -> "TipDetector":
         """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
         ``.json`` beside it, or a Lightning ``.ckpt`` of a training run. A confidence calibration beside the
         weights (``<name>.calibration.json``) is applied unless ``calibrated=False``. ``runtime`` ``"onnx"`` or
         ``"onnx-int8"`` runs the ONNX pipeline exported beside the weights (``model.onnx`` / ``model.int8.onnx``;
-        the bundled model ships the int8 one) in onnxruntime."""
-        check_runtime(runtime)
-        detector = cls._load(Path(path), threads, fuse)
+        the bundled model ships the int8 one) in onnxruntime, on the CPU. ``device``: where the torch runtime runs
+        the network (:meth:`to`)."""
+        chosen = check_runtime_device(runtime, device)  # before the weights load
+        detector = cls._load(Path(path), threads, fuse).to(chosen)
         calib = calibration_path(path)
         if calibrated and calib.is_file():
             detector.calibration = TipCalibration.load(calib)
@@ -253,14 +283,16 @@ class TipDetector:
     load = from_checkpoint
 
     @classmethod
-    def pretrained(cls, threads: int | None = 2, calibrated: bool = True, runtime: str = "torch") -> "TipDetector":
+    def pretrained(cls, threads: int | None = 2, calibrated: bool = True, runtime: str = "torch",
+                   device: str | torch.device = "cpu") -> "TipDetector":
         """The CPU-preset weights bundled with the package (``tooltipnet/assets/model/``); ``runtime="onnx-int8"``
-        runs their shipped int8 ONNX pipeline in onnxruntime (about twice as fast, docs/benchmarks.md)."""
+        runs their shipped int8 ONNX pipeline in onnxruntime (about twice as fast, docs/benchmarks.md);
+        ``device="cuda"`` runs them on a GPU (:meth:`to`)."""
         weights = ASSET_DIR / WEIGHTS_NAME
         if not weights.is_file():
             raise TooltipnetError(f"no bundled model weights in {ASSET_DIR} (this build ships none yet); train one "
                                   f"with 'tooltipnet train --config configs/cpu.yaml' and pass --checkpoint")
-        return cls.from_checkpoint(weights, threads, calibrated=calibrated, runtime=runtime)
+        return cls.from_checkpoint(weights, threads, calibrated=calibrated, runtime=runtime, device=device)
 
     # -- inference ------------------------------------------------------------------------------------------------
     def parts_tensor(self, labels: np.ndarray) -> torch.Tensor:
@@ -289,14 +321,16 @@ class TipDetector:
         if self._onnx is not None:
             out = self._onnx(parts.numpy())
             return {k: np.asarray(out[k], dtype=np.float64) for k in ("tips", "coarse", "confidence")}
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        parts = parts.to(self.device, non_blocking=True)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             out = self.net(parts.contiguous(memory_format=torch.channels_last))
         conf = out["confidence"]
         if "refine_heatmaps" in out:
             refine_peak = out["refine_heatmaps"].flatten(2).amax(-1).clamp(0, 1)
             conf = torch.sqrt(conf * refine_peak)
-        return {"tips": out["tips"].double().numpy(), "coarse": out["coarse"].double().numpy(),
-                "confidence": conf.double().numpy()}
+        # To the CPU before float64: MPS has no float64.
+        return {"tips": out["tips"].cpu().double().numpy(), "coarse": out["coarse"].cpu().double().numpy(),
+                "confidence": conf.cpu().double().numpy()}
 
     def __call__(self, labels: np.ndarray) -> TipPrediction:
         """The detector as the commands and evaluations call it (a mask -> :class:`TipPrediction`): :meth:`predict`

@@ -108,7 +108,7 @@ def export_onnx(detector: TipDetector, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     w, h = detector.config.frame_size
     model = _OnnxPipeline(detector).eval().to(memory_format=torch.contiguous_format)
-    dummy = torch.zeros(1, 3, h, w)
+    dummy = torch.zeros(1, 3, h, w, device=detector.device)  # a detector moved to a GPU exports from there
     dummy[:, 2, h // 2 - 8: h // 2 + 8, w // 2 - 4: w // 2 + 4] = 1.0
     # The TorchScript exporter (dynamo=False), deprecated since torch 2.9 but working in the pinned 2.14.1. The
     # torch.export one exports this pipeline too (outputs within 2e-5 px of PyTorch's, checked in session 19), but

@@ -57,19 +57,20 @@ def draw_instances_overlay(labels: np.ndarray, results: Sequence) -> np.ndarray:
 def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str | Path | None = None,
                   overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
                   threads: int = 2, progress: bool = True, min_confidence: float | None = None,
-                  precision: str = "32", runtime: str = "torch") -> str:
+                  precision: str = "32", runtime: str = "torch", device: str = "cpu") -> str:
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
     (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
     CPUs with bf16 units (``TipDetector.precision``) and slower elsewhere (a warning says so). ``runtime``:
-    ``torch``, or ``onnx`` / ``onnx-int8`` for the exported pipeline beside the weights in onnxruntime. Returns a
-    one-line summary."""
+    ``torch``, or ``onnx`` / ``onnx-int8`` for the exported pipeline beside the weights in onnxruntime. ``device``:
+    where the torch runtime runs the network (``cpu``, ``cuda``, ``cuda:N``, ``mps``). Returns a one-line
+    summary."""
     from tooltipnet.hardware import slow_bf16_warning
-    from tooltipnet.models.detector import check_precision, check_runtime
+    from tooltipnet.models.detector import check_precision, check_runtime_device
 
     check_precision(precision, "--precision")  # before the model loads
-    check_runtime(runtime, "--runtime")
-    slow = slow_bf16_warning("--precision bf16") if precision == "bf16" else None
+    on_cpu = check_runtime_device(runtime, device, "--runtime", "--device").type == "cpu"
+    slow = slow_bf16_warning("--precision bf16") if precision == "bf16" and on_cpu else None
     if slow:
         print(f"warning: {slow}", file=sys.stderr)
     if runtime != "torch" and precision != "32":
@@ -81,8 +82,8 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     from tooltipnet.models.detector import TipDetector
 
     files = collect_mask_files(inputs)
-    detector = (TipDetector.pretrained(threads, runtime=runtime) if checkpoint is None
-                else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime))
+    detector = (TipDetector.pretrained(threads, runtime=runtime, device=device) if checkpoint is None
+                else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device))
     if min_confidence is not None:
         if detector.calibration is None:
             raise InputError("--min-confidence needs a calibrated model (no <name>.calibration.json beside the "

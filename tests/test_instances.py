@@ -74,6 +74,33 @@ def test_specks_are_dropped_not_counted_as_instruments():
     assert len(split.instances) == 1 and split.dropped_px == 16 + 9 + 72
 
 
+def test_salt_noise_makes_no_instrument_and_costs_no_time():
+    """Scattered single labelled pixels (a segmentation network's noise) are dropped before the pieces are
+    paired. Each one was a piece of its own in the pairwise shaft search (1 % of salt on this frame took 7.2 s
+    against 0.04 s now, on the 2-core AMD EPYC of session 20), and a lone gripper pixel passed for an instrument
+    (three and six extra instruments at 0.2 % and 1 %)."""
+    import time
+
+    inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_angle=0.4, shaft_width=36)
+    clean = split_instruments(inst.labels)
+    rng = np.random.default_rng(3)
+    for share in (0.002, 0.01):
+        noisy = inst.labels.copy()
+        salt = rng.random(noisy.shape) < share
+        noisy[salt] = rng.integers(0, len(Part), int(salt.sum()))
+        start = time.perf_counter()
+        split = split_instruments(noisy)
+        assert time.perf_counter() - start < 2.0
+        assert [i.case for i in split.instances] == [OK] and split.case == FRAME_SINGLE
+        overlap = (split.instances[0].mask & clean.instances[0].mask).sum() / clean.instances[0].mask.sum()
+        assert overlap > 0.98 and split.dropped_px > 0
+    # Two pixels touching nothing are noise. A detached blob of three is left to the rules that follow: in clean
+    # renders a detached wrist of 3 px can be all the wrist that shows.
+    labels = inst.labels.copy()
+    labels[20, 280:282] = Part.GRIPPER
+    assert len(split_instruments(labels).instances) == 1 and split_instruments(labels).dropped_px == 2
+
+
 def test_several_instruments_are_told_from_one_whose_gripper_falls_apart(rendered_pair):
     left = drawn_instrument(SIZE, pivot=(110, 150), shaft_angle=-0.3, shaft_width=30, opening=0.5)
     right = drawn_instrument(SIZE, pivot=(220, 110), shaft_angle=np.pi + 0.4, shaft_width=30, opening=0.8)

@@ -6,7 +6,8 @@ is a shaft (one or more collinear shaft pieces: a shaft crossed by another instr
 line; two shafts that run together into one piece from two places on the border are cut apart along the lines by
 which they enter), the wrist piece that meets the shaft's free end, and the gripper pieces that meet that wrist.
 Pieces that join nothing with a shaft form instruments of their own when they are large enough (a shaft hidden or
-out of view), otherwise they are specks and are dropped.
+out of view), otherwise they are specks and are dropped. Blobs of one or two pixels that touch nothing (salt noise)
+are dropped before any of this.
 
 Each instrument gets a *case*, a status word of :mod:`tooltipnet.prediction`:
 
@@ -73,6 +74,10 @@ class SplitConfig:
     orphan_reach: float = 0.75  # a gripper meeting no wrist joins the nearest instrument within this * w
     shared_contact_share: float = 0.3  # a piece touching two instruments this evenly is shared by both
     max_pieces: int = 64  # more large pieces than this is not a mask of instruments: one inseparable answer
+    # A blob of this many labelled pixels or fewer that touches no other is noise, dropped before anything else
+    # (in pixels, not w**2: in clean simulated masks a detached wrist of 3 px can be all the wrist that shows).
+    noise_px: int = 2
+    min_instance_px: int = 16  # a group of fewer labelled pixels is a speck wherever it lies (no tips to show)
     # Cut two shafts that run together in a V along the lines by which they enter the image. A tracker that knows
     # the instruments from earlier frames shares such a merge out better than the cut guesses it
     # (downstream.tracking, which turns this off: docs/bench-downstream.md, session 17).
@@ -752,6 +757,19 @@ def _checked_labels(labels: np.ndarray) -> np.ndarray:
     return labels.astype(np.uint8, copy=False)
 
 
+def _without_noise(labels: np.ndarray, max_px: int) -> tuple[np.ndarray, int]:
+    """``labels`` without the blobs of at most ``max_px`` labelled pixels that touch no other blob, and how many
+    pixels went. Salt noise is such blobs: each one a piece of its own that took a turn in the pairwise shaft search
+    (1 % of salt on a drawn 320x256 frame took 7.2 s against 0.04 s without them), and a one-pixel gripper among
+    them passed for an instrument (tests/test_instances.py, salt noise)."""
+    count, blob, stats, _ = cv2.connectedComponentsWithStats((labels > 0).astype(np.uint8), connectivity=8)
+    noise = stats[1:, cv2.CC_STAT_AREA] <= max_px
+    if not noise.any():
+        return labels, 0
+    keep = np.r_[True, ~noise]  # blob 0 is the background
+    return np.where(keep[blob], labels, 0).astype(np.uint8), int(stats[1:, cv2.CC_STAT_AREA][noise].sum())
+
+
 def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> InstanceSplit:
     """Split a frame's label map ``(H, W)`` into instruments (see the module docstring). Never raises on a mask
     of valid labels (:class:`InputError` for anything else); an empty mask gives no instance."""
@@ -764,6 +782,10 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     if not fg.any():
         return InstanceSplit([], FRAME_EMPTY)
     w = max(2.0, instrument_width_px(labels))
+    labels, noise_px = _without_noise(labels, config.noise_px)
+    fg = labels > 0
+    if not fg.any():
+        return InstanceSplit([], FRAME_EMPTY, noise_px)
     pieces, piece_map = _pieces(labels)
     contacts = _contacts(piece_map)
     min_piece = config.min_piece_area * w * w
@@ -1099,7 +1121,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             or (parts == {int(Part.SHAFT)} and mask.sum() < config.lone_shaft_area * w * w))
             # At the border too, a small blob with no gripper is nothing to answer for.
         ) or (small and Part.GRIPPER not in parts)
-        if speck:
+        if speck or mask.sum() < config.min_instance_px:
             dropped += int(mask.sum())
             continue
         inst_labels = np.where(mask, labels, 0).astype(np.uint8)
@@ -1107,7 +1129,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         note = "; ".join(notes.get(g, []))
         case = INSEPARABLE if g in shared else _case_of_parts(parts)
         instances.append(Instance(0, mask, inst_labels, entry, case, note))
-    dropped += sum(p.area for p in pieces if p.owner < 0)
+    dropped += sum(p.area for p in pieces if p.owner < 0) + noise_px
 
     size = (w_img, h)
     instances.sort(key=lambda inst: _order_key(inst, size))

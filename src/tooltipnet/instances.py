@@ -203,10 +203,15 @@ def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray]:
     """Connected components (8-connected) of each part: the pieces, and a map (H, W) int32 of piece index + 1."""
     piece_map = np.zeros(labels.shape, np.int32)
     pieces: list[_Piece] = []
+    from scipy import ndimage
+
     for part in (Part.SHAFT, Part.WRIST, Part.GRIPPER):
         count, comp = cv2.connectedComponents((labels == part).astype(np.uint8), connectivity=8)
-        for k in range(1, count):
-            rows, cols = np.nonzero(comp == k)
+        # Each component searched within its box, not the whole image: a noisy mask has hundreds of components.
+        # (find_objects, since connectedComponentsWithStats took 3x as long as connectedComponents here.)
+        for k, (rows_box, cols_box) in enumerate(ndimage.find_objects(comp), start=1):
+            rows, cols = np.nonzero(comp[rows_box, cols_box] == k)
+            rows, cols = rows + rows_box.start, cols + cols_box.start
             piece = _Piece(len(pieces), int(part), rows, cols)
             pieces.append(piece)
             piece_map[rows, cols] = piece.index + 1
@@ -270,19 +275,22 @@ def _border_perimeter(points: np.ndarray, size: tuple[int, int]) -> float:
 # Splitting
 
 
-def _on_one_line(big: _Piece, small: _Piece, fg: np.ndarray, w: float, config: SplitConfig) -> bool:
+def _on_one_line(big: _Piece, small: _Piece, fg: np.ndarray, w: float, config: SplitConfig,
+                 axes: dict[int, _Axis] | None = None) -> bool:
     """True where ``small`` continues ``big``'s shaft across something lying over it. A shaft enters the image
-    once, so two pieces that both reach the border are two instruments (e.g. two facing each other)."""
+    once, so two pieces that both reach the border are two instruments (e.g. two facing each other). ``axes``
+    keeps each piece's axis between calls: the search tries every pair of shaft pieces."""
     if _piece_on_border(big, fg.shape) and _piece_on_border(small, fg.shape):
         return False
-    a = _axis(big.points)
+    axes = {} if axes is None else axes
+    a = axes.get(big.index) or axes.setdefault(big.index, _axis(big.points))
     pts = small.points
     rel = pts - a.centre
     normal = np.array([-a.direction[1], a.direction[0]])
     offset = np.abs(rel @ normal)
     if np.percentile(offset, 90) > a.half_width + config.shaft_line_tolerance * w:
         return False
-    b = _axis(pts)
+    b = axes.get(small.index) or axes.setdefault(small.index, _axis(pts))
     if b.elongation > 2.0 and small.area > (0.8 * w) ** 2:
         cos = abs(float(a.direction @ b.direction))
         if cos < np.cos(np.radians(config.shaft_angle_tolerance_deg)):
@@ -297,14 +305,12 @@ def _on_one_line(big: _Piece, small: _Piece, fg: np.ndarray, w: float, config: S
         return False
     samples = np.linspace(gap[0], gap[1], max(3, int(gap[1] - gap[0]) + 1))
     offsets = np.linspace(-0.5, 0.5, 5) * a.half_width
-    filled = []
-    for s in samples:
-        for o in offsets:
-            x, y = a.centre + a.direction * s + normal * o
-            r, c = int(round(y)), int(round(x))
-            if 0 <= r < fg.shape[0] and 0 <= c < fg.shape[1]:
-                filled.append(bool(fg[r, c]))
-    return bool(filled) and float(np.mean(filled)) >= config.gap_filled_share
+    # Five lines along the gap; rint rounds half to even, as round() does.
+    xy = a.centre + a.direction * samples[:, None, None] + normal * offsets[None, :, None]
+    cols, rows = np.rint(xy[..., 0]).astype(np.int64).ravel(), np.rint(xy[..., 1]).astype(np.int64).ravel()
+    inside = (rows >= 0) & (rows < fg.shape[0]) & (cols >= 0) & (cols < fg.shape[1])
+    filled = fg[rows[inside], cols[inside]]
+    return bool(filled.size) and float(np.mean(filled)) >= config.gap_filled_share
 
 
 @dataclass
@@ -757,17 +763,18 @@ def _checked_labels(labels: np.ndarray) -> np.ndarray:
     return labels.astype(np.uint8, copy=False)
 
 
-def _without_noise(labels: np.ndarray, max_px: int) -> tuple[np.ndarray, int]:
-    """``labels`` without the blobs of at most ``max_px`` labelled pixels that touch no other blob, and how many
-    pixels went. Salt noise is such blobs: each one a piece of its own that took a turn in the pairwise shaft search
+def _without_noise(labels: np.ndarray, max_px: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """``labels`` without the blobs of at most ``max_px`` labelled pixels that touch no other blob, how many
+    pixels went, and the map (H, W) int32 of the 8-connected blobs (those that stay keep their numbers). Salt noise is such blobs: each one a piece of its own that took a turn in the pairwise shaft search
     (1 % of salt on a drawn 320x256 frame took 7.2 s against 0.04 s without them), and a one-pixel gripper among
     them passed for an instrument (tests/test_instances.py, salt noise)."""
-    count, blob, stats, _ = cv2.connectedComponentsWithStats((labels > 0).astype(np.uint8), connectivity=8)
-    noise = stats[1:, cv2.CC_STAT_AREA] <= max_px
+    count, blob = cv2.connectedComponents((labels > 0).astype(np.uint8), connectivity=8)
+    area = np.bincount(blob.ravel(), minlength=count)[1:]
+    noise = area <= max_px
     if not noise.any():
-        return labels, 0
+        return labels, 0, blob
     keep = np.r_[True, ~noise]  # blob 0 is the background
-    return np.where(keep[blob], labels, 0).astype(np.uint8), int(stats[1:, cv2.CC_STAT_AREA][noise].sum())
+    return np.where(keep[blob], labels, 0).astype(np.uint8), int(area[noise].sum()), blob
 
 
 def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> InstanceSplit:
@@ -782,7 +789,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     if not fg.any():
         return InstanceSplit([], FRAME_EMPTY)
     w = max(2.0, instrument_width_px(labels))
-    labels, noise_px = _without_noise(labels, config.noise_px)
+    labels, noise_px, blob = _without_noise(labels, config.noise_px)
     fg = labels > 0
     if not fg.any():
         return InstanceSplit([], FRAME_EMPTY, noise_px)
@@ -807,7 +814,6 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     # Only a piece whose label has a much larger piece in the same blob can be a sliver: the one wrist of an
     # instrument seen end-on beside a shaft ten times its width is not one.
     thickness = {p.index: _thickness(p, labels.shape) for p in pieces}
-    _, blob = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
     blob_of = {p.index: int(blob[p.rows[0], p.cols[0]]) for p in pieces}
     largest_of_label: dict[tuple[int, int], int] = {}
     for p in pieces:
@@ -844,9 +850,10 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     # Shafts: collinear shaft pieces joined across what lies over them.
     shafts = sorted([p for p in big if p.part == Part.SHAFT], key=lambda p: -p.area)
     uf = _UnionFind(len(pieces))
+    shaft_axes: dict[int, _Axis] = {}
     for i, a in enumerate(shafts):
         for b in shafts[i + 1:]:
-            if uf.find(a.index) != uf.find(b.index) and _on_one_line(a, b, fg, w, config):
+            if uf.find(a.index) != uf.find(b.index) and _on_one_line(a, b, fg, w, config, shaft_axes):
                 uf.union(b.index, a.index)
     groups: dict[int, list[_Piece]] = {}
     for p in shafts:

@@ -335,7 +335,7 @@ def test_a_device_the_machine_lacks_is_a_one_line_error_and_the_detector_stays_w
         assert not (trained[0] / "gpu").exists()  # refused before anything was written
 
 
-def test_the_onnx_runtimes_refuse_a_gpu(trained, monkeypatch):
+def test_the_onnx_runtimes_refuse_a_gpu(monkeypatch):
     """onnxruntime runs the exported files on the CPU (the package asks for its CPU provider only). The rule is
     checked here as a machine with a GPU would meet it: the device check made to report one."""
     from tooltipnet import hardware

@@ -76,9 +76,9 @@ def test_specks_are_dropped_not_counted_as_instruments():
 
 def test_salt_noise_makes_no_instrument_and_costs_no_time():
     """Scattered single labelled pixels (a segmentation network's noise) are dropped before the pieces are
-    paired. Each one was a piece of its own in the pairwise shaft search (1 % of salt on this frame took 7.2 s
-    against 0.04 s now, on the 2-core AMD EPYC of session 20), and a lone gripper pixel passed for an instrument
-    (three and six extra instruments at 0.2 % and 1 %)."""
+    paired. Each one was a piece of its own in the pairwise shaft search (1 % of salt on this frame took 6-8 s
+    against 0.01 s now, on the 2-core AMD EPYC of session 20), and a lone gripper pixel passed for an instrument
+    (two and six extra instruments at 0.2 % and 1 %)."""
     import time
 
     inst = drawn_instrument(SIZE, pivot=(170, 120), shaft_angle=0.4, shaft_width=36)

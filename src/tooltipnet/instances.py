@@ -201,10 +201,10 @@ def _axis(points: np.ndarray) -> _Axis:
 
 def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray]:
     """Connected components (8-connected) of each part: the pieces, and a map (H, W) int32 of piece index + 1."""
-    piece_map = np.zeros(labels.shape, np.int32)
-    pieces: list[_Piece] = []
     from scipy import ndimage
 
+    piece_map = np.zeros(labels.shape, np.int32)
+    pieces: list[_Piece] = []
     for part in (Part.SHAFT, Part.WRIST, Part.GRIPPER):
         count, comp = cv2.connectedComponents((labels == part).astype(np.uint8), connectivity=8)
         # Each component searched within its box, not the whole image: a noisy mask has hundreds of components.
@@ -765,9 +765,10 @@ def _checked_labels(labels: np.ndarray) -> np.ndarray:
 
 def _without_noise(labels: np.ndarray, max_px: int) -> tuple[np.ndarray, int, np.ndarray]:
     """``labels`` without the blobs of at most ``max_px`` labelled pixels that touch no other blob, how many
-    pixels went, and the map (H, W) int32 of the 8-connected blobs (those that stay keep their numbers). Salt noise is such blobs: each one a piece of its own that took a turn in the pairwise shaft search
-    (1 % of salt on a drawn 320x256 frame took 7.2 s against 0.04 s without them), and a one-pixel gripper among
-    them passed for an instrument (tests/test_instances.py, salt noise)."""
+    pixels went, and the map (H, W) int32 of the 8-connected blobs (those that stay keep their numbers). Salt
+    noise is such blobs. Each one was a piece of its own in the pairwise shaft search (1 % of salt on a drawn
+    320x256 frame took 6-8 s, against 0.01 s now), and a one-pixel gripper among them passed for an instrument
+    (tests/test_instances.py, salt noise; docs/bench-realistic.md, "Salt noise")."""
     count, blob = cv2.connectedComponents((labels > 0).astype(np.uint8), connectivity=8)
     area = np.bincount(blob.ravel(), minlength=count)[1:]
     noise = area <= max_px

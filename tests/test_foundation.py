@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tooltipnet.coords import flip_points_horizontal, inside_image, resize_points
+from tooltipnet.coords import distance_to_zero, flip_points_horizontal, inside_image, resize_points
 from tooltipnet.eval.metrics import frame_rmse, pck, summarize
 from tooltipnet.io.atomic import atomic_path
 from tooltipnet.io.coco import AnnotatedImage, TipInstance, read_coco, write_coco
@@ -35,6 +35,21 @@ def test_flip_matches_array_flip():
 
 def test_inside_image_counts_edges():
     assert inside_image(np.array([[-0.5, 0], [9.5, 4.5], [9.51, 0]]), (10, 5)).tolist() == [True, True, False]
+
+
+def test_distance_to_zero_is_exact_and_the_same_on_every_call():
+    """Against SciPy's exact transform in float64, to the float32 rounding of the root of a whole number; and
+    byte for byte the same from copies of the mask at other places in memory."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        mask = ndimage.binary_opening(rng.random((97, 131)) < 0.8, iterations=2)
+        exact = ndimage.distance_transform_edt(mask).astype(np.float32)
+        ours = distance_to_zero(mask)
+        assert ours.dtype == np.float32 and np.array_equal(ours, exact)
+        shifted = [distance_to_zero(np.ascontiguousarray(np.pad(mask, ((0, 0), (k, 0)))[:, k:])) for k in range(1, 9)]
+        assert all(np.array_equal(ours, other) for other in shifted)
 
 
 def test_rmse_best_pairing_and_identity():

@@ -10,6 +10,7 @@ All arrays of points have their coordinates in the last axis: ``(..., 2)``.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
@@ -64,3 +65,18 @@ def ray_exit_distance(start: np.ndarray, direction: np.ndarray, size: tuple[int,
             if t > 0:
                 best = min(best, t)
     return float(best)
+
+
+def distance_to_zero(mask: np.ndarray) -> np.ndarray:
+    """Euclidean distance ``(H, W)`` float32 from each pixel's centre to the centre of the nearest zero pixel of
+    ``mask`` (0 on the zero pixels; the image's edge is no boundary), the same on every call.
+
+    Such distances are square roots of whole numbers, and masks hold exact ties between them. OpenCV's exact
+    transform (``DIST_MASK_PRECISE``) rounds its float32 result differently from call to call (one wrist piece of
+    a simulated mask measured 18.973665 and 18.973667 px, exactly three times a sliver's 6.324555), so a tie fell
+    either way and the instrument splitter answered one mask two ways in one process. Rounding the square to the
+    whole number it must be makes the answer the same every time.
+    """
+    d = cv2.distanceTransform(np.asarray(mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d = d.astype(np.float64)
+    return np.sqrt(np.rint(d * d)).astype(np.float32)

@@ -34,7 +34,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from tooltipnet.coords import inside_image, ray_exit_distance
+from tooltipnet.coords import distance_to_zero, inside_image, ray_exit_distance
 from tooltipnet.errors import InputError
 from tooltipnet.labels import Part
 from tooltipnet.prediction import (
@@ -388,7 +388,7 @@ def _ridge_half_width(shape: tuple[int, int], pieces: list[_Piece]) -> float:
     region = np.zeros(shape, np.uint8)
     for p in pieces:
         region[p.rows, p.cols] = 1
-    dist = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    dist = distance_to_zero(np.pad(region, 1))[1:-1, 1:-1]
     ridge = (dist > 1.0) & (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8)))
     return float(np.median(dist[ridge])) if ridge.any() else float(dist.max())
 
@@ -685,7 +685,7 @@ def _thickness(piece: _Piece, shape: tuple[int, int]) -> float:
     c0, c1 = int(piece.cols.min()), int(piece.cols.max()) + 1
     crop = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
     crop[piece.rows - r0 + 1, piece.cols - c0 + 1] = 1
-    return 2.0 * float(cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).max())
+    return 2.0 * float(distance_to_zero(crop).max())
 
 
 def _wrist_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> list[list[_Piece]]:

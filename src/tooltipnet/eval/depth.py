@@ -13,10 +13,9 @@ close-up. The image border is not a boundary: an instrument cut by it goes on pa
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
-from tooltipnet.coords import pixel_index
+from tooltipnet.coords import distance_to_zero, pixel_index
 from tooltipnet.labels import Part
 from tooltipnet.models.gripper_frame import gripper_extent
 
@@ -37,7 +36,7 @@ def _distance_to_zero(binary: np.ndarray) -> np.ndarray:
     """Euclidean distance from each pixel centre to the nearest zero pixel's centre, the border padded with ones
     (so it is no boundary)."""
     padded = np.pad(binary.astype(np.uint8), 1, constant_values=1)
-    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return distance_to_zero(padded)[1:-1, 1:-1]
 
 
 def tip_depths(labels: np.ndarray, tips: np.ndarray) -> np.ndarray:

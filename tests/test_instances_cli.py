@@ -4,6 +4,7 @@ in test_flaws, test_instances and test_calibration)."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,6 +16,8 @@ from tooltipnet.sim.multi import compose_instruments, drawn_instrument
 
 runner = CliRunner()
 SIZE = (320, 256)
+ROOT = Path(__file__).resolve().parents[1]
+BUNDLED = ROOT / "src" / "tooltipnet" / "assets" / "model"
 
 
 def _two_instrument_png(path):
@@ -221,3 +224,22 @@ def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
         detector.predict(single)
         detector.predict_batch([single, pair])
     np.testing.assert_array_equal(warned_answer.tips, unchecked.tips)  # the check warns; it changes no answer
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_commands_that_run_the_model_refuse_a_device_the_machine_lacks_in_one_line(tmp_path):
+    mask = tmp_path / "two.png"
+    _two_instrument_png(mask)
+    sample = ROOT / "src" / "tooltipnet" / "assets" / "samples" / "clean"
+    for args in (["instruments", str(mask), "--device", "cuda"],
+                 ["track", str(mask), "--out-dir", str(tmp_path / "track"), "--device", "cuda"],
+                 ["evaluate", "-d", str(sample), "--split", "all", "--checkpoint", str(BUNDLED), "--out",
+                  str(tmp_path / "eval"), "--device", "cuda"]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args[0], result.output)
+        lines = result.output.strip().splitlines()
+        assert lines[-1].startswith("error:") and "'cuda'" in lines[-1] and "no CUDA GPU" in lines[-1], args[0]
+        assert "Traceback" not in result.output
+    result = runner.invoke(app, ["instruments", str(mask), "--method", "svd", "--device", "cuda"])
+    assert result.exit_code == 2 and "only --method model" in result.output
+    assert not (tmp_path / "track").exists() and not (tmp_path / "eval").exists()

@@ -186,6 +186,7 @@ def track_cmd(
                                          "PSM1/PSM3, COCO with track_id, or CSV): score each true instrument's "
                                          "following track; writes track_scores.json. Its frames meet the masks by the "
                                          "last number in their names, as the masks are ordered."),
+    device: str = typer.Option("cpu", "--device", help="Where ToolTipNet's network runs: cpu, cuda, cuda:N or mps."),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -225,7 +226,7 @@ def track_cmd(
         from tooltipnet.io.keypoints import read_instrument_tracks
 
         true_tracks = read_instrument_tracks(truth)  # before any detection: a bad file costs nothing
-    detector = load_detector(method, checkpoint)
+    detector = load_detector(method, checkpoint, device=device)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     with warnings.catch_warnings(record=True) as caught:

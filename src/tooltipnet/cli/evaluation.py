@@ -31,7 +31,7 @@ def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, 
     return truths
 
 
-def _methods(method, checkpoint, predictions, dataset_names):
+def _methods(method, checkpoint, predictions, dataset_names, device="cpu"):
     from tooltipnet.errors import InputError
     from tooltipnet.eval.report import builtin_methods, parse_named, tooltipnet_method
 
@@ -44,7 +44,7 @@ def _methods(method, checkpoint, predictions, dataset_names):
     for name, path in parse_named(checkpoint, "--checkpoint").items():
         if name in methods:
             raise InputError(f"--checkpoint: the method name {name!r} is already taken")
-        methods[name] = tooltipnet_method(path)
+        methods[name] = tooltipnet_method(path, device)
     for spec in predictions:
         target, sep, path = spec.rpartition("=")
         if not sep:
@@ -93,6 +93,8 @@ def register(app: typer.Typer) -> None:
         identity: bool = typer.Option(True, help="Whether the true tips of --truth are ordered by jaw."),
         limit: Optional[int] = typer.Option(None, min=1, help="Evaluate only the first N frames of each dataset."),
         progress: bool = typer.Option(True, help="Show a progress bar."),
+        device: str = typer.Option("cpu", "--device", help="Where the networks of --checkpoint run: cpu, cuda, "
+                                   "cuda:N or mps."),
     ) -> None:
         """Evaluate tip detectors against ground truth: Table-1 Markdown, JSON, PCK plot, worst-frame overlays."""
         from tooltipnet.eval.report import evaluate as run_evaluation
@@ -103,7 +105,7 @@ def register(app: typer.Typer) -> None:
             if t.excluded_tips_outside:
                 typer.echo(f"{name}: left out {t.excluded_tips_outside} frame(s) with a true tip outside the image",
                            err=True)
-        methods = _methods(method, checkpoint, predictions, set(truths))
+        methods = _methods(method, checkpoint, predictions, set(truths), device)
         report, truths = run_evaluation(methods, truths, threshold_px=threshold, strict=strict, progress=progress,
                                         instrument=instrument)
         paths = report.write(out, truths, worst, misses)

@@ -67,6 +67,7 @@ def instruments(
                                          ".csv): score each true instrument against the one matched to it."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Folder for one picture per mask: each "
                                            "instrument outlined with its id, its tips marked."),
+    device: str = typer.Option("cpu", "--device", help="Where ToolTipNet's network runs: cpu, cuda, cuda:N or mps."),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
@@ -105,7 +106,7 @@ def instruments(
         overlay.mkdir(parents=True, exist_ok=True)
     from tooltipnet.downstream.tracking import load_detector
 
-    detector = load_detector(method, checkpoint)  # the bundled weights where no checkpoint is given
+    detector = load_detector(method, checkpoint, device=device)  # the bundled weights where no checkpoint is given
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     for path in masks:

@@ -58,11 +58,16 @@ ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
 # --------------------------------------------------------------------------------------------- detectors
 
 
-def load_detector(method: str = "model", checkpoint: str | Path | None = None, calibrated: bool = True) -> Detector:
+def load_detector(method: str = "model", checkpoint: str | Path | None = None, calibrated: bool = True,
+                  device: str = "cpu") -> Detector:
     """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights;
-    ``calibrated=False``: its raw confidence, which a calibration is fitted to), ``"svd"`` (the principal-axis
+    ``calibrated=False``: its raw confidence, which a calibration is fitted to; ``device``: where its network runs,
+    ``TipDetector.to``), ``"svd"`` (the principal-axis
     baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction). Imported only when asked
     for, so tracking works without torch."""
+    if method != "model" and device != "cpu":
+        raise InputError(f"--device {device}: only --method model (ToolTipNet) runs on a device; {method} runs on "
+                         "the CPU")
     if method == "svd":
         from tooltipnet.baseline.svd import detect_tips_svd
 
@@ -73,10 +78,11 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
         except ImportError as exc:
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
         if checkpoint is None:
-            return TipDetector.pretrained(calibrated=calibrated)  # the bundled weights; an error where none ship
+            # the bundled weights; an error where none ship
+            return TipDetector.pretrained(calibrated=calibrated, device=device)
         if not Path(checkpoint).exists():
             raise InputError(f"{checkpoint}: no such checkpoint")
-        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated)
+        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated, device=device)
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib

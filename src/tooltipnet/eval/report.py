@@ -62,8 +62,9 @@ def builtin_methods() -> dict[str, Method]:
     return {"svd": detect_tips_svd}
 
 
-def tooltipnet_method(checkpoint: str | Path) -> Method:
-    """ToolTipNet from a checkpoint, as a method (imported lazily: torch is heavy and optional here)."""
+def tooltipnet_method(checkpoint: str | Path, device: str = "cpu") -> Method:
+    """ToolTipNet from a checkpoint, as a method (imported lazily: torch is heavy and optional here), its network
+    on ``device`` (``TipDetector.to``)."""
     path = Path(checkpoint)
     if not path.exists():
         raise InputError(f"--checkpoint {path}: no such file")
@@ -71,7 +72,7 @@ def tooltipnet_method(checkpoint: str | Path) -> Method:
         from tooltipnet.models.detector import TipDetector
     except ImportError as exc:
         raise InputError(f"--checkpoint {path}: the ToolTipNet detector cannot be loaded ({exc})") from None
-    return TipDetector.from_checkpoint(path)
+    return TipDetector.from_checkpoint(path, device=device)
 
 
 # ---------------------------------------------------------------------------------------------------- results

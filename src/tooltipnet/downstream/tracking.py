@@ -62,9 +62,8 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
                   device: str = "cpu") -> Detector:
     """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights;
     ``calibrated=False``: its raw confidence, which a calibration is fitted to; ``device``: where its network runs,
-    ``TipDetector.to``), ``"svd"`` (the principal-axis
-    baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction). Imported only when asked
-    for, so tracking works without torch."""
+    ``TipDetector.to``), ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable
+    mask -> TipPrediction). Imported only when asked for, so tracking works without torch."""
     if method != "model" and device != "cpu":
         raise InputError(f"--device {device}: only --method model (ToolTipNet) runs on a device; {method} runs on "
                          "the CPU")

@@ -275,22 +275,28 @@ def _border_perimeter(points: np.ndarray, size: tuple[int, int]) -> float:
 # Splitting
 
 
+def _piece_axis(piece: _Piece, axes: dict[int, _Axis]) -> _Axis:
+    """``piece``'s axis, fitted once and kept in ``axes`` (by piece index)."""
+    if piece.index not in axes:
+        axes[piece.index] = _axis(piece.points)
+    return axes[piece.index]
+
+
 def _on_one_line(big: _Piece, small: _Piece, fg: np.ndarray, w: float, config: SplitConfig,
-                 axes: dict[int, _Axis] | None = None) -> bool:
+                 axes: dict[int, _Axis]) -> bool:
     """True where ``small`` continues ``big``'s shaft across something lying over it. A shaft enters the image
     once, so two pieces that both reach the border are two instruments (e.g. two facing each other). ``axes``
     keeps each piece's axis between calls: the search tries every pair of shaft pieces."""
     if _piece_on_border(big, fg.shape) and _piece_on_border(small, fg.shape):
         return False
-    axes = {} if axes is None else axes
-    a = axes.get(big.index) or axes.setdefault(big.index, _axis(big.points))
+    a = _piece_axis(big, axes)
     pts = small.points
     rel = pts - a.centre
     normal = np.array([-a.direction[1], a.direction[0]])
     offset = np.abs(rel @ normal)
     if np.percentile(offset, 90) > a.half_width + config.shaft_line_tolerance * w:
         return False
-    b = axes.get(small.index) or axes.setdefault(small.index, _axis(pts))
+    b = _piece_axis(small, axes)
     if b.elongation > 2.0 and small.area > (0.8 * w) ** 2:
         cos = abs(float(a.direction @ b.direction))
         if cos < np.cos(np.radians(config.shaft_angle_tolerance_deg)):
@@ -763,13 +769,13 @@ def _checked_labels(labels: np.ndarray) -> np.ndarray:
     return labels.astype(np.uint8, copy=False)
 
 
-def _without_noise(labels: np.ndarray, max_px: int) -> tuple[np.ndarray, int, np.ndarray]:
-    """``labels`` without the blobs of at most ``max_px`` labelled pixels that touch no other blob, how many
+def _without_noise(labels: np.ndarray, fg: np.ndarray, max_px: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """``labels`` (``fg``: its labelled pixels) without the blobs of at most ``max_px`` labelled pixels that touch no other blob, how many
     pixels went, and the map (H, W) int32 of the 8-connected blobs (those that stay keep their numbers). Salt
     noise is such blobs. Each one was a piece of its own in the pairwise shaft search (1 % of salt on a drawn
     320x256 frame took 6-8 s, against 0.01 s now), and a one-pixel gripper among them passed for an instrument
     (tests/test_instances.py, salt noise; docs/bench-realistic.md, "Salt noise")."""
-    count, blob = cv2.connectedComponents((labels > 0).astype(np.uint8), connectivity=8)
+    count, blob = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
     area = np.bincount(blob.ravel(), minlength=count)[1:]
     noise = area <= max_px
     if not noise.any():
@@ -790,10 +796,11 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
     if not fg.any():
         return InstanceSplit([], FRAME_EMPTY)
     w = max(2.0, instrument_width_px(labels))
-    labels, noise_px, blob = _without_noise(labels, config.noise_px)
-    fg = labels > 0
-    if not fg.any():
-        return InstanceSplit([], FRAME_EMPTY, noise_px)
+    labels, noise_px, blob = _without_noise(labels, fg, config.noise_px)
+    if noise_px:
+        fg = labels > 0
+        if not fg.any():
+            return InstanceSplit([], FRAME_EMPTY, noise_px)
     pieces, piece_map = _pieces(labels)
     contacts = _contacts(piece_map)
     min_piece = config.min_piece_area * w * w

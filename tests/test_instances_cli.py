@@ -228,13 +228,23 @@ def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the refusal on a machine without CUDA")
 def test_commands_that_run_the_model_refuse_a_device_the_machine_lacks_in_one_line(tmp_path):
+    from tooltipnet.downstream.calibration import write_stereo_calibration
+    from tooltipnet.sim.sequences import default_camera
+    from tooltipnet.sim.stereo import endoscope_rig
+
     mask = tmp_path / "two.png"
     _two_instrument_png(mask)
     sample = ROOT / "src" / "tooltipnet" / "assets" / "samples" / "clean"
+    stereo = tmp_path / "StereoCalibrationDVRK.ini"
+    write_stereo_calibration(stereo, endoscope_rig(camera=default_camera(*SIZE, 400)).calibration())
     for args in (["instruments", str(mask), "--device", "cuda"],
                  ["track", str(mask), "--out-dir", str(tmp_path / "track"), "--device", "cuda"],
                  ["evaluate", "-d", str(sample), "--split", "all", "--checkpoint", str(BUNDLED), "--out",
-                  str(tmp_path / "eval"), "--device", "cuda"]):
+                  str(tmp_path / "eval"), "--device", "cuda"],
+                 ["calibrate-confidence", "--dataset", str(sample), "--split", "all", "--checkpoint", str(BUNDLED),
+                  "--out", str(tmp_path / "calib.json"), "--device", "cuda"],
+                 ["triangulate", str(stereo), "--left", str(mask), "--right", str(mask), "--out",
+                  str(tmp_path / "tips3d.csv"), "--device", "cuda"]):
         result = runner.invoke(app, args)
         assert result.exit_code == 2, (args[0], result.output)
         lines = result.output.strip().splitlines()
@@ -242,4 +252,8 @@ def test_commands_that_run_the_model_refuse_a_device_the_machine_lacks_in_one_li
         assert "Traceback" not in result.output
     result = runner.invoke(app, ["instruments", str(mask), "--method", "svd", "--device", "cuda"])
     assert result.exit_code == 2 and "only --method model" in result.output
+    result = runner.invoke(app, ["calibrate-confidence", "--dataset", str(sample), "--split", "all", "--out",
+                                 str(tmp_path / "calib.json"), "--device", "cuda"])
+    assert result.exit_code == 2 and "the SVD baseline is calibrated, and it runs on the CPU" in result.output
     assert not (tmp_path / "track").exists() and not (tmp_path / "eval").exists()
+    assert not (tmp_path / "calib.json").exists() and not (tmp_path / "tips3d.csv").exists()

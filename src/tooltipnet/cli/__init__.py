@@ -22,6 +22,12 @@ def fail(message: str) -> "typer.Exit":
     return typer.Exit(code=2)
 
 
+def device_option(what: str = "ToolTipNet's network"):
+    """The ``--device`` option of every command that runs the network, checked by
+    :func:`tooltipnet.hardware.check_device` before any weights move."""
+    return typer.Option("cpu", "--device", help=f"Where {what} runs: cpu, cuda, cuda:N or mps.")
+
+
 class _Group(TyperGroup):
     """Turns the library's user-facing errors into one line on stderr and exit code 2, for every command.
 

@@ -9,6 +9,8 @@ from typing import Optional
 
 import typer
 
+from tooltipnet.cli import device_option
+
 
 def register_cmd(
     pairs: Path = typer.Argument(..., help="CSV (source_x..z, target_x..z[, id]) or JSON of corresponding points."),
@@ -95,6 +97,7 @@ def triangulate_cmd(
     image_size: Optional[str] = typer.Option(None, help="WxH of the images the --tips were measured on, when they "
                                                         "differ from the calibration's size."),
     out: Path = typer.Option(Path("tips_3d.csv"), "--out", "-o", help="Output CSV (frame, tip, x/y/z mm, errors)."),
+    device: str = device_option("ToolTipNet's network on --left/--right masks"),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
     reprojection error of each tip."""
@@ -129,7 +132,7 @@ def triangulate_cmd(
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
                              "sorted order, so the counts must match")
-        detector = load_detector(method, checkpoint)
+        detector = load_detector(method, checkpoint, device=device)
         frames, lt, rt = [], [], []
         for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
             lm, rm = read_mask(lf, mask_encoding), read_mask(rf, mask_encoding)
@@ -186,7 +189,7 @@ def track_cmd(
                                          "PSM1/PSM3, COCO with track_id, or CSV): score each true instrument's "
                                          "following track; writes track_scores.json. Its frames meet the masks by the "
                                          "last number in their names, as the masks are ordered."),
-    device: str = typer.Option("cpu", "--device", help="Where ToolTipNet's network runs: cpu, cuda, cuda:N or mps."),
+    device: str = device_option(),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an

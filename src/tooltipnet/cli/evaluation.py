@@ -7,6 +7,8 @@ from typing import List, Optional
 
 import typer
 
+from tooltipnet.cli import device_option
+
 
 def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity, limit,
                   tips_inside=False):
@@ -93,8 +95,7 @@ def register(app: typer.Typer) -> None:
         identity: bool = typer.Option(True, help="Whether the true tips of --truth are ordered by jaw."),
         limit: Optional[int] = typer.Option(None, min=1, help="Evaluate only the first N frames of each dataset."),
         progress: bool = typer.Option(True, help="Show a progress bar."),
-        device: str = typer.Option("cpu", "--device", help="Where the networks of --checkpoint run: cpu, cuda, "
-                                   "cuda:N or mps."),
+        device: str = device_option("the network of each --checkpoint"),
     ) -> None:
         """Evaluate tip detectors against ground truth: Table-1 Markdown, JSON, PCK plot, worst-frame overlays."""
         from tooltipnet.eval.report import evaluate as run_evaluation

@@ -7,6 +7,8 @@ from typing import List, Optional
 
 import typer
 
+from tooltipnet.cli import device_option
+
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
@@ -50,8 +52,7 @@ def register(app: typer.Typer) -> None:
         runtime: str = typer.Option("torch", "--runtime", help="torch, onnx or onnx-int8 (onnxruntime on the "
                                     "model.onnx / model.int8.onnx beside the weights; the bundled model ships "
                                     "the int8 one)."),
-        device: str = typer.Option("cpu", "--device", help="Where the torch runtime runs the network: cpu, "
-                                   "cuda, cuda:N or mps."),
+        device: str = device_option("the torch runtime's network"),
     ) -> None:
         """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a
         calibrated confidence per tip when the model carries a calibration (the bundled one does)."""

@@ -8,6 +8,8 @@ from typing import List, Optional
 
 import typer
 
+from tooltipnet.cli import device_option
+
 
 def flaws_sheet(
     out: Path = typer.Option(..., "--out", help="PNG to write."),
@@ -67,7 +69,7 @@ def instruments(
                                          ".csv): score each true instrument against the one matched to it."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Folder for one picture per mask: each "
                                            "instrument outlined with its id, its tips marked."),
-    device: str = typer.Option("cpu", "--device", help="Where ToolTipNet's network runs: cpu, cuda, cuda:N or mps."),
+    device: str = device_option(),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
@@ -181,6 +183,7 @@ def calibrate(
                                    "flaws, slower). A checkpoint brings its own."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Use the first N frames only."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    device: str = device_option("the network of --checkpoint"),
 ) -> None:
     """Fit the confidence calibration (P(tip within 10 px)) on held-out masks; write it and its reliability plot."""
     # Imports of heavy modules stay inside the command so `tooltipnet --help` is fast.
@@ -204,7 +207,10 @@ def calibrate(
     from tooltipnet.downstream.tracking import load_detector
 
     # The SVD baseline where no checkpoint is given; the map is fitted to the model's raw confidence.
-    detector = load_detector("svd" if checkpoint is None else "model", checkpoint, calibrated=False)
+    if checkpoint is None and device != "cpu":
+        raise InputError(f"--device {device}: without --checkpoint the SVD baseline is calibrated, and it runs on "
+                         "the CPU")
+    detector = load_detector("svd" if checkpoint is None else "model", checkpoint, calibrated=False, device=device)
     name = f"svd+{confidence}" if checkpoint is None else f"tooltipnet:{checkpoint.name}"
     if (dataset is None) == (masks is None) or (masks is None) != (truth is None):
         raise InputError("give --dataset DIR, or --masks DIR with --truth FILE")

@@ -154,7 +154,7 @@ def test_masks_of_the_wrong_kind(trained):
 
 
 def test_bad_checkpoints(trained, tmp_path):
-    base, _, ckpt = trained
+    _, data, ckpt = trained
     export_weights(TipDetector.from_checkpoint(ckpt), tmp_path / "good")
     # truncated weights
     raw = (tmp_path / "good" / "model.safetensors").read_bytes()
@@ -178,6 +178,26 @@ def test_bad_checkpoints(trained, tmp_path):
     (tmp_path / "good" / "model.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="unknown model config key"):
         TipDetector.from_checkpoint(tmp_path / "good")
+    # no such checkpoint, and a folder without weights: one check, met the same way by the API and the commands
+    missing, empty = tmp_path / "missing.ckpt", tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match="missing.ckpt: no such checkpoint"):
+        TipDetector.from_checkpoint(missing)
+    with pytest.raises(InputError, match="empty: a folder without model.safetensors"):
+        TipDetector.from_checkpoint(empty)
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    mask = sorted((data / "masks").iterdir())[0]
+    for args in (["evaluate", "-d", str(data), "--split", "all", "--checkpoint", str(missing), "--out",
+                  str(tmp_path / "eval")],
+                 ["track", str(mask), "--checkpoint", str(missing), "--out-dir", str(tmp_path / "track")],
+                 ["predict", str(mask), "--checkpoint", str(empty), "--out", str(tmp_path / "pred")]):
+        bad = CliRunner().invoke(app, args)
+        assert bad.exit_code == 2 and bad.output.strip().splitlines()[-1].startswith("error: "), args[0]
+        assert ("no such checkpoint" if args[0] != "predict" else "a folder without") in bad.output, args[0]
+    assert not any((tmp_path / name).exists() for name in ("eval", "track", "pred"))
 
 
 def test_pretrained_says_when_no_weights_are_bundled():

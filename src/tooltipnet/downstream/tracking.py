@@ -79,8 +79,6 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
         if checkpoint is None:
             # the bundled weights; an error where none ship
             return TipDetector.pretrained(calibrated=calibrated, device=device)
-        if not Path(checkpoint).exists():
-            raise InputError(f"{checkpoint}: no such checkpoint")
         return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated, device=device)
     if ":" in method:
         # "package.module:function", a detector of the user's own

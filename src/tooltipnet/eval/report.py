@@ -66,8 +66,6 @@ def tooltipnet_method(checkpoint: str | Path, device: str = "cpu") -> Method:
     """ToolTipNet from a checkpoint, as a method (imported lazily: torch is heavy and optional here), its network
     on ``device`` (``TipDetector.to``)."""
     path = Path(checkpoint)
-    if not path.exists():
-        raise InputError(f"--checkpoint {path}: no such file")
     try:
         from tooltipnet.models.detector import TipDetector
     except ImportError as exc:

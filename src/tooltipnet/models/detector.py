@@ -255,10 +255,14 @@ class TipDetector:
 
     @classmethod
     def _load(cls, path: Path, threads: int | None, fuse: bool) -> "TipDetector":
-        if path.is_dir():
-            path = path / WEIGHTS_NAME
+        # The one existence check of a checkpoint: evaluate, track and the other commands come through here.
         if not path.exists():
             raise InputError(f"{path}: no such checkpoint")
+        if path.is_dir():
+            if not (path / WEIGHTS_NAME).is_file():
+                raise InputError(f"{path}: a folder without {WEIGHTS_NAME}; give an exported folder ('tooltipnet "
+                                 "export'), a .safetensors or a training run's .ckpt")
+            path = path / WEIGHTS_NAME
         if path.suffix == ".ckpt":
             try:
                 ckpt = torch.load(str(path), map_location="cpu", weights_only=True)

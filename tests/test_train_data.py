@@ -126,6 +126,35 @@ def test_real_folder_and_mixture(tmp_path):
     assert item["labels"].shape == (128, 128)
 
 
+def test_a_real_folder_keeps_the_frames_of_one_instrument_read_from_one_keypoint_file(tmp_path, caplog):
+    """SurgPose labels PSM1 and PSM3 in one view: a frame with both arms shows both in its mask and is left out;
+    a frame with either arm alone is one instrument, whichever arm it is; one with a tip not labelled is not used."""
+    real = tmp_path / "real"
+    (real / "masks").mkdir(parents=True)
+    from tooltipnet.training.synthetic import synthetic_instrument
+
+    rng = np.random.default_rng(2)
+    arms = {}
+    for i in range(4):
+        labels, tips = synthetic_instrument(rng, (160, 128))
+        cv2.imwrite(str(real / "masks" / f"{i:06d}.png"), labels)
+        arms[i] = tips
+    lines = ["0: {4: %s, 5: %s, 11: [1, 2], 12: [3, 4]}" % tuple(arms[0].tolist()),
+             "1: {11: %s, 12: %s}" % tuple(arms[1].tolist()),
+             "2: {4: %s, 5: %s}" % tuple(arms[2].tolist()),
+             "3: {4: %s, 5: null}" % (arms[3][0].tolist(),)]
+    (real / "keypoints.yaml").write_text("\n".join(lines) + "\n")
+    with caplog.at_level("WARNING", logger="tooltipnet.train"):
+        samples = load_samples(real)
+    assert [s.path.name for s in samples] == ["000001.png", "000002.png"]
+    np.testing.assert_allclose(samples[0].tips, arms[1])  # PSM3 alone
+    np.testing.assert_allclose(samples[1].tips, arms[2])
+    assert "1 images hold several instruments" in caplog.text
+    (real / "keypoints.yaml").write_text("0: {4: [1, 2], 5: [x, 4]}\n")  # bad content stops training, named
+    with pytest.raises(InputError, match="keypoints.yaml: frame 0"):
+        load_samples(real)
+
+
 def test_bad_folders(tmp_path):
     with pytest.raises(InputError, match="no such dataset folder"):
         load_samples(tmp_path / "nope")

@@ -221,13 +221,21 @@ def read_surgpose(path: str | Path, instrument: str = "PSM1", lenient: bool = Fa
     path = Path(path)
     if instrument not in SURGPOSE_TIP_IDS:
         raise InputError(f"unknown SurgPose instrument {instrument!r}; choose {' or '.join(SURGPOSE_TIP_IDS)}")
-    ids = SURGPOSE_TIP_IDS[instrument]
+    return _surgpose_arm(path, _read_surgpose_doc(path), instrument, lenient)
+
+
+def _read_surgpose_doc(path: Path) -> dict:
     try:
         doc = yaml.safe_load(_read_text(path))
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not a readable YAML file ({str(exc).splitlines()[0]})") from None
     if not isinstance(doc, dict):
         raise InputError(f"{path}: not a SurgPose keypoint file (expected {{frame: {{id: [x, y]}}}})")
+    return doc
+
+
+def _surgpose_arm(path: Path, doc: dict, instrument: str, lenient: bool) -> Keypoints:
+    ids = SURGPOSE_TIP_IDS[instrument]
 
     def parse(frame: str, entry):
         if not isinstance(entry, dict):
@@ -395,40 +403,86 @@ def write_keypoints_coco(path: str | Path, keypoints: Keypoints, image_size: tup
     write_coco(path, images)
 
 
-def read_instrument_tips(path: str | Path, lenient: bool = True) -> tuple[dict[str, np.ndarray], list[FrameIssue]]:
-    """The tips of every instrument labelled in each frame, for frames with several: ``{frame_key: (K, 2, 2)}``
-    and the issues met. COCO: each annotation of an image is one instrument; SurgPose: each arm (PSM1, PSM3) whose
-    two tips are labelled; CSV holds one instrument per frame. An instrument with a tip not labelled is left out
-    of its frame (its match could not be scored) and listed as an issue."""
+@dataclass
+class LabelledInstrument:
+    """One instrument labelled in one frame: ``who`` it is where the file says (a SurgPose arm, ``"track N"`` of
+    a COCO ``track_id``; None elsewhere) and its ``tips`` (2, 2), NaN where a tip is not labelled."""
+
+    frame: str
+    who: str | None
+    tips: np.ndarray
+
+
+@dataclass
+class LabelledFrames:
+    """Every frame of a keypoint file in its order, with every instrument labelled in it (:func:`read_labelled`).
+    ``sizes`` (W, H) per frame where the file states it (COCO), else None."""
+
+    frames: list[str]
+    instruments: list[LabelledInstrument]
+    sizes: list[tuple[int, int] | None]
+    issues: list[FrameIssue]
+    source: str
+
+    def by_frame(self) -> dict[str, list[LabelledInstrument]]:
+        """``{frame_key: [instruments]}``, every frame present (an empty list where none is labelled)."""
+        out: dict[str, list[LabelledInstrument]] = {frame_key(f): [] for f in self.frames}
+        for inst in self.instruments:
+            out[frame_key(inst.frame)].append(inst)
+        return out
+
+
+def read_labelled(path: str | Path, lenient: bool = True) -> LabelledFrames:
+    """A keypoint file read once, every instrument of every frame kept. COCO: each annotation of an image;
+    SurgPose: each arm (PSM1, PSM3) whose ids the frame holds; CSV: one instrument per frame. Bad content is an
+    :class:`InputError`, or with ``lenient`` a frame left out and listed in ``issues`` (an arm whose ids a
+    SurgPose frame lacks is not in view, not an issue). The readers of several instruments
+    (:func:`read_instrument_tips`, :func:`read_instrument_tracks`) and of real training folders are views of
+    it."""
     path = Path(path)
     fmt = _format_for(path, "auto")
-    per_frame: dict[str, list[np.ndarray]] = {}
-    issues: list[FrameIssue] = []
-
-    def add(frame: str, tips: np.ndarray, what: str) -> None:
-        per_frame.setdefault(frame_key(frame), [])
-        if np.isfinite(tips).all():
-            per_frame[frame_key(frame)].append(np.asarray(tips, np.float64).reshape(2, 2))
-        elif np.isfinite(tips).any():
-            issues.append(FrameIssue(str(path), frame, f"{what}: a tip is not labelled; left out"))
-
     if fmt == "coco":
-        for img in read_coco(path):
-            per_frame.setdefault(frame_key(img.file_name), [])
-            for k, inst in enumerate(img.instances):
-                add(img.file_name, inst.tips, f"instrument {k + 1}")
-    elif fmt == "surgpose":
+        images = read_coco(path)
+        return LabelledFrames([img.file_name for img in images],
+                              [LabelledInstrument(img.file_name, None if inst.track_id is None
+                                                  else f"track {inst.track_id}", np.asarray(inst.tips, np.float64))
+                               for img in images for inst in img.instances],
+                              [(img.width, img.height) for img in images], [], str(path))
+    if fmt == "surgpose":
+        doc = _read_surgpose_doc(path)
+        frames = [str(f) for f in doc]
+        order = {f: k for k, f in enumerate(frames)}
+        instruments, issues = [], []
         for arm in SURGPOSE_TIP_IDS:
-            kps = read_surgpose(path, arm, lenient=True)
+            kps = _surgpose_arm(path, doc, arm, lenient=True)
             issues += [i for i in kps.issues if "is missing" not in i.message]  # an arm not in view has no ids
-            for frame, tips in zip(kps.frames, kps.tips):
-                add(frame, tips, arm)
-    else:
-        kps = read_keypoints_csv(path, lenient)
-        issues += kps.issues
-        for frame, tips in zip(kps.frames, kps.tips):
-            add(frame, tips, "instrument")
-    return {k: np.array(v).reshape(-1, 2, 2) for k, v in per_frame.items()}, issues
+            instruments += [LabelledInstrument(f, arm, t) for f, t in zip(kps.frames, kps.tips)]
+        if issues and not lenient:
+            raise InputError(str(issues[0]))
+        instruments.sort(key=lambda inst: order[inst.frame])  # stable: PSM1 before PSM3 within a frame
+        return LabelledFrames(frames, instruments, [None] * len(frames), issues, str(path))
+    kps = read_keypoints_csv(path, lenient)
+    return LabelledFrames(kps.frames, [LabelledInstrument(f, None, t) for f, t in zip(kps.frames, kps.tips)],
+                          [None] * len(kps), list(kps.issues), str(path))
+
+
+def read_instrument_tips(path: str | Path, lenient: bool = True) -> tuple[dict[str, np.ndarray], list[FrameIssue]]:
+    """The tips of every instrument labelled in each frame, for frames with several: ``{frame_key: (K, 2, 2)}``
+    and the issues met (:func:`read_labelled`). An instrument with a tip not labelled is left out of its frame
+    (its match could not be scored) and listed as an issue."""
+    labelled = read_labelled(path, lenient)
+    issues = list(labelled.issues)
+    out = {}
+    for key, instruments in labelled.by_frame().items():
+        whole = []
+        for k, inst in enumerate(instruments):
+            if np.isfinite(inst.tips).all():
+                whole.append(inst.tips)
+            elif np.isfinite(inst.tips).any():
+                issues.append(FrameIssue(labelled.source, inst.frame,
+                                         f"{inst.who or f'instrument {k + 1}'}: a tip is not labelled; left out"))
+        out[key] = np.array(whole, np.float64).reshape(-1, 2, 2)
+    return out, issues
 
 
 def read_instrument_tracks(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
@@ -436,32 +490,21 @@ def read_instrument_tracks(path: str | Path) -> dict[str, dict[str, np.ndarray]]
     (2, 2)}}``. SurgPose: one entry per arm with a labelled tip (``PSM1``, ``PSM3``); COCO: one per ``track_id``
     (``track 1``, ...), or a single ``instrument`` where the file has no track ids and one annotation per image;
     CSV: a single ``instrument``. A tip not labelled is NaN."""
-    path = Path(path)
-    fmt = _format_for(path, "auto")
+    labelled = read_labelled(path)
+    named = [inst for inst in labelled.instruments if inst.who is not None]
     tracks: dict[str, dict[str, np.ndarray]] = {}
-    if fmt == "surgpose":
-        for arm in SURGPOSE_TIP_IDS:
-            kps = read_surgpose(path, arm, lenient=True)
-            if np.isfinite(kps.tips).any():
-                tracks[arm] = {frame_key(f): t for f, t in zip(kps.frames, kps.tips)}
-    elif fmt == "coco":
-        images = read_coco(path)
-        if any(inst.track_id is not None for img in images for inst in img.instances):
-            for img in images:
-                for inst in img.instances:
-                    if inst.track_id is None:
-                        raise InputError(f"{path}: {img.file_name} has an annotation without a track_id while "
-                                         "others have one; cannot tell which instrument it is")
-                    tracks.setdefault(f"track {inst.track_id}", {})[frame_key(img.file_name)] = inst.tips
-        else:
-            if any(len(img.instances) > 1 for img in images):
-                raise InputError(f"{path}: images with several annotations and no track_id; cannot tell which "
-                                 "instrument is which from frame to frame")
-            tracks["instrument"] = {frame_key(img.file_name): img.instances[0].tips for img in images
-                                    if img.instances}
-    else:
-        kps = read_keypoints_csv(path, lenient=True)
-        tracks["instrument"] = {frame_key(f): t for f, t in zip(kps.frames, kps.tips)}
+    if named and len(named) < len(labelled.instruments):
+        odd = next(inst for inst in labelled.instruments if inst.who is None)
+        raise InputError(f"{path}: {odd.frame} has an annotation without a track_id while others have one; "
+                         "cannot tell which instrument it is")
+    if not named:
+        if any(len(v) > 1 for v in labelled.by_frame().values()):
+            raise InputError(f"{path}: images with several annotations and no track_id; cannot tell which "
+                             "instrument is which from frame to frame")
+    for inst in labelled.instruments:
+        tracks.setdefault(inst.who or "instrument", {})[frame_key(inst.frame)] = inst.tips
+    tracks = {who: track for who, track in tracks.items()
+              if any(np.isfinite(tips).any() for tips in track.values())}
     if not tracks:
         raise InputError(f"{path}: no labelled tips")
     return dict(sorted(tracks.items(), key=lambda kv: (len(kv[0]), kv[0])))  # track 2 before track 10

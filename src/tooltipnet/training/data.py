@@ -99,7 +99,7 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
 
 
 def _real_samples(folder: Path, split: str) -> list[Sample]:
-    from tooltipnet.io.keypoints import frame_key, frame_matcher, read_instrument_tips, read_keypoints
+    from tooltipnet.io.keypoints import frame_key, frame_matcher, read_labelled
 
     candidates = [p for p in folder.iterdir() if p.suffix.lower() in KEYPOINT_SUFFIXES and p.name != "split.json"]
     named = [p for p in candidates if p.stem in ("keypoints", "tips", "annotations")]
@@ -110,30 +110,31 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
     else:
         raise InputError(f"{folder}: expected one keypoint file (keypoints.json/.csv/.yaml), found "
                          f"{len(candidates)}")
-    kps = read_keypoints(kp_path)
-    # read_keypoints keeps one instrument per frame (COCO's first annotation, SurgPose's PSM1); a frame that labels
-    # more (COCO, or SurgPose's PSM1 and PSM3 in one view) shows them all in its mask, so it cannot teach one. An
-    # instrument with one tip labelled comes back as an issue, not as tips: beside a whole one it is a second.
-    per_instrument, issues = read_instrument_tips(kp_path)
-    with_issue = {frame_key(issue.frame) for issue in issues}
-    several = {key for key, tips in per_instrument.items() if len(tips) > 1 or (len(tips) == 1 and key in with_issue)}
+    labelled = read_labelled(kp_path, lenient=False)
     mask_dir = folder / "masks" if (folder / "masks").is_dir() else folder
     mask_files = [p for p in sorted(mask_dir.iterdir()) if p.suffix.lower() in MASK_SUFFIXES]
-    match = frame_matcher([p.name for p in mask_files], kps.frames, str(mask_dir), str(kp_path), issues)
+    match = frame_matcher([p.name for p in mask_files], labelled.frames, str(mask_dir), str(kp_path),
+                          labelled.issues)
     masks = {key: p for p in mask_files if (key := match(p.name)) is not None}
     ids = _read_split(folder)
-    out = []
-    for i, name in enumerate(kps.frames):
-        key = frame_key(name)
-        if key not in masks or not np.isfinite(kps.tips[i]).all() or key in several:
+    size_of = {frame_key(f): size for f, size in zip(labelled.frames, labelled.sizes)}
+    out, several = [], 0
+    for key, instruments in labelled.by_frame().items():
+        # A frame that labels several instruments (COCO, or SurgPose's PSM1 and PSM3 in one view) shows them all
+        # in its mask, so it cannot teach one; an instrument with one tip labelled counts, as it is in view.
+        shown = [inst for inst in instruments if np.isfinite(inst.tips).any()]
+        if len(shown) > 1:
+            several += key in masks
+            continue
+        if key not in masks or not shown or not np.isfinite(shown[0].tips).all():
             continue
         if ids is not None and split in ids and key.isdigit() and int(key) not in set(ids[split]):
             continue
-        out.append(Sample(masks[key], kps.tips[i].copy(), kps.sizes[i] if kps.sizes else None, "real"))
+        out.append(Sample(masks[key], shown[0].tips.copy(), size_of[key], "real"))
     if several:
         logging.getLogger("tooltipnet.train").warning(
             "%s: %d images hold several instruments and are left out (training takes one instrument per mask)",
-            kp_path, len(several))
+            kp_path, several)
     if ids is None and split != "train":
         return []
     if not out:

@@ -170,3 +170,37 @@ def test_init_from_starts_every_weight_from_a_trained_model(tmp_path):
     other = load_config(TINY, ["model.neck_channels=8"])
     with pytest.raises(InputError, match="does not fit this model"):
         init_from_model(_module(other).net, str(tmp_path / "model"))
+
+
+def test_ddp_on_two_cpu_processes_scores_the_whole_validation_set_and_stops_together(tmp_path):
+    """``--devices 2`` runs Lightning's DDP (gloo on the CPU, as a user's GPUs would run NCCL). Each rank sees a
+    shard of the validation set; the score that picks the best checkpoint must be the whole set's, as one process
+    would find it. The time budget is measured on each rank's own clock: unless the ranks share one, they stop at
+    different steps and the run hangs. Only rank 0 talks."""
+    import csv
+
+    import lightning as L
+
+    from tooltipnet.training.data import TipDataModule
+
+    folder = write_synthetic_dataset(tmp_path / "d", 40, size=(128, 128))
+    run = tmp_path / "run"
+    # Lightning starts rank 1 by running the command line again, which "python -c" cannot give it: "-m" can.
+    p = subprocess.Popen([sys.executable, "-m", "tooltipnet", "train", "--config", TINY, "--data", str(folder),
+                          "--out", str(run), "--no-progress", "--devices", "2", "--set", "train.threads=1", "--set",
+                          "train.epochs=40", "--set", "train.time_budget_min=0.08"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out[-1500:]
+    assert "Starting with 2 processes" in out and out.count("best checkpoint:") == 1, out[-1500:]
+    assert out.count("time budget of 0.08 min reached") == 1
+    rows = [r for r in csv.DictReader((run / "logs" / "csv" / "version_0" / "metrics.csv").open()) if r["val/rmse"]]
+    last = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert last["epoch"] < 39  # the budget, not the epochs, ended it
+    module = TipNetModule.load_from_checkpoint(run / "checkpoints" / "last.ckpt", map_location="cpu")
+    cfg = load_config(run / "config.yaml")
+    single = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+                       enable_model_summary=False).validate(module, datamodule=TipDataModule(cfg, [str(folder)]),
+                                                             verbose=False)[0]
+    assert float(rows[-1]["val/rmse"]) == pytest.approx(single["val/rmse"], rel=1e-4, abs=1e-4)
+    assert float(rows[-1]["val/accuracy"]) == pytest.approx(single["val/accuracy"])

@@ -25,11 +25,12 @@ def register(app: typer.Typer) -> None:
         no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar (logs only)."),
     ) -> None:
         """Train ToolTipNet on simulated and/or real masks."""
-        from tooltipnet.training.run import train as run_training
+        from tooltipnet.training.run import main_process, train as run_training
 
         best = run_training(str(config) if config else None, [str(d) for d in data], out, set_, resume, devices,
                             num_nodes, progress=not no_progress)
-        typer.echo(f"best checkpoint: {best}")
+        if main_process():
+            typer.echo(f"best checkpoint: {best}")
 
     @app.command()
     def predict(

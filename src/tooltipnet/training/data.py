@@ -299,7 +299,8 @@ class TipDataset(Dataset):
         item = {"labels": torch.from_numpy(np.ascontiguousarray(labels)),
                 "tips": torch.from_numpy(np.asarray(tips, np.float32)),
                 "valid": torch.from_numpy(valid),
-                "px_scale": torch.tensor(px_scale, dtype=torch.float32)}
+                "px_scale": torch.tensor(px_scale, dtype=torch.float32),
+                "index": torch.tensor(index)}  # validation on several devices drops the frames a shard repeats
         if self.jaws:
             if jaws is None:
                 jaws = np.zeros_like(labels)

@@ -186,9 +186,14 @@ class TipNetModule(L.LightningModule):
         self._val_coarse: list[np.ndarray] = []
         self._val_true: list[np.ndarray] = []
         self._val_scale: list[np.ndarray] = []  # image pixels per frame pixel, so validation reads in image pixels
+        self._val_index: list[np.ndarray] = []
         self._epoch_start = time.time()
         self.train_seconds = 0.0  # wall time spent in training (kept across resumes)
         self._last_tick: float | None = None
+
+    def _distributed(self) -> bool:
+        """Whether this run trains on several devices (DDP); False outside a trainer, as in a plain loop."""
+        return self._trainer is not None and self.trainer.world_size > 1
 
     def _parts(self, labels: torch.Tensor) -> torch.Tensor:
         parts = labels_to_parts(labels)
@@ -233,7 +238,8 @@ class TipNetModule(L.LightningModule):
             raise TooltipnetError(f"training stopped: the loss became {loss.item()} at step {self.global_step} "
                                   f"(epoch {self.current_epoch}); lower train.lr or check the data")
         logs["train/loss"] = loss
-        self.log_dict(logs, prog_bar=False, on_step=True, on_epoch=True, batch_size=len(tips))
+        self.log_dict(logs, prog_bar=False, on_step=True, on_epoch=True, batch_size=len(tips),
+                      sync_dist=self._distributed())
         self.log("loss", loss, prog_bar=True, on_step=True, on_epoch=False, logger=False)
         return loss
 
@@ -241,7 +247,7 @@ class TipNetModule(L.LightningModule):
         self._epoch_start = time.time()
 
     def on_train_epoch_end(self) -> None:
-        self.log("train/epoch_seconds", time.time() - self._epoch_start)
+        self.log("train/epoch_seconds", time.time() - self._epoch_start, sync_dist=self._distributed())
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         out = self.net(self._parts(batch["labels"]))
@@ -249,19 +255,41 @@ class TipNetModule(L.LightningModule):
         self._val_coarse.append(out["coarse"].float().cpu().numpy())
         self._val_true.append(batch["tips"].float().cpu().numpy())
         self._val_scale.append(batch["px_scale"].float().cpu().numpy())
+        self._val_index.append(batch["index"].cpu().numpy())
+
+    def _validation_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Per validation frame, in image pixels: the error of the answer and of the coarse stage, and the frame's
+        index; on several devices gathered from every one, each frame once (a shard repeats frames to even out
+        the shards), so that every rank scores, and picks the best checkpoint by, the whole validation set."""
+        if not self._val_true:
+            local = (np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+        else:
+            true, scale = np.concatenate(self._val_true), np.concatenate(self._val_scale)
+            local = (frame_rmse(np.concatenate(self._val_pred), true) * scale,
+                     frame_rmse(np.concatenate(self._val_coarse), true) * scale, np.concatenate(self._val_index))
+        for kept in (self._val_pred, self._val_coarse, self._val_true, self._val_scale, self._val_index):
+            kept.clear()
+        if self._distributed():
+            import torch.distributed as dist
+
+            shards: list = [None] * dist.get_world_size()
+            dist.all_gather_object(shards, local)
+            local = tuple(np.concatenate([shard[k] for shard in shards]) for k in range(3))
+            _, first = np.unique(local[2], return_index=True)
+            local = tuple(a[first] for a in local)
+        return local if len(local[2]) else None
 
     def on_validation_epoch_end(self) -> None:
-        if not self._val_true:
+        frames = self._validation_frames()
+        if frames is None:
             return
-        true = np.concatenate(self._val_true)
-        scale = np.concatenate(self._val_scale)
-        rmse = frame_rmse(np.concatenate(self._val_pred), true) * scale
-        coarse = frame_rmse(np.concatenate(self._val_coarse), true) * scale
+        rmse, coarse, _ = frames
         s = summarize(rmse)
+        # Every rank holds the same figures; sync_dist only tells Lightning so.
+        sync = self._distributed()
         self.log_dict({"val/rmse": s.rmse_mean, "val/accuracy": s.accuracy, "val/rmse_median": s.rmse_median,
-                       "val/rmse_coarse": float(np.nanmean(coarse))}, prog_bar=False)
-        self.log("val_rmse", s.rmse_mean, prog_bar=True, logger=False)
-        self._val_pred.clear(), self._val_coarse.clear(), self._val_true.clear(), self._val_scale.clear()
+                       "val/rmse_coarse": float(np.nanmean(coarse))}, prog_bar=False, sync_dist=sync)
+        self.log("val_rmse", s.rmse_mean, prog_bar=True, logger=False, sync_dist=sync)
 
     # -- schedule: cosine over steps, or over wall time on a machine whose speed is not known in advance --------
     def progress(self) -> float:
@@ -279,6 +307,9 @@ class TipNetModule(L.LightningModule):
         if self._last_tick is not None and now - self._last_tick < 600:  # a gap that long is a kill and resume
             self.train_seconds += now - self._last_tick
         self._last_tick = now
+        if self.config.train.time_budget_min > 0 and self._distributed():
+            # Rank 0's clock for every rank: the learning rate follows it, and the ranks must stop at one step.
+            self.train_seconds = float(self.trainer.strategy.broadcast(self.train_seconds, src=0))
 
     def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
         budget = self.config.train.time_budget_min

@@ -27,6 +27,14 @@ log = logging.getLogger("tooltipnet.train")
 CHECKPOINT_EVERY_STEPS = 100
 
 
+def main_process() -> bool:
+    """Whether this process is rank 0 of a training run. With ``--devices`` or ``--num-nodes`` above 1, Lightning
+    runs the command again once per further device (``LOCAL_RANK``), ``torchrun`` and SLURM set ``RANK`` and
+    ``SLURM_PROCID``, and each node has its ``NODE_RANK``; those copies train, but only rank 0 writes the run's
+    config and log and says what it does."""
+    return all(int(os.environ.get(name) or 0) == 0 for name in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"))
+
+
 def _last_checkpoint_callback():
     import lightning as L
 
@@ -139,8 +147,11 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
     if num_nodes is not None:
         config.train.num_nodes = num_nodes
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
-    _setup_logging(out)
+    if main_process():
+        (out / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+        _setup_logging(out)
+    else:
+        log.setLevel(logging.WARNING)
     t = config.train
     torch.set_num_threads(max(int(t.threads), 1))
     os.environ.setdefault("OMP_NUM_THREADS", str(t.threads))

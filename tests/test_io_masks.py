@@ -190,3 +190,65 @@ def test_bad_instance_maps_give_one_clear_error(tmp_path):
         read_instance_map(np.full((4, 4), -1))
     with pytest.raises(InputError, match="shape"):
         read_instance_map(np.zeros((4, 4, 2), np.uint8))
+
+
+def test_one_binary_mask_per_part_merges_into_the_part_labels_every_command_reads(tmp_path):
+    """SAM 2 prompted once per part writes one 0/255 PNG per object and frame; the objects overlap at the part
+    borders. merge-parts gives each frame its part labels back: the pixels no two parts claim as they were, those
+    two claim to the gripper first; a frame without a shaft file has no shaft; then the labels feed predict."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+    from tooltipnet.demo import SAMPLES_DIR
+    from tooltipnet.io.masks import merge_part_masks
+
+    originals = [read_mask(p) for p in sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[:3]]
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    for part in ("shaft", "wrist", "gripper"):
+        (tmp_path / part).mkdir()
+    for k, lab in enumerate(originals):
+        for part in (Part.SHAFT, Part.WRIST, Part.GRIPPER):
+            if part == Part.SHAFT and k == 2:
+                continue  # no shaft file for this frame
+            own = (lab == part).astype(np.uint8)
+            if part == Part.WRIST:
+                own = cv2.dilate(own, grow)  # the wrist's mask spills 2 px over its neighbours
+            Image.fromarray(own * 255).save(tmp_path / part.name.lower() / f"frame_{k:05d}.png")
+    r = CliRunner().invoke(app, ["merge-parts", "--shaft", str(tmp_path / "shaft"), "--wrist", str(tmp_path / "wrist"),
+                                 "--gripper", str(tmp_path / "gripper"), "--out", str(tmp_path / "merged"),
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "wrote 3 masks" in r.output and "shaft in 1" in r.output
+    for k, lab in enumerate(originals):
+        merged = read_mask(tmp_path / "merged" / f"frame_{k:05d}.png")
+        spill = cv2.dilate((lab == Part.WRIST).astype(np.uint8), grow).astype(bool) & (lab != Part.WRIST)
+        expect = lab.copy()
+        if k == 2:
+            expect[expect == Part.SHAFT] = Part.BACKGROUND
+        expect[spill & (lab != Part.GRIPPER)] = Part.WRIST  # the wrist keeps what it spilled onto shaft/background
+        np.testing.assert_array_equal(merged, expect)
+        assert (merged[lab == Part.GRIPPER] == Part.GRIPPER).all()  # the gripper lost nothing to the wrist
+    same = merge_part_masks({"gripper": originals[0] == Part.GRIPPER, "wrist": originals[0] == Part.WRIST})
+    assert same.overlap_px == 0 and same.missing == (Part.SHAFT,)
+    pred = CliRunner().invoke(app, ["predict", str(tmp_path / "merged"), "--out", str(tmp_path / "pred"),
+                                    "--no-progress"])
+    assert pred.exit_code == 0 and (tmp_path / "pred" / "predictions.csv").is_file(), pred.output
+    # A frame whose part files differ in size stops the run before any mask is written, in one line.
+    Image.fromarray(np.zeros((10, 12), np.uint8)).save(tmp_path / "gripper" / "frame_00001.png")
+    bad = CliRunner().invoke(app, ["merge-parts", "--wrist", str(tmp_path / "wrist"), "--gripper",
+                                   str(tmp_path / "gripper"), "--out", str(tmp_path / "none"), "--no-progress"])
+    assert bad.exit_code == 2 and "frame frame_00001: the part masks differ in size" in bad.output
+    assert len(bad.output.strip().splitlines()) == 1 and not (tmp_path / "none").exists()
+    no_gripper = CliRunner().invoke(app, ["merge-parts", "--wrist", str(tmp_path / "wrist"), "--out",
+                                          str(tmp_path / "none")])
+    assert no_gripper.exit_code == 2 and "give --gripper" in no_gripper.output
+    with pytest.raises(InputError, match="unknown part 'jaw'"):
+        merge_part_masks({"jaw": originals[0] > 0})
+    # A JPEG of a 0/255 mask rings round its edges: read at half range, not as "any non-zero pixel".
+    from tooltipnet.io.masks import read_binary_mask
+
+    gripper = originals[0] == Part.GRIPPER
+    Image.fromarray(gripper.astype(np.uint8) * 255).save(tmp_path / "g.jpg", quality=75)
+    ringing = np.asarray(Image.open(tmp_path / "g.jpg")) != 0
+    assert (ringing != gripper).sum() > 10 * (read_binary_mask(tmp_path / "g.jpg") != gripper).sum()

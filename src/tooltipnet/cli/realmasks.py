@@ -249,8 +249,38 @@ def calibrate(
                f"(on the fitting frames; measure on other frames for an honest figure)")
 
 
+def merge_parts(
+    out: Path = typer.Option(..., "--out", help="Folder for the merged masks (one PNG per frame)."),
+    shaft: Optional[Path] = typer.Option(None, "--shaft", help="Folder (or file) of binary shaft masks."),
+    wrist: Optional[Path] = typer.Option(None, "--wrist", help="Folder (or file) of binary wrist masks."),
+    gripper: Optional[Path] = typer.Option(None, "--gripper", help="Folder (or file) of binary gripper masks."),
+    encoding: str = typer.Option("indexed", "--encoding", help="Encoding of the written masks: indexed, endovis "
+                                 "or colour."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Merge one binary mask per part (SAM 2 prompted once for the shaft, the wrist and the gripper) into one
+    part-label mask per frame, which every other command reads. Frames meet by file name; a pixel two parts claim
+    goes to the gripper, then the wrist."""
+    from tooltipnet.errors import InputError
+    from tooltipnet.io.masks import merge_part_folders
+
+    if encoding not in ("indexed", "endovis", "colour"):
+        raise InputError(f"--encoding {encoding!r}: choose indexed, endovis or colour")
+    parts = {name: where for name, where in (("shaft", shaft), ("wrist", wrist), ("gripper", gripper))
+             if where is not None}
+    if "gripper" not in parts:
+        raise InputError("give --gripper (and --wrist, --shaft where you have them): the tips are found from it")
+    summary = merge_part_folders(parts, out, encoding, progress)
+    typer.echo(f"wrote {len(summary.written)} masks to {out}; {summary.overlap_px} pixels claimed by two parts "
+               f"went to the gripper, then the wrist; {summary.without_gripper} frames without a gripper")
+    lacking = [f"{part} in {n}" for part, n in summary.without_file.items() if n]
+    if lacking:
+        typer.echo("frames without a file (that part taken as not in view): " + ", ".join(lacking))
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
+    app.command("merge-parts")(merge_parts)
     app.command("flaws-sheet")(flaws_sheet)
     app.command()(instruments)
     app.command("calibrate-confidence")(calibrate)

@@ -29,7 +29,7 @@ import yaml
 
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.io.atomic import atomic_path, write_bytes_atomic
-from tooltipnet.labels import PART_COLOURS, Part
+from tooltipnet.labels import INSTRUMENT_PARTS, PART_COLOURS, Part
 
 logger = logging.getLogger(__name__)
 
@@ -523,6 +523,160 @@ def write_instance_map(path: str | Path, instance_map: np.ndarray) -> None:
         Image.fromarray(pixels).save(tmp, format="PNG")
 
 
+# ---------------------------------------------------------------------------------------------------- one file per part
+
+#: Which part keeps a pixel that several per-part masks claim, first to last. Per-object masks (SAM 2 prompted once
+#: per part) overlap along the borders between parts. Measured, the order hardly matters (all six orders within
+#: 0.008 of accuracy on masks whose parts overlap by 4-8 px; docs/bench-realistic.md, "One mask file per part"); the
+#: gripper comes first so that its outline, which places the tips, stays whole.
+PART_PRIORITY: tuple[Part, ...] = (Part.GRIPPER, Part.WRIST, Part.SHAFT)
+
+
+@dataclass(frozen=True)
+class MergedParts:
+    """Part labels merged from one binary mask per part: ``labels`` (H, W) uint8, the pixels claimed by more than
+    one part (``overlap_px``, given to the first of ``PART_PRIORITY``) and the parts without a mask or pixel."""
+
+    labels: np.ndarray
+    overlap_px: int
+    missing: tuple[Part, ...]
+
+
+def read_binary_mask(path_or_array: str | Path | np.ndarray, source: str | None = None) -> np.ndarray:
+    """One object's mask as ``(H, W) bool``: non-zero pixels (any channel) are the object. A lossy file (JPEG)
+    counts pixels at half the dtype's range or more, so that compression noise round a 0/255 mask stays out."""
+    if isinstance(path_or_array, np.ndarray):
+        pixels, lossy, where = path_or_array, False, source or "<array>"
+    else:
+        path = Path(path_or_array)
+        pixels, lossy, where = _load_pixels(path), path.suffix.lower() in LOSSY_SUFFIXES, source or str(path)
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 3:
+        pixels = pixels[..., :3].max(axis=2) if pixels.shape[2] in (3, 4) else pixels[..., 0]
+    if pixels.ndim != 2 or min(pixels.shape) == 0:
+        raise InputError(f"{where}: mask of shape {pixels.shape} is not a (H, W) binary mask")
+    if pixels.dtype == bool:
+        return pixels
+    if pixels.dtype.kind not in "uif":
+        raise InputError(f"{where}: mask array of dtype {pixels.dtype} is not a binary mask")
+    if lossy:
+        return pixels >= (np.iinfo(pixels.dtype).max + 1) // 2 if pixels.dtype.kind in "ui" else pixels >= 0.5
+    return pixels != 0
+
+
+def merge_part_masks(parts: Mapping[Part | str, str | Path | np.ndarray | None], source: str = "<parts>",
+                     priority: Sequence[Part] = PART_PRIORITY) -> MergedParts:
+    """Part labels from one binary mask per part (``{"shaft": file or array, "wrist": ..., "gripper": ...}``;
+    None or a part left out: not in view). Every mask must have the same size; a pixel that several claim goes
+    to the first of ``priority`` (:data:`PART_PRIORITY`)."""
+    if sorted(priority) != sorted(INSTRUMENT_PARTS):
+        raise InputError(f"{source}: the priority must name shaft, wrist and gripper once each")
+    by_part: dict[Part, np.ndarray] = {}
+    for name, mask in parts.items():
+        try:
+            part = name if isinstance(name, Part) else Part[str(name).upper()]
+        except KeyError:
+            raise InputError(f"{source}: unknown part {name!r}; the parts are shaft, wrist and gripper") from None
+        if part == Part.BACKGROUND:
+            raise InputError(f"{source}: background is not a part; give shaft, wrist and gripper masks")
+        if mask is not None:
+            by_part[part] = read_binary_mask(mask, f"{source} ({part.name.lower()})" if isinstance(mask, np.ndarray)
+                                             else None)
+    if not by_part:
+        raise InputError(f"{source}: no part mask given")
+    shapes = {part: m.shape for part, m in by_part.items()}
+    if len(set(shapes.values())) > 1:
+        raise InputError(f"{source}: the part masks differ in size: "
+                         + ", ".join(f"{p.name.lower()} {s[1]}x{s[0]}" for p, s in shapes.items()))
+    shape = next(iter(shapes.values()))
+    labels = np.zeros(shape, np.uint8)
+    claims = np.zeros(shape, np.uint8)
+    for part in reversed(priority):  # the first part of the priority writes last
+        if part in by_part:
+            labels[by_part[part]] = part
+            claims += by_part[part]
+    missing = tuple(p for p in INSTRUMENT_PARTS if p not in by_part or not by_part[p].any())
+    return MergedParts(labels, int((claims > 1).sum()), missing)
+
+
+@dataclass
+class MergeSummary:
+    """What :func:`merge_part_folders` wrote: the mask files, the pixels that several parts claimed, and per part
+    the frames without a file for it (taken as that part not in view)."""
+
+    written: list[Path]
+    overlap_px: int
+    without_file: dict[str, int]
+    without_gripper: int
+
+
+def merge_part_folders(parts: Mapping[str, str | Path], out: str | Path, encoding: str | Palette = "indexed",
+                       progress: bool = False) -> MergeSummary:
+    """One folder (or file) of binary masks per part -> one part-label mask per frame in ``out`` (PNG, in
+    ``encoding``). Frames meet across the folders by file name without extension or leading zeros
+    (:func:`tooltipnet.io.keypoints.frame_key`); a frame without a file in one part's folder has that part not in
+    view. The sizes of every frame's files are checked before anything is written."""
+    from tooltipnet.io.keypoints import frame_key
+
+    unknown = [part for part in parts if part not in {p.name.lower() for p in INSTRUMENT_PARTS}]
+    if unknown:
+        raise InputError(f"unknown part {unknown[0]!r}; the parts are shaft, wrist and gripper")
+    files: dict[str, dict[str, Path]] = {}
+    names: dict[str, str] = {}
+    for part, where in parts.items():
+        for f in collect_mask_files([where]):
+            key = frame_key(f.name)
+            if part in files.setdefault(key, {}):
+                raise InputError(f"{where}: {files[key][part].name} and {f.name} are the same frame {key!r}")
+            files[key][part] = f
+            names.setdefault(key, f.stem)
+    if not files:
+        raise InputError("no part masks given")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: is a file, not a folder")
+    order = sorted(files, key=lambda k: (len(k), k))
+    for key in order:  # sizes from the file headers first: a frame whose parts differ stops the run before a write
+        sizes = {part: _pixel_size(f) for part, f in files[key].items()}
+        if len(set(sizes.values())) > 1:
+            raise InputError(f"frame {names[key]}: the part masks differ in size: "
+                             + ", ".join(f"{part} {w}x{h} ({files[key][part]})" for part, (w, h) in sizes.items()))
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    written, overlap, without_gripper = [], 0, 0
+    without = {part: 0 for part in parts}
+    for key in tqdm(order, desc="merge", unit="frame", disable=not progress):
+        given = files[key]
+        for part in parts:
+            without[part] += part not in given
+        result = merge_part_masks(dict(given), source=f"frame {names[key]}")
+        overlap += result.overlap_px
+        without_gripper += Part.GRIPPER in result.missing
+        written.append(out / f"{names[key]}.png")
+        write_mask(written[-1], result.labels, encoding)
+    return MergeSummary(written, overlap, without, without_gripper)
+
+
+def _pixel_size(path: Path) -> tuple[int, int]:
+    """(W, H) of a mask file from its header, without decoding its pixels."""
+    if path.suffix.lower() == ".npy":
+        try:
+            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path}: not a readable .npy array ({exc})") from None
+        if len(shape) < 2:
+            raise InputError(f"{path}: array of shape {shape} is not a mask")
+        return int(shape[1]), int(shape[0])
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            return img.size
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise InputError(f"{path}: not a readable image ({exc})") from None
+
+
 def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
     """Files as given, folders expanded to their mask files (sorted); an error names what is missing."""
     files: list[Path] = []
@@ -564,5 +718,6 @@ def instance_map_path(instances: str | Path, mask: str | Path) -> Path:
 __all__: Sequence[str] = (
     "MaskRead", "Palette", "INDEXED", "ENDOVIS", "COLOUR", "ENCODINGS", "parse_palette", "palette_from_mapping",
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
-    "write_instance_map", "instance_map_path", "collect_mask_files", "MASK_SUFFIXES",
+    "write_instance_map", "instance_map_path", "collect_mask_files", "MASK_SUFFIXES", "PART_PRIORITY",
+    "MergedParts", "read_binary_mask", "merge_part_masks", "MergeSummary", "merge_part_folders",
 )

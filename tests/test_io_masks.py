@@ -252,3 +252,57 @@ def test_one_binary_mask_per_part_merges_into_the_part_labels_every_command_read
     Image.fromarray(gripper.astype(np.uint8) * 255).save(tmp_path / "g.jpg", quality=75)
     ringing = np.asarray(Image.open(tmp_path / "g.jpg")) != 0
     assert (ringing != gripper).sum() > 10 * (read_binary_mask(tmp_path / "g.jpg") != gripper).sum()
+
+
+def test_sam2_object_ids_read_through_a_palette_by_every_command_and_converted_once(tmp_path):
+    """SAM 2's video demo saves one palette-mode PNG per frame whose indices are the object ids, in the order the
+    objects were prompted. Prompted gripper first, those ids read as indexed labels would swap gripper and
+    shaft, so every command that reads masks takes --palette, and convert-masks rewrites them as indexed labels."""
+    import csv
+
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+    from tooltipnet.demo import SAMPLES_DIR
+
+    sources = sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[:2]
+    originals = [read_mask(p) for p in sources]
+    ids = {Part.GRIPPER: 1, Part.WRIST: 2, Part.SHAFT: 3}
+    (tmp_path / "sam2").mkdir()
+    davis = [0, 0, 0, 128, 0, 0, 0, 128, 0, 128, 128, 0] + [0] * (768 - 12)  # DAVIS colours of ids 0-3
+    for src, lab in zip(sources, originals):
+        obj = np.zeros_like(lab)
+        for part, i in ids.items():
+            obj[lab == part] = i
+        img = Image.fromarray(obj, mode="P")
+        img.putpalette(davis)
+        img.save(tmp_path / "sam2" / src.name)
+    palette = "gripper=1;wrist=2;shaft=3"
+    runner = CliRunner()
+
+    def tips(folder, *extra):
+        out = tmp_path / f"pred_{folder.name}_{len(extra)}"
+        r = runner.invoke(app, ["predict", str(folder), "--out", str(out), "--no-progress", *extra])
+        assert r.exit_code == 0, r.output
+        return [(row["frame"], row["tip"], row["x"], row["y"]) for row in csv.DictReader((out / "predictions.csv")
+                                                                                            .open())]
+
+    reference = tips(sources[0].parent)[:4]  # the two masks as the project writes them
+    assert [t[2:] for t in tips(tmp_path / "sam2", "--palette", palette)] == [t[2:] for t in reference]
+    assert [t[2:] for t in tips(tmp_path / "sam2")] != [t[2:] for t in reference]  # read as indexed: swapped
+    r = runner.invoke(app, ["convert-masks", str(tmp_path / "sam2"), "--out", str(tmp_path / "indexed"),
+                            "--palette", palette, "--no-progress"])
+    assert r.exit_code == 0 and "wrote 2 indexed masks" in r.output, r.output
+    for src, lab in zip(sources, originals):
+        np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "indexed" / src.name)), lab)
+    for args in (["instruments", str(tmp_path / "sam2"), "--method", "svd", "--palette", palette],
+                 ["track", str(tmp_path / "sam2"), "--method", "svd", "--out-dir", str(tmp_path / "track"),
+                  "--overlay", "none", "--palette", palette]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0, (args[0], r.output)
+    bad = runner.invoke(app, ["predict", str(tmp_path / "sam2"), "--out", str(tmp_path / "bad"), "--palette",
+                              "gripper=1;wrist=1;shaft=3"])
+    assert bad.exit_code == 2 and "value 1 is given for both gripper and wrist" in bad.output
+    assert not (tmp_path / "bad").exists()
+    same = runner.invoke(app, ["convert-masks", str(tmp_path / "sam2"), "--out", str(tmp_path / "sam2")])
+    assert same.exit_code == 2 and "is where the masks are" in same.output

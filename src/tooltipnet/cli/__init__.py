@@ -28,6 +28,19 @@ def device_option(what: str = "ToolTipNet's network"):
     return typer.Option("cpu", "--device", help=f"Where {what} runs: cpu, cuda, cuda:N or mps.")
 
 
+def mask_encoding_option(what: str = "the masks"):
+    """The ``--mask-encoding`` option of every command that reads masks (:mod:`tooltipnet.io.masks`)."""
+    return typer.Option("auto", "--mask-encoding", help=f"Encoding of {what}: auto, indexed, endovis, colour or "
+                        "palette.")
+
+
+def palette_option(what: str = "the masks"):
+    """The ``--palette`` option of every command that reads masks: which value or colour means which part."""
+    return typer.Option(None, "--palette", help=f"Which value or colour of {what} is which part: 'gripper=1;"
+                        "wrist=2;shaft=3' (SAM 2 object ids in prompt order), 'shaft=R,G,B;wrist=R,G,B;"
+                        "gripper=R,G,B', or a YAML file.")
+
+
 class _Group(TyperGroup):
     """Turns the library's user-facing errors into one line on stderr and exit code 2, for every command.
 

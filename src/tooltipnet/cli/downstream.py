@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from tooltipnet.cli import device_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option
 
 
 def register_cmd(
@@ -89,7 +89,8 @@ def triangulate_cmd(
     method: str = typer.Option("model", help="Tip detector for masks: model (ToolTipNet) or svd (baseline)."),
     checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
                                                          "(default: the bundled weights)."),
-    mask_encoding: str = typer.Option("auto", help="Mask encoding: auto, indexed, endovis, colour."),
+    mask_encoding: str = mask_encoding_option("--left/--right"),
+    palette: Optional[str] = palette_option("--left/--right"),
     transpose_rotation: bool = typer.Option(False, "--transpose-rotation",
                                             help="The file's R is transposed (MATLAB row-vector convention)."),
     rectified: bool = typer.Option(False, "--rectified/--raw",
@@ -126,8 +127,9 @@ def triangulate_cmd(
         if left is None or right is None:
             raise InputError("--left and --right must both be given")
         from tooltipnet.downstream.tracking import as_predictions, load_detector
-        from tooltipnet.io.masks import read_mask
+        from tooltipnet.io.masks import parse_palette, read_mask
 
+        chosen = None if palette is None else parse_palette(palette)
         left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
@@ -135,7 +137,7 @@ def triangulate_cmd(
         detector = load_detector(method, checkpoint, device=device)
         frames, lt, rt = [], [], []
         for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
-            lm, rm = read_mask(lf, mask_encoding), read_mask(rf, mask_encoding)
+            lm, rm = read_mask(lf, mask_encoding, chosen), read_mask(rf, mask_encoding, chosen)
             if lm.shape != rm.shape:
                 raise InputError(f"{lf} is {lm.shape[1]}x{lm.shape[0]} but {rf} is {rm.shape[1]}x{rm.shape[0]}")
             size = (lm.shape[1], lm.shape[0])
@@ -178,7 +180,8 @@ def track_cmd(
     fps: Optional[float] = typer.Option(None, help="Frame rate for speeds in px/s (default: the video's)."),
     overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
                                                    "'none' for no overlay."),
-    mask_encoding: str = typer.Option("auto", help="Mask encoding of a folder: auto, indexed, endovis, colour."),
+    mask_encoding: str = mask_encoding_option(),
+    palette: Optional[str] = palette_option(),
     instances: Optional[Path] = typer.Option(None, "--instances", help="Folder of instance maps, one per mask "
                                              "under its name (grey ids, 0 = none; e.g. SAM 2's object ids): "
                                              "each id is tracked as one instrument."),
@@ -206,6 +209,9 @@ def track_cmd(
     if smoothing not in SMOOTHING_MODES:
         raise InputError(f"--smoothing {smoothing!r}: choose one of {', '.join(SMOOTHING_MODES)}")
     from tooltipnet.downstream.tracking import check_file_order
+    from tooltipnet.io.masks import parse_palette
+
+    chosen = None if palette is None else parse_palette(palette)
 
     if len(sources) > 1:
         check_file_order(sources)  # before any detector is loaded
@@ -234,7 +240,7 @@ def track_cmd(
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
-        trajectories, first = track_masks(iter_mask_frames(frames, mask_encoding), detector, smoothing,
+        trajectories, first = track_masks(iter_mask_frames(frames, mask_encoding, chosen), detector, smoothing,
                                           measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
                                           total=total, instance_maps=instance_maps, split=split)
     for w in caught:  # one line each, as the other commands print theirs
@@ -258,8 +264,8 @@ def track_cmd(
         _score_tracks(console, out_dir / "track_scores.json", trajectories, true_tracks, truth)
     console.print(f"wrote {out_dir / 'trajectory.csv'} and {out_dir / 'trajectories.png'}")
     if overlay.lower() != "none":
-        path = write_overlay(out_dir / overlay, iter_mask_frames(frames, mask_encoding), trajectories, fps or 15.0,
-                             progress=True, total=total)
+        path = write_overlay(out_dir / overlay, iter_mask_frames(frames, mask_encoding, chosen), trajectories,
+                             fps or 15.0, progress=True, total=total)
         console.print(f"wrote {path}")
 
 

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option
 
 
 def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity, limit,
@@ -87,10 +87,8 @@ def register(app: typer.Typer) -> None:
         misses: int = typer.Option(0, help="Misses drawn at random per method and dataset, from those whose tips "
                                            "the annotation calls visible (0: none)."),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first bad frame instead of skipping it."),
-        mask_encoding: str = typer.Option("auto", help="Encoding of --masks: auto, indexed, endovis, colour, "
-                                          "palette."),
-        palette: Optional[str] = typer.Option(None, help="Palette of --masks: YAML file or "
-                                              "'shaft=R,G,B;wrist=R,G,B;gripper=R,G,B'."),
+        mask_encoding: str = mask_encoding_option("--masks"),
+        palette: Optional[str] = palette_option("--masks"),
         instrument: str = typer.Option("PSM1", help="SurgPose arm whose tips are read: PSM1 or PSM3."),
         identity: bool = typer.Option(True, help="Whether the true tips of --truth are ordered by jaw."),
         limit: Optional[int] = typer.Option(None, min=1, help="Evaluate only the first N frames of each dataset."),
@@ -124,8 +122,8 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the tips here (.csv, .json or .yaml); "
                                            "without it they are printed."),
         split: str = typer.Option("all", help="Split of a dataset folder: test, train or all."),
-        mask_encoding: str = typer.Option("auto", help="auto, indexed, endovis, colour or palette."),
-        palette: Optional[str] = typer.Option(None, help="YAML file or 'shaft=R,G,B;wrist=R,G,B;gripper=R,G,B'."),
+        mask_encoding: str = mask_encoding_option(),
+        palette: Optional[str] = palette_option(),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first unreadable mask."),
         progress: bool = typer.Option(True, help="Show a progress bar."),
     ) -> None:

@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option
 
 
 def register(app: typer.Typer) -> None:
@@ -40,7 +40,8 @@ def register(app: typer.Typer) -> None:
                                                   ".ckpt; default: the bundled model."),
         overlay: bool = typer.Option(False, "--overlay", help="Also draw each mask with its predicted tips."),
         batch_size: int = typer.Option(16, "--batch-size", min=1, help="Masks per forward pass."),
-        mask_encoding: str = typer.Option("auto", "--mask-encoding", help="auto, indexed, endovis or colour."),
+        mask_encoding: str = mask_encoding_option(),
+        palette: Optional[str] = palette_option(),
         strict: bool = typer.Option(False, "--strict", help="Stop at a mask without a gripper instead of "
                                     "writing a no-answer row."),
         threads: int = typer.Option(2, "--threads", min=1, help="CPU threads."),
@@ -60,7 +61,7 @@ def register(app: typer.Typer) -> None:
         from tooltipnet.models.predict import predict_files
 
         summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
-                                progress, min_confidence, precision, runtime, device)
+                                progress, min_confidence, precision, runtime, device, palette)
         typer.echo(summary)
 
     @app.command()

@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option
 
 
 def flaws_sheet(
@@ -69,6 +69,8 @@ def instruments(
                                          ".csv): score each true instrument against the one matched to it."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Folder for one picture per mask: each "
                                            "instrument outlined with its id, its tips marked."),
+    mask_encoding: str = mask_encoding_option(),
+    palette: Optional[str] = palette_option(),
     device: str = device_option(),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
@@ -81,8 +83,9 @@ def instruments(
     from tooltipnet.instances import detect_instances
     from tooltipnet.io.atomic import write_text_atomic
     from tooltipnet.io.keypoints import frame_matcher, read_instrument_tips
-    from tooltipnet.io.masks import collect_mask_files, instance_map_path, read_instance_map, read_mask
+    from tooltipnet.io.masks import collect_mask_files, instance_map_path, parse_palette, read_instance_map, read_mask
 
+    palette = None if palette is None else parse_palette(palette)
     if method not in ("model", "svd"):
         raise InputError(f"--method {method!r}: choose model or svd")
     if method == "svd" and checkpoint is not None:
@@ -112,7 +115,7 @@ def instruments(
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     for path in masks:
-        labels = read_mask(path)
+        labels = read_mask(path, mask_encoding, palette)
         instance_map = read_instance_map(maps[path]) if path in maps else None
         split, results = detect_instances(labels, detector, instance_map=instance_map)
         if instance_map is not None and split.dropped_px:
@@ -183,6 +186,8 @@ def calibrate(
                                    "flaws, slower). A checkpoint brings its own."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Use the first N frames only."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    mask_encoding: str = mask_encoding_option("--masks"),
+    palette: Optional[str] = palette_option("--masks"),
     device: str = device_option("the network of --checkpoint"),
 ) -> None:
     """Fit the confidence calibration (P(tip within 10 px)) on held-out masks; write it and its reliability plot."""
@@ -218,7 +223,7 @@ def calibrate(
         held_out = load_dataset_dir(dataset, split, limit=limit)
         where = f"--dataset {dataset}: no frames in split {split!r}"
     else:
-        held_out = load_mask_folder(masks, truth, limit=limit)
+        held_out = load_mask_folder(masks, truth, mask_encoding=mask_encoding, palette=palette, limit=limit)
         where = f"--masks {masks}: no mask with true tips in {truth}"
         dataset = masks
     if not held_out.frames:
@@ -278,9 +283,46 @@ def merge_parts(
         typer.echo("frames without a file (that part taken as not in view): " + ", ".join(lacking))
 
 
+def convert_masks(
+    masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks."),
+    out: Path = typer.Option(..., "--out", help="Folder for the converted masks (one PNG per mask, same name)."),
+    mask_encoding: str = mask_encoding_option(),
+    palette: Optional[str] = palette_option(),
+    to: str = typer.Option("indexed", "--to", help="Encoding to write: indexed (what training and the simulator "
+                           "use), endovis or colour."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Rewrite masks in another encoding, e.g. SAM 2 object ids (--palette 'gripper=1;wrist=2;shaft=3') as the
+    project's indexed labels, so that training folders and every tool read them without options. The masks are
+    never overwritten: --out must be another folder."""
+    from tqdm import tqdm
+
+    from tooltipnet.errors import InputError
+    from tooltipnet.io.masks import collect_mask_files, parse_palette, read_mask, write_mask
+
+    if to not in ("indexed", "endovis", "colour"):
+        raise InputError(f"--to {to!r}: choose indexed, endovis or colour")
+    files = collect_mask_files(masks)
+    stems = {}
+    for f in files:
+        if f.stem in stems:
+            raise InputError(f"{stems[f.stem]} and {f} would both be written as {f.stem}.png")
+        stems[f.stem] = f
+    chosen = None if palette is None else parse_palette(palette)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: is a file, not a folder")
+    if any(out.resolve() == f.parent.resolve() for f in files):
+        raise InputError(f"--out {out}: is where the masks are; write the converted ones to another folder")
+    out.mkdir(parents=True, exist_ok=True)
+    for f in tqdm(files, desc="convert", unit="mask", disable=not progress):
+        write_mask(out / f"{f.stem}.png", read_mask(f, mask_encoding, chosen), to)
+    typer.echo(f"wrote {len(files)} {to} masks to {out}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("merge-parts")(merge_parts)
+    app.command("convert-masks")(convert_masks)
     app.command("flaws-sheet")(flaws_sheet)
     app.command()(instruments)
     app.command("calibrate-confidence")(calibrate)

@@ -143,10 +143,11 @@ def check_file_order(files: Sequence[str | Path]) -> list[int]:
     return numbers
 
 
-def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = "auto"
+def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = "auto", palette=None
                      ) -> Iterable[tuple[int, np.ndarray]]:
     """Yield ``(frame number, part labels (H, W))`` from a folder of masks, a list of mask files (in frame order,
-    checked), or a video of colour-coded masks.
+    checked), or a video of colour-coded masks; ``encoding`` and ``palette`` as :func:`tooltipnet.io.masks.read_mask`
+    takes them.
 
     Video frames are decoded with OpenCV, turned RGB and snapped to the colour palette (video codecs blend the
     colours at every edge).
@@ -161,13 +162,13 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
             for path, number in zip(source, numbers):
                 if not Path(path).is_file():
                     raise InputError(f"{path}: no such mask file")
-                yield number, read_mask(Path(path), encoding)
+                yield number, read_mask(Path(path), encoding, palette)
             return
     source = Path(source)
     if source.is_dir():
         files = list_mask_frames(source)
         for i, path in enumerate(files):
-            yield frame_number(path, i), read_mask(path, encoding)
+            yield frame_number(path, i), read_mask(path, encoding, palette)
         return
     if source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
         import cv2
@@ -182,10 +183,11 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
                 if not ok:
                     break
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                enc = "colour" if encoding == "auto" else encoding
+                enc = "colour" if encoding == "auto" and palette is None else encoding
+                colours = enc == "colour" or palette is not None
                 try:
                     # every frame of a video has smeared edges: snap them without a warning per frame
-                    labels = read_mask_detailed(rgb, enc, None, VIDEO_COLOUR_TOLERANCE if enc == "colour" else None,
+                    labels = read_mask_detailed(rgb, enc, palette, VIDEO_COLOUR_TOLERANCE if colours else None,
                                                 ).labels
                 except InputError as exc:
                     raise InputError(f"{source}: frame {index}: {exc}") from None

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from tooltipnet.errors import InputError
-from tooltipnet.io.masks import collect_mask_files
+from tooltipnet.io.masks import collect_mask_files, parse_palette
 from tooltipnet.labels import TIP_COLOURS_PRED, colourize
 from tooltipnet.prediction import TipPrediction
 
@@ -57,14 +57,15 @@ def draw_instances_overlay(labels: np.ndarray, results: Sequence) -> np.ndarray:
 def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str | Path | None = None,
                   overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
                   threads: int = 2, progress: bool = True, min_confidence: float | None = None,
-                  precision: str = "32", runtime: str = "torch", device: str = "cpu") -> str:
+                  precision: str = "32", runtime: str = "torch", device: str = "cpu",
+                  palette: str | Path | None = None) -> str:
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
     (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
     CPUs with bf16 units (``TipDetector.precision``) and slower elsewhere (a warning says so). ``runtime``:
     ``torch``, or ``onnx`` / ``onnx-int8`` for the exported pipeline beside the weights in onnxruntime. ``device``:
-    where the torch runtime runs the network (``cpu``, ``cuda``, ``cuda:N``, ``mps``). Returns a one-line
-    summary."""
+    where the torch runtime runs the network (``cpu``, ``cuda``, ``cuda:N``, ``mps``). ``palette``: which mask
+    value or colour is which part (:func:`tooltipnet.io.masks.parse_palette`). Returns a one-line summary."""
     from tooltipnet.hardware import slow_bf16_warning
     from tooltipnet.models.detector import check_precision, check_runtime_device
 
@@ -82,6 +83,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     from tooltipnet.models.detector import TipDetector
 
     files = collect_mask_files(inputs)
+    mask_format = (mask_encoding, None if palette is None else parse_palette(palette))  # a bad palette: before the model
     detector = (TipDetector.pretrained(threads, runtime=runtime, device=device) if checkpoint is None
                 else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device))
     if min_confidence is not None:
@@ -100,7 +102,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     several: list[str] = []  # masks that seem to hold several instruments: one warning line for all
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
     try:
-        _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings,
+        _run_batches(files, batch_size, mask_format, strict, detector, out, overlay, predictions, sizes, warnings,
                      several, bar)
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
@@ -120,7 +122,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                                              else ""))
 
 
-def _run_batches(files, batch_size, mask_encoding, strict, detector, out, overlay, predictions, sizes, warnings,
+def _run_batches(files, batch_size, mask_format, strict, detector, out, overlay, predictions, sizes, warnings,
                  several, bar):
     from tooltipnet.instances import looks_like_several_instruments
     from tooltipnet.io.atomic import atomic_path
@@ -131,7 +133,7 @@ def _run_batches(files, batch_size, mask_encoding, strict, detector, out, overla
         chunk = files[start:start + batch_size]
         masks = []
         for f in chunk:
-            labels = check_labels(read_mask(f, mask_encoding), str(f))
+            labels = check_labels(read_mask(f, *mask_format), str(f))
             if looks_like_several_instruments(labels):
                 several.append(f.name)
             status = no_answer_status(labels)

@@ -280,16 +280,22 @@ def test_sam2_object_ids_read_through_a_palette_by_every_command_and_converted_o
     palette = "gripper=1;wrist=2;shaft=3"
     runner = CliRunner()
 
+    said = {}
+
     def tips(folder, *extra):
         out = tmp_path / f"pred_{folder.name}_{len(extra)}"
         r = runner.invoke(app, ["predict", str(folder), "--out", str(out), "--no-progress", *extra])
         assert r.exit_code == 0, r.output
+        said[(folder.name, extra)] = r.output
         return [(row["frame"], row["tip"], row["x"], row["y"]) for row in csv.DictReader((out / "predictions.csv")
                                                                                             .open())]
 
     reference = tips(sources[0].parent)[:4]  # the two masks as the project writes them
     assert [t[2:] for t in tips(tmp_path / "sam2", "--palette", palette)] == [t[2:] for t in reference]
     assert [t[2:] for t in tips(tmp_path / "sam2")] != [t[2:] for t in reference]  # read as indexed: swapped
+    # ... which predict notices: the "gripper" reaches the border and the "shaft" does not.
+    assert "1 of 1 masks look as if their shaft and gripper labels were swapped" in said[("sam2", ())]  # one has no shaft
+    assert "swapped" not in said[("sam2", ("--palette", palette))]
     r = runner.invoke(app, ["convert-masks", str(tmp_path / "sam2"), "--out", str(tmp_path / "indexed"),
                             "--palette", palette, "--no-progress"])
     assert r.exit_code == 0 and "wrote 2 indexed masks" in r.output, r.output
@@ -300,9 +306,45 @@ def test_sam2_object_ids_read_through_a_palette_by_every_command_and_converted_o
                   "--overlay", "none", "--palette", palette]):
         r = runner.invoke(app, args)
         assert r.exit_code == 0, (args[0], r.output)
+        assert "look as if their shaft" not in r.output
+    r = runner.invoke(app, ["track", str(tmp_path / "sam2"), "--method", "svd", "--out-dir", str(tmp_path / "t2"),
+                            "--overlay", "none"])
+    assert r.exit_code == 0 and "warning: 1 of 1 masks look as if their shaft and gripper" in r.output, r.output
     bad = runner.invoke(app, ["predict", str(tmp_path / "sam2"), "--out", str(tmp_path / "bad"), "--palette",
                               "gripper=1;wrist=1;shaft=3"])
     assert bad.exit_code == 2 and "value 1 is given for both gripper and wrist" in bad.output
     assert not (tmp_path / "bad").exists()
     same = runner.invoke(app, ["convert-masks", str(tmp_path / "sam2"), "--out", str(tmp_path / "sam2")])
     assert same.exit_code == 2 and "is where the masks are" in same.output
+
+
+def test_the_swapped_parts_rule_fires_on_swapped_masks_and_not_on_masks_as_they_are(tmp_path, caplog):
+    from tooltipnet.demo import SAMPLES_DIR
+    from tooltipnet.io.keypoints import keypoints_from_mapping, write_keypoints
+    from tooltipnet.io.masks import looks_like_swapped_parts, swapped_parts_warning
+    from tooltipnet.training.data import load_samples
+
+    masks = [read_mask(p) for p in sorted(SAMPLES_DIR.glob("*/masks/*.png"))]
+    swapped = []
+    for lab in masks:
+        other = lab.copy()
+        other[lab == Part.GRIPPER], other[lab == Part.SHAFT] = Part.SHAFT, Part.GRIPPER
+        swapped.append(other)
+    as_is = [looks_like_swapped_parts(m) for m in masks]
+    turned = [looks_like_swapped_parts(m) for m in swapped]
+    checked = sum(v is not None for v in as_is)
+    assert checked >= 30 and not any(as_is)
+    assert sum(bool(v) for v in turned) >= 0.5 * checked
+    assert swapped_parts_warning([], checked) is None
+    assert swapped_parts_warning(["a"], 10) is None  # one in ten: a mask that happens to look so
+    assert "--palette" in swapped_parts_warning(["a", "b", "c"], 10)
+    # A training folder of swapped masks says so in the training log.
+    (tmp_path / "real" / "masks").mkdir(parents=True)
+    for k, lab in enumerate(swapped):
+        write_mask(tmp_path / "real" / "masks" / f"{k:04d}.png", lab)
+    write_keypoints(tmp_path / "real" / "keypoints.csv",
+                    keypoints_from_mapping({f"{k:04d}": np.array([[10.0, 10.0], [12.0, 12.0]])
+                                            for k in range(len(swapped))}))
+    with caplog.at_level("WARNING", logger="tooltipnet.train"):
+        load_samples(tmp_path / "real")
+    assert "look as if their shaft and gripper labels were swapped" in caplog.text

@@ -31,7 +31,7 @@ import numpy as np
 
 from tooltipnet.errors import InputError
 from tooltipnet.io.keypoints import frame_number
-from tooltipnet.io.masks import MASK_SUFFIXES
+from tooltipnet.io.masks import MASK_SUFFIXES, looks_like_swapped_parts, swapped_parts_warning
 from tooltipnet.prediction import TipPrediction
 
 Detector = Callable[[np.ndarray], "TipPrediction | list[TipPrediction]"]
@@ -834,6 +834,8 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
     answers_by_frame: list[list[TipPrediction]] = []
     first_mask = None
     several: list[int] = []  # one-instrument mode: frames that seem to hold more
+    swapped: list[str] = []  # frames whose shaft and gripper look swapped, of the `checked` that could tell
+    checked = 0
     for k, (frame, labels) in enumerate(tqdm(frames_and_masks, desc="detect", unit="frame", total=total,
                                              disable=not progress)):
         if frames and frame <= frames[-1]:
@@ -841,6 +843,10 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         if first_mask is None:
             first_mask = labels
         frames.append(int(frame))
+        looks_swapped = looks_like_swapped_parts(labels)
+        checked += looks_swapped is not None
+        if looks_swapped:
+            swapped.append(f"frame {frame}")
         if association is not None:
             results = detect_instances(labels, detector, _tracking_split())[1]
             answers_by_frame.append(_split_frame_answers(association, k, labels, results, detector))
@@ -864,6 +870,9 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
                                      detect_instances(labels, detector, instance_map=instance_map)[1]])
     if not frames:
         raise InputError("no frames to track")
+    swap = swapped_parts_warning(swapped, checked)
+    if swap:
+        warnings.warn(swap, UserWarning, stacklevel=2)
     if several:
         shown = ", ".join(map(str, several[:5])) + (", ..." if len(several) > 5 else "")
         warnings.warn(f"{len(several)} of {len(frames)} frames look as if they hold several instruments (frames "

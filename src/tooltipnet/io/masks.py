@@ -677,6 +677,43 @@ def _pixel_size(path: Path) -> tuple[int, int]:
         raise InputError(f"{path}: not a readable image ({exc})") from None
 
 
+# ---------------------------------------------------------------------------------------------------- read the wrong way
+
+#: Share of the masks (those with a shaft and a gripper) that must look swapped before a command warns.
+SWAPPED_SHARE = 0.25
+
+
+def looks_like_swapped_parts(labels: np.ndarray) -> bool | None:
+    """Whether the shaft and gripper labels of a mask look swapped (None: it lacks one of them, so it cannot
+    tell): the gripper reaches the image border and is larger than the shaft, which does not. The shaft enters
+    the view from outside it, so the rule fires on 3 of 9,391 simulated and flawed masks as they are and on 76 % of
+    the same masks swapped, as SAM 2 ids prompted gripper first read as indexed labels (docs/bench-realistic.md,
+    "SAM 2 object ids"). 0.5 ms a 640x512 mask."""
+    labels = np.asarray(labels)
+    gripper, shaft = labels == Part.GRIPPER, labels == Part.SHAFT
+    g, s = int(gripper.sum()), int(shaft.sum())
+    if not g or not s:
+        return None
+    if g <= s:
+        return False
+
+    def on_border(mask: np.ndarray) -> bool:
+        return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+    return on_border(gripper) and not on_border(shaft)
+
+
+def swapped_parts_warning(flagged: Sequence[str], checked: int) -> str | None:
+    """One warning line where enough of ``checked`` masks (those with a shaft and a gripper) look swapped
+    (:func:`looks_like_swapped_parts`), naming a few of the ``flagged`` ones; None otherwise."""
+    if not flagged or len(flagged) < SWAPPED_SHARE * checked:
+        return None
+    shown = ", ".join(flagged[:3]) + (", ..." if len(flagged) > 3 else "")
+    return (f"{len(flagged)} of {checked} masks look as if their shaft and gripper labels were swapped ({shown}): "
+            "the gripper reaches the image border and the shaft does not. SAM 2 object ids in prompt order? "
+            "Say which id is which part: --palette 'gripper=1;wrist=2;shaft=3'")
+
+
 def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
     """Files as given, folders expanded to their mask files (sorted); an error names what is missing."""
     files: list[Path] = []
@@ -720,4 +757,5 @@ __all__: Sequence[str] = (
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
     "write_instance_map", "instance_map_path", "collect_mask_files", "MASK_SUFFIXES", "PART_PRIORITY",
     "MergedParts", "read_binary_mask", "merge_part_masks", "MergeSummary", "merge_part_folders",
+    "looks_like_swapped_parts", "swapped_parts_warning",
 )

@@ -307,9 +307,10 @@ def test_sam2_object_ids_read_through_a_palette_by_every_command_and_converted_o
         r = runner.invoke(app, args)
         assert r.exit_code == 0, (args[0], r.output)
         assert "look as if their shaft" not in r.output
-    r = runner.invoke(app, ["track", str(tmp_path / "sam2"), "--method", "svd", "--out-dir", str(tmp_path / "t2"),
-                            "--overlay", "none"])
-    assert r.exit_code == 0 and "warning: 1 of 1 masks look as if their shaft and gripper" in r.output, r.output
+    for args in (["track", str(tmp_path / "sam2"), "--method", "svd", "--out-dir", str(tmp_path / "t2"),
+                  "--overlay", "none"], ["instruments", str(tmp_path / "sam2"), "--method", "svd"]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0 and "warning: 1 of 1 masks look as if their shaft and gripper" in r.output, r.output
     bad = runner.invoke(app, ["predict", str(tmp_path / "sam2"), "--out", str(tmp_path / "bad"), "--palette",
                               "gripper=1;wrist=1;shaft=3"])
     assert bad.exit_code == 2 and "value 1 is given for both gripper and wrist" in bad.output

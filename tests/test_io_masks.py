@@ -294,7 +294,8 @@ def test_sam2_object_ids_read_through_a_palette_by_every_command_and_converted_o
     assert [t[2:] for t in tips(tmp_path / "sam2", "--palette", palette)] == [t[2:] for t in reference]
     assert [t[2:] for t in tips(tmp_path / "sam2")] != [t[2:] for t in reference]  # read as indexed: swapped
     # ... which predict notices: the "gripper" reaches the border and the "shaft" does not.
-    assert "1 of 1 masks look as if their shaft and gripper labels were swapped" in said[("sam2", ())]  # one has no shaft
+    # (the second mask shows no shaft, so it cannot tell)
+    assert "1 of 1 masks look as if their shaft and gripper labels were swapped" in said[("sam2", ())]
     assert "swapped" not in said[("sam2", ("--palette", palette))]
     r = runner.invoke(app, ["convert-masks", str(tmp_path / "sam2"), "--out", str(tmp_path / "indexed"),
                             "--palette", palette, "--no-progress"])

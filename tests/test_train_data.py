@@ -13,7 +13,7 @@ from tooltipnet.errors import InputError
 from tooltipnet.io.keypoints import keypoints_from_mapping, write_keypoints
 from tooltipnet.labels import Jaw, Part
 from tooltipnet.training.config import DataConfig, load_config
-from tooltipnet.training.data import (TipDataModule, TipDataset, build_augmentation, load_samples, to_frame)
+from tooltipnet.training.data import (TipDataModule, TipDataset, load_samples, to_frame)
 from tooltipnet.training.synthetic import write_synthetic_dataset
 
 

@@ -677,7 +677,7 @@ def _pixel_size(path: Path) -> tuple[int, int]:
         raise InputError(f"{path}: not a readable image ({exc})") from None
 
 
-# ---------------------------------------------------------------------------------------------------- read the wrong way
+# ---------------------------------------------------------------------------------------------- masks read the wrong way
 
 #: Share of the masks (those with a shaft and a gripper) that must look swapped before a command warns.
 SWAPPED_SHARE = 0.25

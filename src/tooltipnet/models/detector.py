@@ -32,7 +32,7 @@ from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, ca
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
 from tooltipnet.models.network import ModelConfig, ToolTipNet
-from tooltipnet.models.weights import CONFIG_NAME, INT8_ONNX_NAME, ONNX_NAME, WEIGHTS_NAME, read_state_dict
+from tooltipnet.models.weights import INT8_ONNX_NAME, ONNX_NAME, WEIGHTS_NAME, read_state_dict
 from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
 
 #: Where the bundled CPU-preset weights live inside the package.

@@ -23,8 +23,8 @@ import torch
 
 from tooltipnet.errors import InputError
 from tooltipnet.io.atomic import atomic_path, write_text_atomic
-from tooltipnet.models.detector import CONFIG_NAME, WEIGHTS_NAME, TipDetector, check_labels, no_answer_status
-from tooltipnet.models.weights import INT8_ONNX_NAME, ONNX_NAME
+from tooltipnet.models.detector import WEIGHTS_NAME, TipDetector, check_labels, no_answer_status
+from tooltipnet.models.weights import CONFIG_NAME, INT8_ONNX_NAME, ONNX_NAME
 
 __all__ = ["FORMAT_VERSION", "INT8_ONNX_NAME", "ONNX_NAME", "ONNX_OPSET", "OnnxTipModel", "export_onnx",
            "export_onnx_int8", "export_weights", "float_convolutions", "onnx_fingerprint"]

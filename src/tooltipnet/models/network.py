@@ -21,7 +21,7 @@ The module knows nothing of optimisers or logging (that is :mod:`tooltipnet.trai
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 import torch

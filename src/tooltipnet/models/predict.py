@@ -83,7 +83,8 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     from tooltipnet.models.detector import TipDetector
 
     files = collect_mask_files(inputs)
-    mask_format = (mask_encoding, None if palette is None else parse_palette(palette))  # a bad palette: before the model
+    # A bad palette is an error before the model loads.
+    mask_format = (mask_encoding, None if palette is None else parse_palette(palette))
     detector = (TipDetector.pretrained(threads, runtime=runtime, device=device) if checkpoint is None
                 else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device))
     if min_confidence is not None:

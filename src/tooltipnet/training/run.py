@@ -20,7 +20,7 @@ from typing import Sequence
 import yaml
 
 from tooltipnet.errors import InputError
-from tooltipnet.training.config import Config, config_from_dict, load_config
+from tooltipnet.training.config import Config, load_config
 
 log = logging.getLogger("tooltipnet.train")
 

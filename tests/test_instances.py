@@ -203,6 +203,27 @@ def rendered_pair():
         pytest.skip(str(exc))
 
 
+def test_the_several_instrument_check_looks_at_a_high_definition_mask_no_finer_than_640_px(rendered_pair):
+    """The check only warns: a 1920x1536 mask (the rendered pair and a single instrument enlarged 3x) gets the
+    answer of its 640x512 original, and the splitter it may run works on that size (sub-sampled, not resized),
+    so that the check costs about what the original's does instead of nine times it."""
+    import time
+
+    single = drawn_instrument((640, 512), pivot=(220, 300), shaft_angle=-0.3, shaft_width=60, opening=0.5).labels
+    for labels, several in ((rendered_pair.labels, True), (single, False)):
+        large = cv2.resize(labels, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+        assert looks_like_several_instruments(labels) is several
+        assert looks_like_several_instruments(large) is several
+    large = cv2.resize(rendered_pair.labels, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    times = {}
+    for name, labels in (("original", rendered_pair.labels), ("large", large)):
+        t0 = time.perf_counter()
+        for _ in range(3):
+            looks_like_several_instruments(labels)
+        times[name] = time.perf_counter() - t0
+    assert times["large"] < 3 * times["original"], times  # nine times the pixels; before, about 7x the time
+
+
 def test_two_rendered_instruments_one_over_the_other_are_split_with_their_own_tips(rendered_pair):
     r = rendered_pair
     assert (r.instances == 1).any() and (r.instances == 2).any()

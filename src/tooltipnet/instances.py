@@ -1287,6 +1287,10 @@ def detect_instance(instance: Instance, detector: Detector, border_margin_px: fl
     return InstanceResult(instance, prediction, instance.note)
 
 
+#: The longest side, in pixels, at which :func:`looks_like_several_instruments` looks at a mask.
+CHECK_SIDE_PX = 640
+
+
 def looks_like_several_instruments(labels: np.ndarray) -> bool:
     """Whether a frame ``(H, W)`` seems to hold two or more instruments with a gripper each: a cheap check for the
     one-instrument commands, which would otherwise answer for one of them, or for neither, without a word.
@@ -1297,8 +1301,14 @@ def looks_like_several_instruments(labels: np.ndarray) -> bool:
     (``docs/benchmarks.md``, "Several instruments given to a one-instrument command") it flags none of the
     simulated single instruments and 4 of the flawed ones, and about 70 % of the two-instrument frames whose
     grippers the splitter finds (168 of 246 clean, 164 of 239 flawed); a looser piece test would flag 95 % for
-    four times the cost on flawed single masks."""
+    four times the cost on flawed single masks. A mask larger than :data:`CHECK_SIDE_PX` on its longest side is
+    looked at every k-th pixel, so a 1920x1536 pair costs 26 ms instead of 174."""
     labels = _checked_labels(labels)
+    # The check only warns, so a high-definition mask is looked at no finer than the simulator's 640x512: the
+    # splitter's cost grows with the pixels (130 ms on a 1920x1080 pair against 20 ms).
+    step = -(-max(labels.shape) // CHECK_SIDE_PX)
+    if step > 1:
+        labels = labels[step // 2::step, step // 2::step]
     # connectedComponents and a bincount: a tenth of the time connectedComponentsWithStats takes here (0.3 ms).
     count, pieces = cv2.connectedComponents((labels == Part.GRIPPER).astype(np.uint8), connectivity=8)
     if count < 3:  # background and at most one piece

@@ -217,9 +217,11 @@ def test_one_binary_mask_per_part_merges_into_the_part_labels_every_command_read
             Image.fromarray(own * 255).save(tmp_path / part.name.lower() / f"frame_{k:05d}.png")
     r = CliRunner().invoke(app, ["merge-parts", "--shaft", str(tmp_path / "shaft"), "--wrist", str(tmp_path / "wrist"),
                                  "--gripper", str(tmp_path / "gripper"), "--out", str(tmp_path / "merged"),
-                                 "--no-progress"])
+                                 "--sheet", str(tmp_path / "sheet.png"), "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "wrote 3 masks" in r.output and "shaft in 1" in r.output
+    picture = cv2.imread(str(tmp_path / "sheet.png"))  # the merged masks, to look at
+    assert picture is not None and picture.shape[0] > 256 and (picture[..., 2] > 200).any()  # red gripper shows
     for k, lab in enumerate(originals):
         merged = read_mask(tmp_path / "merged" / f"frame_{k:05d}.png")
         spill = cv2.dilate((lab == Part.WRIST).astype(np.uint8), grow).astype(bool) & (lab != Part.WRIST)

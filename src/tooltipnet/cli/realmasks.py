@@ -272,6 +272,8 @@ def merge_parts(
     gripper: Optional[Path] = typer.Option(None, "--gripper", help="Folder (or file) of binary gripper masks."),
     encoding: str = typer.Option("indexed", "--encoding", help="Encoding of the written masks: indexed, endovis "
                                  "or colour."),
+    sheet: Optional[Path] = typer.Option(None, "--sheet", help="Also draw the first 16 merged masks in part "
+                                         "colours into this PNG, to check them at a glance."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Merge one binary mask per part (SAM 2 prompted once for the shaft, the wrist and the gripper) into one
@@ -292,6 +294,8 @@ def merge_parts(
     lacking = [f"{part} in {n}" for part, n in summary.without_file.items() if n]
     if lacking:
         typer.echo("frames without a file (that part taken as not in view): " + ", ".join(lacking))
+    if sheet is not None:
+        _mask_sheet(summary.written, sheet, f"merge-parts -> {out}")
 
 
 def convert_masks(
@@ -301,6 +305,8 @@ def convert_masks(
     palette: Optional[str] = palette_option(),
     to: str = typer.Option("indexed", "--to", help="Encoding to write: indexed (what training and the simulator "
                            "use), endovis or colour."),
+    sheet: Optional[Path] = typer.Option(None, "--sheet", help="Also draw the first 16 converted masks in part "
+                                         "colours into this PNG, to check them at a glance."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Rewrite masks in another encoding, e.g. SAM 2 object ids (--palette 'gripper=1;wrist=2;shaft=3') as the
@@ -328,6 +334,19 @@ def convert_masks(
     for f in tqdm(files, desc="convert", unit="mask", disable=not progress):
         write_mask(out / f"{f.stem}.png", read_mask(f, mask_encoding, chosen), to)
     typer.echo(f"wrote {len(files)} {to} masks to {out}")
+    if sheet is not None:
+        _mask_sheet([out / f"{f.stem}.png" for f in files], sheet, f"convert-masks -> {out}")
+
+
+def _mask_sheet(files: List[Path], sheet: Path, title: str, n: int = 16) -> None:
+    """A contact sheet of the first ``n`` masks a command wrote, read back from disk as any command will."""
+    from tooltipnet.eval.figures import PARTS_LEGEND, contact_sheet, mask_tile
+    from tooltipnet.io.masks import read_mask
+
+    shown = files[:n]
+    contact_sheet([mask_tile(read_mask(f), [f.name]) for f in shown], sheet,
+                  f"{title}: the first {len(shown)} of {len(files)}", legend=PARTS_LEGEND)
+    typer.echo(f"wrote {sheet}")
 
 
 def register(app: typer.Typer) -> None:

@@ -89,13 +89,32 @@ def overlay_tile(labels: np.ndarray, true: np.ndarray, pred: np.ndarray, caption
         p = pred[order[k]]
         if np.isfinite(p).all():
             cv2.drawMarker(tile, to_tile(p), TIP_COLOURS_PRED[k], cv2.MARKER_CROSS, 13, 2, cv2.LINE_AA)
-    strip = np.full((CAPTION_PX, TILE_PX, 3), 255, np.uint8)
-    for i, line in enumerate(caption[:2]):
-        cv2.putText(strip, line[:40], (4, 13 + 15 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    return np.concatenate([tile, strip], axis=0)
+    return np.concatenate([tile, _caption_strip(caption)], axis=0)
 
 
 TIPS_LEGEND = "true tips: rings (white jaw 1, yellow jaw 2)   predicted: crosses (cyan, magenta)"
+PARTS_LEGEND = "blue shaft, green wrist, red gripper"
+
+
+def _caption_strip(caption: Sequence[str]) -> np.ndarray:
+    strip = np.full((CAPTION_PX, TILE_PX, 3), 255, np.uint8)
+    for i, line in enumerate(caption[:2]):
+        cv2.putText(strip, line[:40], (4, 13 + 15 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
+
+
+def mask_tile(labels: np.ndarray, caption: Sequence[str]) -> np.ndarray:
+    """One tile (TILE_PX + CAPTION_PX, TILE_PX, 3) RGB: the whole mask in part colours, fitted into the square
+    (grey where its aspect leaves room), for a sheet of masks as a command wrote them."""
+    h, w = labels.shape
+    scale = TILE_PX / max(h, w)
+    size = (max(int(round(w * scale)), 1), max(int(round(h * scale)), 1))
+    tile = np.full((TILE_PX, TILE_PX, 3), 40, np.uint8)
+    # INTER_AREA keeps a thin part visible as a blend where nearest neighbour would drop it
+    small = cv2.resize(colourize(labels), size, interpolation=cv2.INTER_AREA)
+    y, x = (TILE_PX - size[1]) // 2, (TILE_PX - size[0]) // 2
+    tile[y:y + size[1], x:x + size[0]] = small
+    return np.concatenate([tile, _caption_strip(caption)], axis=0)
 
 
 def contact_sheet(tiles: Sequence[np.ndarray], path: str | Path, title: str, columns: int = 4,

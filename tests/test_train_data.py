@@ -103,6 +103,26 @@ def test_flaw_hook(tmp_path, monkeypatch):
     assert not flawed.augment_flaws(labels).any() and calls == [0.5]
 
 
+def test_drop_wrist_relabels_the_wrist_as_shaft_or_background(tmp_path):
+    """SAM 2 prompted for the shaft and the gripper alone gives masks without a wrist; data.drop_wrist_p teaches
+    the model those, half with the wrist read as shaft and half as background, and touches no other label."""
+    folder = write_synthetic_dataset(tmp_path / "d", 4, size=(128, 128))
+    samples = load_samples(folder)
+    ds = TipDataset(samples, (128, 128), DataConfig(drop_wrist_p=1.0), augment=True, seed=1)
+    labels = cv2.imread(str(samples[0].path), cv2.IMREAD_UNCHANGED)
+    assert (labels == Part.WRIST).any()
+    outcomes = set()
+    for _ in range(20):
+        out = ds.augment_wrist(labels)
+        assert not (out == Part.WRIST).any()
+        np.testing.assert_array_equal(out[labels != Part.WRIST], labels[labels != Part.WRIST])
+        outcomes.add(int(out[labels == Part.WRIST][0]))
+    assert outcomes == {Part.SHAFT, Part.BACKGROUND}
+    kept = TipDataset(samples, (128, 128), DataConfig(drop_wrist_p=0.0), augment=True, seed=1)
+    assert kept.augment_wrist(labels) is labels
+    assert not (ds[0]["labels"].numpy() == Part.WRIST).any()  # through __getitem__ as training reads it
+
+
 def test_real_folder_and_mixture(tmp_path):
     sim = write_synthetic_dataset(tmp_path / "sim", 20, size=(128, 128))
     real = tmp_path / "real"

@@ -29,6 +29,9 @@ class DataConfig:
     rotate_deg: float = 0.0  # with the scale/shift: a random turn up to this many degrees either way
     flaw_p: float = 0.0  # share of training masks passed through tooltipnet.sim.flaws.make_realistic
     flaw_strength: float = 1.0
+    # Share of training masks whose wrist is relabelled as shaft or as background (half each), as SAM 2 prompted
+    # for the shaft and the gripper alone gives them (docs/bench-realistic.md, "Masks without a wrist").
+    drop_wrist_p: float = 0.0
     real_repeat: int = 1  # times each real mask appears per epoch in a sim+real mixture
     num_workers: int = 1
     limit_train: int = 0  # 0: all; else the first N training masks (tests, pilots)

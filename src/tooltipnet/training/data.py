@@ -34,7 +34,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomS
 from tooltipnet.coords import resize_points
 from tooltipnet.errors import InputError
 from tooltipnet.io.masks import MASK_SUFFIXES
-from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS
+from tooltipnet.labels import INSTRUMENT_PARTS, NUM_LABELS, Part
 from tooltipnet.models.gripper_frame import GripperFrame, image_fit_frame
 from tooltipnet.models.network import ModelConfig
 from tooltipnet.training.config import Config, DataConfig
@@ -271,6 +271,13 @@ class TipDataset(Dataset):
 
         return make_realistic(labels, self.rng, strength=self.cfg.flaw_strength)
 
+    def augment_wrist(self, labels: np.ndarray) -> np.ndarray:
+        """With probability ``data.drop_wrist_p``, the wrist relabelled as shaft or as background (half each)."""
+        if self.cfg.drop_wrist_p <= 0 or self.rng.random() >= self.cfg.drop_wrist_p:
+            return labels
+        into = Part.SHAFT if self.rng.random() < 0.5 else Part.BACKGROUND
+        return np.where(labels == Part.WRIST, np.uint8(into), labels).astype(labels.dtype)
+
     def __getitem__(self, index: int) -> dict:
         s = self.samples[index]
         labels = read_labels(s.path)
@@ -287,10 +294,14 @@ class TipDataset(Dataset):
                 jaws, _ = to_frame(jaws, s.tips, self.frame_size)
             if self.augment and s.source == "sim":
                 labels = self.augment_flaws(labels)
+            if self.augment:
+                labels = self.augment_wrist(labels)
         else:
             # Flaws first, in the image, so that the gripper frame is found on the flawed mask as at inference.
             if self.augment and s.source == "sim":
                 labels = self.augment_flaws(labels)
+            if self.augment:
+                labels = self.augment_wrist(labels)
             frame = self.gripper_frame(labels)
             if frame is None:  # a flaw took the gripper: the whole image, no tip to learn
                 frame = image_fit_frame(labels.shape, self.frame_size[0])

@@ -231,6 +231,20 @@ def test_one_binary_mask_per_part_merges_into_the_part_labels_every_command_read
         expect[spill & (lab != Part.GRIPPER)] = Part.WRIST  # the wrist keeps what it spilled onto shaft/background
         np.testing.assert_array_equal(merged, expect)
         assert (merged[lab == Part.GRIPPER] == Part.GRIPPER).all()  # the gripper lost nothing to the wrist
+    # Files named after their part in each folder meet by the number in their names.
+    import shutil
+
+    for part in ("wrist", "gripper"):
+        (tmp_path / f"{part}_named").mkdir()
+        for k in range(3):
+            shutil.copy(tmp_path / part / f"frame_{k:05d}.png", tmp_path / f"{part}_named" / f"{k:04d}_{part}.png")
+    r = CliRunner().invoke(app, ["merge-parts", "--wrist", str(tmp_path / "wrist_named"), "--gripper",
+                                 str(tmp_path / "gripper_named"), "--out", str(tmp_path / "by_number"),
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (tmp_path / "by_number").iterdir()) == ["000000.png", "000001.png", "000002.png"]
+    np.testing.assert_array_equal(read_mask(tmp_path / "by_number" / "000001.png") == Part.GRIPPER,
+                                  originals[1] == Part.GRIPPER)
     same = merge_part_masks({"gripper": originals[0] == Part.GRIPPER, "wrist": originals[0] == Part.WRIST})
     assert same.overlap_px == 0 and same.missing == (Part.SHAFT,)
     pred = CliRunner().invoke(app, ["predict", str(tmp_path / "merged"), "--out", str(tmp_path / "pred"),

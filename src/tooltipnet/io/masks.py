@@ -615,21 +615,31 @@ def merge_part_folders(parts: Mapping[str, str | Path], out: str | Path, encodin
     """One folder (or file) of binary masks per part -> one part-label mask per frame in ``out`` (PNG, in
     ``encoding``). Frames meet across the folders by file name without extension or leading zeros
     (:func:`tooltipnet.io.keypoints.frame_key`); a frame without a file in one part's folder has that part not in
-    view. The sizes of every frame's files are checked before anything is written."""
-    from tooltipnet.io.keypoints import frame_key
+    view. Where the folders share no file name (``0001_shaft.png`` beside ``0001_gripper.png``), frames meet by
+    the last number in each name, and the merged masks are named by it (``000001.png``). The sizes of every
+    frame's files are checked before anything is written."""
+    from tooltipnet.io.keypoints import frame_key, frame_number
 
     unknown = [part for part in parts if part not in {p.name.lower() for p in INSTRUMENT_PARTS}]
     if unknown:
         raise InputError(f"unknown part {unknown[0]!r}; the parts are shaft, wrist and gripper")
+    listed = {part: collect_mask_files([where]) for part, where in parts.items()}
+    keys = {part: [frame_key(f.name) for f in found] for part, found in listed.items()}
+    by_number = len(keys) > 1 and not set.intersection(*(set(k) for k in keys.values()))
+    if by_number:
+        numbers = {part: [frame_number(f.name) for f in found] for part, found in listed.items()}
+        if any(None in n or len(set(n)) < len(n) for n in numbers.values()):
+            raise InputError("the part folders share no file name, and not every name holds a number of its own "
+                             "to pair them by; name each frame's files alike in every folder")
+        keys = {part: [f"{n:06d}" for n in found] for part, found in numbers.items()}
     files: dict[str, dict[str, Path]] = {}
     names: dict[str, str] = {}
-    for part, where in parts.items():
-        for f in collect_mask_files([where]):
-            key = frame_key(f.name)
+    for part, found in listed.items():
+        for f, key in zip(found, keys[part]):
             if part in files.setdefault(key, {}):
-                raise InputError(f"{where}: {files[key][part].name} and {f.name} are the same frame {key!r}")
+                raise InputError(f"{parts[part]}: {files[key][part].name} and {f.name} are the same frame {key!r}")
             files[key][part] = f
-            names.setdefault(key, f.stem)
+            names.setdefault(key, key if by_number else f.stem)
     if not files:
         raise InputError("no part masks given")
     out = Path(out)

@@ -256,6 +256,9 @@ def test_one_binary_mask_per_part_merges_into_the_part_labels_every_command_read
                                    str(tmp_path / "gripper"), "--out", str(tmp_path / "none"), "--no-progress"])
     assert bad.exit_code == 2 and "frame frame_00001: the part masks differ in size" in bad.output
     assert len(bad.output.strip().splitlines()) == 1 and not (tmp_path / "none").exists()
+    onto = CliRunner().invoke(app, ["merge-parts", "--wrist", str(tmp_path / "wrist"), "--gripper",
+                                    str(tmp_path / "gripper_named"), "--out", str(tmp_path / "wrist")])
+    assert onto.exit_code == 2 and "holds part masks" in onto.output  # never over the user's part masks
     no_gripper = CliRunner().invoke(app, ["merge-parts", "--wrist", str(tmp_path / "wrist"), "--out",
                                           str(tmp_path / "none")])
     assert no_gripper.exit_code == 2 and "give --gripper" in no_gripper.output

@@ -645,6 +645,8 @@ def merge_part_folders(parts: Mapping[str, str | Path], out: str | Path, encodin
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: is a file, not a folder")
+    if any(out.resolve() == f.parent.resolve() for found in listed.values() for f in found):
+        raise InputError(f"--out {out}: holds part masks; write the merged ones to another folder")
     order = sorted(files, key=lambda k: (len(k), k))
     for key in order:  # sizes from the file headers first: a frame whose parts differ stops the run before a write
         sizes = {part: _pixel_size(f) for part, f in files[key].items()}

@@ -342,7 +342,7 @@ def test_sam2_object_ids_read_through_a_palette_by_every_command_and_converted_o
 def test_the_swapped_parts_rule_fires_on_swapped_masks_and_not_on_masks_as_they_are(tmp_path, caplog):
     from tooltipnet.demo import SAMPLES_DIR
     from tooltipnet.io.keypoints import keypoints_from_mapping, write_keypoints
-    from tooltipnet.io.masks import looks_like_swapped_parts, swapped_parts_warning
+    from tooltipnet.io.masks import SwappedPartsCheck, looks_like_swapped_parts
     from tooltipnet.training.data import load_samples
 
     masks = [read_mask(p) for p in sorted(SAMPLES_DIR.glob("*/masks/*.png"))]
@@ -356,9 +356,16 @@ def test_the_swapped_parts_rule_fires_on_swapped_masks_and_not_on_masks_as_they_
     checked = sum(v is not None for v in as_is)
     assert checked >= 30 and not any(as_is)
     assert sum(bool(v) for v in turned) >= 0.5 * checked
-    assert swapped_parts_warning([], checked) is None
-    assert swapped_parts_warning(["a"], 10) is None  # one in ten: a mask that happens to look so
-    assert "--palette" in swapped_parts_warning(["a", "b", "c"], 10)
+    check = SwappedPartsCheck()
+    for k, m in enumerate(masks):
+        check.add(str(k), m)
+    assert check.checked == checked and check.warning() is None
+    for k, m in enumerate(swapped[:10]):  # a few swapped masks among many that are not: no warning yet
+        check.add(f"s{k}", m)
+    assert check.warning() is None
+    for k, m in enumerate(swapped):
+        check.add(f"t{k}", m)
+    assert "look as if their shaft and gripper labels were swapped" in check.warning()
     # A training folder of swapped masks says so in the training log.
     (tmp_path / "real" / "masks").mkdir(parents=True)
     for k, lab in enumerate(swapped):

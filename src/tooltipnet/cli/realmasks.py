@@ -84,8 +84,7 @@ def instruments(
     from tooltipnet.io.atomic import write_text_atomic
     from tooltipnet.io.keypoints import frame_matcher, read_instrument_tips
     from tooltipnet.io.masks import (
-        collect_mask_files, instance_map_path, looks_like_swapped_parts, parse_palette, read_instance_map, read_mask,
-        swapped_parts_warning,
+        SwappedPartsCheck, collect_mask_files, instance_map_path, parse_palette, read_instance_map, read_mask,
     )
 
     palette = None if palette is None else parse_palette(palette)
@@ -117,13 +116,10 @@ def instruments(
     detector = load_detector(method, checkpoint, device=device)  # the bundled weights where no checkpoint is given
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
-    swapped, checked = [], 0
+    swapped = SwappedPartsCheck()
     for path in masks:
         labels = read_mask(path, mask_encoding, palette)
-        looks_swapped = looks_like_swapped_parts(labels)
-        checked += looks_swapped is not None
-        if looks_swapped:
-            swapped.append(path.name)
+        swapped.add(path.name, labels)
         instance_map = read_instance_map(maps[path]) if path in maps else None
         split, results = detect_instances(labels, detector, instance_map=instance_map)
         if instance_map is not None and split.dropped_px:
@@ -158,7 +154,7 @@ def instruments(
             if r.instance_id in matched:
                 m = matched[r.instance_id]
                 records[-1].update(true_index=m.true_index, rmse=None if not np.isfinite(m.rmse) else m.rmse)
-    swap = swapped_parts_warning(swapped, checked)
+    swap = swapped.warning()
     if swap:
         typer.echo(f"warning: {swap}", err=True)
     result = {"detector": name, "instruments": records}

@@ -31,7 +31,7 @@ import numpy as np
 
 from tooltipnet.errors import InputError
 from tooltipnet.io.keypoints import frame_number
-from tooltipnet.io.masks import MASK_SUFFIXES, looks_like_swapped_parts, swapped_parts_warning
+from tooltipnet.io.masks import MASK_SUFFIXES, SwappedPartsCheck
 from tooltipnet.prediction import TipPrediction
 
 Detector = Callable[[np.ndarray], "TipPrediction | list[TipPrediction]"]
@@ -834,8 +834,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
     answers_by_frame: list[list[TipPrediction]] = []
     first_mask = None
     several: list[int] = []  # one-instrument mode: frames that seem to hold more
-    swapped: list[str] = []  # frames whose shaft and gripper look swapped, of the `checked` that could tell
-    checked = 0
+    swapped = SwappedPartsCheck()
     for k, (frame, labels) in enumerate(tqdm(frames_and_masks, desc="detect", unit="frame", total=total,
                                              disable=not progress)):
         if frames and frame <= frames[-1]:
@@ -843,10 +842,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
         if first_mask is None:
             first_mask = labels
         frames.append(int(frame))
-        looks_swapped = looks_like_swapped_parts(labels)
-        checked += looks_swapped is not None
-        if looks_swapped:
-            swapped.append(f"frame {frame}")
+        swapped.add(f"frame {frame}", labels)
         if association is not None:
             results = detect_instances(labels, detector, _tracking_split())[1]
             answers_by_frame.append(_split_frame_answers(association, k, labels, results, detector))
@@ -870,7 +866,7 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
                                      detect_instances(labels, detector, instance_map=instance_map)[1]])
     if not frames:
         raise InputError("no frames to track")
-    swap = swapped_parts_warning(swapped, checked)
+    swap = swapped.warning()
     if swap:
         warnings.warn(swap, UserWarning, stacklevel=2)
     if several:

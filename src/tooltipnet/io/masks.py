@@ -715,15 +715,28 @@ def looks_like_swapped_parts(labels: np.ndarray) -> bool | None:
     return on_border(gripper) and not on_border(shaft)
 
 
-def swapped_parts_warning(flagged: Sequence[str], checked: int) -> str | None:
-    """One warning line where enough of ``checked`` masks (those with a shaft and a gripper) look swapped
-    (:func:`looks_like_swapped_parts`), naming a few of the ``flagged`` ones; None otherwise."""
-    if not flagged or len(flagged) < SWAPPED_SHARE * checked:
-        return None
-    shown = ", ".join(flagged[:3]) + (", ..." if len(flagged) > 3 else "")
-    return (f"{len(flagged)} of {checked} masks look as if their shaft and gripper labels were swapped ({shown}): "
-            "the gripper reaches the image border and the shaft does not. SAM 2 object ids in prompt order? "
-            "Say which id is which part: --palette 'gripper=1;wrist=2;shaft=3'")
+class SwappedPartsCheck:
+    """The masks of one run whose shaft and gripper look swapped (:func:`looks_like_swapped_parts`), for one
+    warning at its end: ``add`` each mask, then ``warning()``."""
+
+    def __init__(self) -> None:
+        self.flagged: list[str] = []
+        self.checked = 0  # masks with a shaft and a gripper, which the rule can judge
+
+    def add(self, name: str, labels: np.ndarray) -> None:
+        verdict = looks_like_swapped_parts(labels)
+        self.checked += verdict is not None
+        if verdict:
+            self.flagged.append(name)
+
+    def warning(self) -> str | None:
+        """One line where a share :data:`SWAPPED_SHARE` of the judged masks or more look swapped; else None."""
+        if not self.flagged or len(self.flagged) < SWAPPED_SHARE * self.checked:
+            return None
+        shown = ", ".join(self.flagged[:3]) + (", ..." if len(self.flagged) > 3 else "")
+        return (f"{len(self.flagged)} of {self.checked} masks look as if their shaft and gripper labels were swapped "
+                f"({shown}): the gripper reaches the image border and the shaft does not. SAM 2 object ids in "
+                "prompt order? Say which id is which part: --palette 'gripper=1;wrist=2;shaft=3'")
 
 
 def collect_mask_files(inputs: Sequence[str | Path]) -> list[Path]:
@@ -769,5 +782,5 @@ __all__: Sequence[str] = (
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
     "write_instance_map", "instance_map_path", "collect_mask_files", "MASK_SUFFIXES", "PART_PRIORITY",
     "MergedParts", "read_binary_mask", "merge_part_masks", "MergeSummary", "merge_part_folders",
-    "looks_like_swapped_parts", "swapped_parts_warning",
+    "looks_like_swapped_parts", "SwappedPartsCheck",
 )

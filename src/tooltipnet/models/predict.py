@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from tooltipnet.errors import InputError
-from tooltipnet.io.masks import collect_mask_files, looks_like_swapped_parts, parse_palette, swapped_parts_warning
+from tooltipnet.io.masks import SwappedPartsCheck, collect_mask_files, parse_palette
 from tooltipnet.labels import TIP_COLOURS_PRED, colourize
 from tooltipnet.prediction import TipPrediction
 
@@ -101,12 +101,11 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     sizes: list[tuple[int, int]] = []
     warnings: list[str] = []
     several: list[str] = []  # masks that seem to hold several instruments: one warning line for all
-    swapped: list[str] = []  # masks whose shaft and gripper look swapped, and how many could be checked
-    checked = [0]
+    swapped = SwappedPartsCheck()
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
     try:
         _run_batches(files, batch_size, mask_format, strict, detector, out, overlay, predictions, sizes, warnings,
-                     several, swapped, checked, bar)
+                     several, swapped, bar)
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
     frames = [str(f) for f in files]
@@ -117,7 +116,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
         names = ", ".join(several[:3]) + (", ..." if len(several) > 3 else "")
         warnings.append(f"{len(several)} of {len(files)} masks look as if they hold several instruments ({names}); "
                         f"predict answers for one instrument per mask: run 'tooltipnet instruments' on them")
-    swap = swapped_parts_warning(swapped, checked[0])
+    swap = swapped.warning()
     if swap:
         warnings.insert(0, swap)
     for w in warnings:
@@ -129,7 +128,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
 
 
 def _run_batches(files, batch_size, mask_format, strict, detector, out, overlay, predictions, sizes, warnings,
-                 several, swapped, checked, bar):
+                 several, swapped, bar):
     from tooltipnet.instances import looks_like_several_instruments
     from tooltipnet.io.atomic import atomic_path
     from tooltipnet.io.masks import read_mask
@@ -142,10 +141,7 @@ def _run_batches(files, batch_size, mask_format, strict, detector, out, overlay,
             labels = check_labels(read_mask(f, *mask_format), str(f))
             if looks_like_several_instruments(labels):
                 several.append(f.name)
-            looks_swapped = looks_like_swapped_parts(labels)
-            checked[0] += looks_swapped is not None
-            if looks_swapped:
-                swapped.append(f.name)
+            swapped.add(f.name, labels)
             status = no_answer_status(labels)
             if status is not None:
                 if strict:

@@ -146,11 +146,12 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
 def _warn_if_parts_look_swapped(folder: Path, samples: list[Sample], looked_at: int = 64) -> None:
     """Real masks whose shaft and gripper look swapped (SAM 2 object ids read as labels) would teach the model
     the wrong part: a warning in the training log, from up to ``looked_at`` masks spread over the folder."""
-    from tooltipnet.io.masks import looks_like_swapped_parts, swapped_parts_warning
+    from tooltipnet.io.masks import SwappedPartsCheck
 
-    step = max(len(samples) // looked_at, 1)
-    verdicts = [(s.path.name, looks_like_swapped_parts(read_labels(s.path))) for s in samples[::step][:looked_at]]
-    warning = swapped_parts_warning([name for name, v in verdicts if v], sum(v is not None for _, v in verdicts))
+    check = SwappedPartsCheck()
+    for s in samples[::max(len(samples) // looked_at, 1)][:looked_at]:
+        check.add(s.path.name, read_labels(s.path))
+    warning = check.warning()
     if warning:
         logging.getLogger("tooltipnet.train").warning(
             "%s: %s (convert them once with 'tooltipnet convert-masks')", folder, warning)

@@ -2,7 +2,7 @@
 the order in which ``merge_part_masks`` hands out the pixels two parts claim matters, and what a mask without a
 wrist label costs (SAM 2 prompted for the shaft and the gripper alone).
 
-    python benchmarks/bench_part_masks.py [--checkpoint DIR_OR_CKPT ...] [--dataset data/sim9915] [--split test]
+    python benchmarks/bench_part_masks.py [--checkpoint NAME=DIR_OR_CKPT ...] [--dataset data/sim9915] [--split test]
         [--limit 600] [--spill 2 4] [--no-merge]
 
 Each part's mask is the clean label map's part grown by SPILL px (a disc), so neighbouring parts overlap by twice
@@ -31,8 +31,8 @@ from tooltipnet.models.detector import TipDetector
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", nargs="*", default=[], help="model folders or checkpoints (default: the "
-                        "bundled model)")
+    parser.add_argument("--checkpoint", nargs="*", default=[], help="NAME=PATH of model folders or checkpoints "
+                        "(default: the bundled model)")
     parser.add_argument("--dataset", type=Path, default=Path("data/sim9915"))
     parser.add_argument("--split", default="test")
     parser.add_argument("--limit", type=int, default=600)
@@ -43,8 +43,9 @@ def main() -> None:
     truth = load_dataset_dir(args.dataset, args.split, limit=args.limit, tips_inside=True)
     labels = [truth.read_labels(f)[0] for f in tqdm(truth.frames, desc="read", unit="mask")]
     true = np.array([f.tips for f in truth.frames])
-    detectors = {"bundled": TipDetector.pretrained()} if not args.checkpoint else {
-        Path(c).name if Path(c).is_dir() else Path(c).stem: TipDetector.from_checkpoint(c) for c in args.checkpoint}
+    named = [c.partition("=")[::2] if "=" in c else (Path(c).stem, c) for c in args.checkpoint]
+    detectors = {"bundled": TipDetector.pretrained()} if not named else {
+        name: TipDetector.from_checkpoint(path) for name, path in named}
 
     def row(what: str, how: str, masks) -> str:
         cells = []
@@ -56,7 +57,7 @@ def main() -> None:
     head = "| masks | | " + " | ".join(f"{name}: accuracy | mean RMSE px" for name in detectors) + " |"
     rule = "|---|---|" + "---:|---:|" * len(detectors)
     print(f"{args.dataset} {args.split}, first {len(labels)} frames with both tips inside the image\n")
-    print(head, rule, row("clean labels", "", labels), sep="\n", flush=True)
+    print(head, rule, row("the masks as they are", "", labels), sep="\n", flush=True)
     if not args.no_merge:
         for spill in args.spill:
             disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spill + 1, 2 * spill + 1))

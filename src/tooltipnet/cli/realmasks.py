@@ -261,15 +261,34 @@ def calibrate(
                f"(on the fitting frames; measure on other frames for an honest figure)")
 
 
+#: Encodings that merge-parts and convert-masks write.
+WRITTEN_ENCODINGS = ("indexed", "endovis", "colour")
+
+
+def _written_encoding_option(flag: str):
+    return typer.Option("indexed", flag, help="Encoding of the masks written: indexed (what training and the "
+                        "simulator use), endovis or colour.")
+
+
+def _sheet_option(what: str):
+    return typer.Option(None, "--sheet", help=f"Also draw the first 16 {what} masks in part colours into this PNG, "
+                        "to check them at a glance.")
+
+
+def _check_written_encoding(value: str, flag: str) -> None:
+    from tooltipnet.errors import InputError
+
+    if value not in WRITTEN_ENCODINGS:
+        raise InputError(f"{flag} {value!r}: choose {', '.join(WRITTEN_ENCODINGS[:-1])} or {WRITTEN_ENCODINGS[-1]}")
+
+
 def merge_parts(
     out: Path = typer.Option(..., "--out", help="Folder for the merged masks (one PNG per frame)."),
     shaft: Optional[Path] = typer.Option(None, "--shaft", help="Folder (or file) of binary shaft masks."),
     wrist: Optional[Path] = typer.Option(None, "--wrist", help="Folder (or file) of binary wrist masks."),
     gripper: Optional[Path] = typer.Option(None, "--gripper", help="Folder (or file) of binary gripper masks."),
-    encoding: str = typer.Option("indexed", "--encoding", help="Encoding of the written masks: indexed, endovis "
-                                 "or colour."),
-    sheet: Optional[Path] = typer.Option(None, "--sheet", help="Also draw the first 16 merged masks in part "
-                                         "colours into this PNG, to check them at a glance."),
+    encoding: str = _written_encoding_option("--encoding"),
+    sheet: Optional[Path] = _sheet_option("merged"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Merge one binary mask per part (SAM 2 prompted once for the shaft, the wrist and the gripper) into one
@@ -278,8 +297,7 @@ def merge_parts(
     from tooltipnet.errors import InputError
     from tooltipnet.io.masks import merge_part_folders
 
-    if encoding not in ("indexed", "endovis", "colour"):
-        raise InputError(f"--encoding {encoding!r}: choose indexed, endovis or colour")
+    _check_written_encoding(encoding, "--encoding")
     parts = {name: where for name, where in (("shaft", shaft), ("wrist", wrist), ("gripper", gripper))
              if where is not None}
     if "gripper" not in parts:
@@ -299,10 +317,8 @@ def convert_masks(
     out: Path = typer.Option(..., "--out", help="Folder for the converted masks (one PNG per mask, same name)."),
     mask_encoding: str = mask_encoding_option(),
     palette: Optional[str] = palette_option(),
-    to: str = typer.Option("indexed", "--to", help="Encoding to write: indexed (what training and the simulator "
-                           "use), endovis or colour."),
-    sheet: Optional[Path] = typer.Option(None, "--sheet", help="Also draw the first 16 converted masks in part "
-                                         "colours into this PNG, to check them at a glance."),
+    to: str = _written_encoding_option("--to"),
+    sheet: Optional[Path] = _sheet_option("converted"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Rewrite masks in another encoding, e.g. SAM 2 object ids (--palette 'gripper=1;wrist=2;shaft=3') as the
@@ -313,8 +329,7 @@ def convert_masks(
     from tooltipnet.errors import InputError
     from tooltipnet.io.masks import collect_mask_files, parse_palette, read_mask, write_mask
 
-    if to not in ("indexed", "endovis", "colour"):
-        raise InputError(f"--to {to!r}: choose indexed, endovis or colour")
+    _check_written_encoding(to, "--to")
     files = collect_mask_files(masks)
     stems = {}
     for f in files:

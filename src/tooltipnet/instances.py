@@ -770,11 +770,11 @@ def _checked_labels(labels: np.ndarray) -> np.ndarray:
 
 
 def _without_noise(labels: np.ndarray, fg: np.ndarray, max_px: int) -> tuple[np.ndarray, int, np.ndarray]:
-    """``labels`` (``fg``: its labelled pixels) without the blobs of at most ``max_px`` labelled pixels that touch no other blob, how many
-    pixels went, and the map (H, W) int32 of the 8-connected blobs (those that stay keep their numbers). Salt
-    noise is such blobs. Each one was a piece of its own in the pairwise shaft search (1 % of salt on a drawn
-    320x256 frame took 6-8 s, against 0.01 s now), and a one-pixel gripper among them passed for an instrument
-    (tests/test_instances.py, salt noise; docs/bench-realistic.md, "Salt noise")."""
+    """``labels`` (``fg``: its labelled pixels) without the blobs of at most ``max_px`` labelled pixels that touch
+    no other blob, how many pixels went, and the map (H, W) int32 of the 8-connected blobs (those that stay keep
+    their numbers). Salt noise is such blobs. Each one was a piece of its own in the pairwise shaft search (1 % of
+    salt on a drawn 320x256 frame took 6-8 s, against 0.01 s now), and a one-pixel gripper among them passed for
+    an instrument (tests/test_instances.py, salt noise; docs/bench-realistic.md, "Salt noise")."""
     count, blob = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
     area = np.bincount(blob.ravel(), minlength=count)[1:]
     noise = area <= max_px

@@ -272,6 +272,14 @@ class TipDataset(Dataset):
 
         return make_realistic(labels, self.rng, strength=self.cfg.flaw_strength)
 
+    def _augment_labels(self, labels: np.ndarray, source: str) -> np.ndarray:
+        """The label-level augmentations of a training mask: flaws (simulated masks only), then a dropped wrist."""
+        if not self.augment:
+            return labels
+        if source == "sim":
+            labels = self.augment_flaws(labels)
+        return self.augment_wrist(labels)
+
     def augment_wrist(self, labels: np.ndarray) -> np.ndarray:
         """With probability ``data.drop_wrist_p``, the wrist relabelled as shaft or as background (half each)."""
         if self.cfg.drop_wrist_p <= 0 or self.rng.random() >= self.cfg.drop_wrist_p:
@@ -293,16 +301,10 @@ class TipDataset(Dataset):
             labels, tips = to_frame(labels, s.tips, self.frame_size)
             if has_jaws:
                 jaws, _ = to_frame(jaws, s.tips, self.frame_size)
-            if self.augment and s.source == "sim":
-                labels = self.augment_flaws(labels)
-            if self.augment:
-                labels = self.augment_wrist(labels)
+            labels = self._augment_labels(labels, s.source)
         else:
             # Flaws first, in the image, so that the gripper frame is found on the flawed mask as at inference.
-            if self.augment and s.source == "sim":
-                labels = self.augment_flaws(labels)
-            if self.augment:
-                labels = self.augment_wrist(labels)
+            labels = self._augment_labels(labels, s.source)
             frame = self.gripper_frame(labels)
             if frame is None:  # a flaw took the gripper: the whole image, no tip to learn
                 frame = image_fit_frame(labels.shape, self.frame_size[0])

@@ -327,7 +327,7 @@ def convert_masks(
     from tqdm import tqdm
 
     from tooltipnet.errors import InputError
-    from tooltipnet.io.masks import collect_mask_files, parse_palette, read_mask, write_mask
+    from tooltipnet.io.masks import check_output_folder, collect_mask_files, parse_palette, read_mask, write_mask
 
     _check_written_encoding(to, "--to")
     files = collect_mask_files(masks)
@@ -337,10 +337,7 @@ def convert_masks(
             raise InputError(f"{stems[f.stem]} and {f} would both be written as {f.stem}.png")
         stems[f.stem] = f
     chosen = None if palette is None else parse_palette(palette)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: is a file, not a folder")
-    if any(out.resolve() == f.parent.resolve() for f in files):
-        raise InputError(f"--out {out}: is where the masks are; write the converted ones to another folder")
+    out = check_output_folder(out, files, "is where the masks are; write the converted ones to another folder")
     out.mkdir(parents=True, exist_ok=True)
     for f in tqdm(files, desc="convert", unit="mask", disable=not progress):
         write_mask(out / f"{f.stem}.png", read_mask(f, mask_encoding, chosen), to)

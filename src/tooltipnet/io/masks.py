@@ -642,11 +642,8 @@ def merge_part_folders(parts: Mapping[str, str | Path], out: str | Path, encodin
             names.setdefault(key, key if by_number else f.stem)
     if not files:
         raise InputError("no part masks given")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: is a file, not a folder")
-    if any(out.resolve() == f.parent.resolve() for found in listed.values() for f in found):
-        raise InputError(f"--out {out}: holds part masks; write the merged ones to another folder")
+    out = check_output_folder(out, [f for found in listed.values() for f in found],
+                              "holds part masks; write the merged ones to another folder")
     order = sorted(files, key=lambda k: (len(k), k))
     for key in order:  # sizes from the file headers first: a frame whose parts differ stops the run before a write
         sizes = {part: _pixel_size(f) for part, f in files[key].items()}
@@ -670,6 +667,17 @@ def merge_part_folders(parts: Mapping[str, str | Path], out: str | Path, encodin
     return MergeSummary(written, overlap, without, without_gripper)
 
 
+def check_output_folder(out: str | Path, sources: Sequence[Path], clash: str) -> Path:
+    """``out`` as a folder to write masks into, named after the files they come from: an :class:`InputError`
+    where it is a file, or where it holds one of ``sources``, which would be overwritten (``clash`` says so)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: is a file, not a folder")
+    if any(out.resolve() == Path(f).parent.resolve() for f in sources):
+        raise InputError(f"--out {out}: {clash}")
+    return out
+
+
 def _pixel_size(path: Path) -> tuple[int, int]:
     """(W, H) of a mask file from its header, without decoding its pixels."""
     if path.suffix.lower() == ".npy":
@@ -689,7 +697,7 @@ def _pixel_size(path: Path) -> tuple[int, int]:
         raise InputError(f"{path}: not a readable image ({exc})") from None
 
 
-# ---------------------------------------------------------------------------------------------- masks read the wrong way
+# --------------------------------------------------------------------------------------------- masks read the wrong way
 
 #: Share of the masks (those with a shaft and a gripper) that must look swapped before a command warns.
 SWAPPED_SHARE = 0.25
@@ -782,5 +790,5 @@ __all__: Sequence[str] = (
     "decode_mask", "read_mask", "read_mask_detailed", "encode_mask", "write_mask", "read_instance_map",
     "write_instance_map", "instance_map_path", "collect_mask_files", "MASK_SUFFIXES", "PART_PRIORITY",
     "MergedParts", "read_binary_mask", "merge_part_masks", "MergeSummary", "merge_part_folders",
-    "looks_like_swapped_parts", "SwappedPartsCheck",
+    "looks_like_swapped_parts", "SwappedPartsCheck", "check_output_folder",
 )

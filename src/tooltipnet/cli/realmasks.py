@@ -346,6 +346,57 @@ def convert_masks(
         _mask_sheet([out / f"{f.stem}.png" for f in files], sheet, f"convert-masks -> {out}")
 
 
+def coco_masks(
+    annotations: Path = typer.Argument(..., help="COCO JSON with segmentations: a dataset (images, categories, "
+                                       "annotations) or a network's results list (then give --images)."),
+    out: Path = typer.Option(..., "--out", help="Folder for the masks: one PNG per image, at its file_name."),
+    images: Optional[Path] = typer.Option(None, "--images", help="The COCO dataset whose images and categories a "
+                                          "results list refers to."),
+    category: List[str] = typer.Option([], "--category", help="PART=NAME: the category (name or id) that is this "
+                                       "part, e.g. --category gripper=Claspers; repeat per part. Without it, "
+                                       "categories named shaft, wrist, gripper, clasper or jaw are taken."),
+    min_score: float = typer.Option(0.5, "--min-score", help="Leave out detections scored below this."),
+    instance_key: Optional[str] = typer.Option(None, "--instance-key", help="Annotation field (or attributes entry, "
+                                               "e.g. track_id) that says which instrument a part belongs to: "
+                                               "instance maps are written to OUT/instances as well."),
+    encoding: str = _written_encoding_option("--encoding"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace masks already in --out."),
+    sheet: Optional[Path] = _sheet_option("written"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Write part-label masks from COCO segmentations (polygons or RLE) of the shaft, wrist and gripper, as a
+    segmentation network (Detectron2, MMDetection) or a labelling tool (CVAT) exports them. A pixel two parts
+    claim goes to the gripper, then the wrist; an image without annotations gets a mask of background."""
+    from tooltipnet.errors import InputError
+    from tooltipnet.io.coco_segmentation import CocoPartMasks, write_coco_part_masks
+
+    _check_written_encoding(encoding, "--encoding")
+    chosen = {}
+    for item in category:
+        part, sep, name = item.partition("=")
+        if not sep or not part.strip() or not name.strip():
+            raise InputError(f"--category {item!r}: write PART=NAME, e.g. gripper=Claspers")
+        chosen[part.strip().lower()] = name.strip()
+    source = CocoPartMasks(annotations, images_from=images, categories=chosen or None, min_score=min_score,
+                           instance_key=instance_key)
+    result = write_coco_part_masks(source, out, encoding, overwrite, progress)
+    named = ", ".join(f"{source.category_names[i]!r} -> {part.name.lower()}"
+                      for i, part in source.part_of_category.items())
+    typer.echo(f"wrote {len(result.written)} masks to {out} from {source.kept_annotations} annotations ({named}); "
+               f"{result.overlap_px} pixels claimed by two parts went to the gripper, then the wrist; "
+               f"{result.without_gripper} images without a gripper")
+    if source.below_score:
+        typer.echo(f"left out {source.below_score} detections scored below {source.min_score:g}")
+    if source.other_categories:
+        typer.echo(f"left out {source.other_categories} annotations of other categories: "
+                   + ", ".join(repr(n) for n in source.ignored_categories.values()))
+    if result.instance_maps:
+        typer.echo(f"wrote {len(result.instance_maps)} instance maps to {out / 'instances'} "
+                   f"({len(source.instance_ids)} instruments by {instance_key})")
+    if sheet is not None:
+        _mask_sheet(result.written, sheet, f"coco-masks -> {out}")
+
+
 def _mask_sheet(files: List[Path], sheet: Path, title: str, n: int = 16) -> None:
     """A contact sheet of the first ``n`` masks a command wrote, read back from disk as any command will."""
     from tooltipnet.eval.figures import PARTS_LEGEND, contact_sheet, mask_tile
@@ -361,6 +412,7 @@ def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("merge-parts")(merge_parts)
     app.command("convert-masks")(convert_masks)
+    app.command("coco-masks")(coco_masks)
     app.command("flaws-sheet")(flaws_sheet)
     app.command()(instruments)
     app.command("calibrate-confidence")(calibrate)

@@ -1,4 +1,4 @@
-"""Commands that take tips to what users do with them: ``register``, ``triangulate``, ``track``."""
+"""Commands that take tips to what users do with them: ``register``, ``triangulate``, ``track``, ``motion``."""
 
 from __future__ import annotations
 
@@ -409,10 +409,62 @@ def simulate_stereo_cmd(
     typer.echo(f"wrote {pairs} pairs to {out} (left/, right/, StereoCalibrationDVRK.ini, tips.csv, tips_3d.csv)")
 
 
+def motion_cmd(
+    tracks: Path = typer.Argument(..., help="trajectory.csv from tooltipnet track (pixels) or the CSV of "
+                                  "tooltipnet triangulate (millimetres)."),
+    fps: Optional[float] = typer.Option(None, help="Frame rate, for times in seconds (default: times in frames)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the metrics as JSON."),
+    csv_out: Optional[Path] = typer.Option(None, "--csv", help="Write the metrics as CSV, one row per instrument."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the grasp point's speed and the jaw opening "
+                                        "against time into this PNG."),
+) -> None:
+    """Motion metrics of each instrument for skill assessment: path length, speed, idle share, smoothness (log
+    dimensionless jerk, SPARC), jaw opening and workspace of the grasp point (the midpoint of the two tips).
+    Frames without tips are gaps; nothing is counted across them."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from tooltipnet.downstream.motion import motion_metrics, plot_motion, read_tip_tracks
+    from tooltipnet.io.atomic import write_text_atomic
+
+    found = read_tip_tracks(tracks)
+    results = [motion_metrics(t.frames, t.tips, fps, t.instrument, t.length_unit) for t in found]
+    first = results[0]
+    length, time_unit = first.length_unit, first.time_unit
+    area = f"{length}^{found[0].tips.shape[2]}"
+    table = Table(title=f"motion of {tracks}")
+    for heading in ("instrument", "frames", "coverage", f"path ({length})", f"mean speed ({length}/{time_unit})",
+                    f"p95 speed ({length}/{time_unit})", "idle", "LDLJ", "SPARC", f"opening ({length})",
+                    f"workspace ({area})"):
+        table.add_column(heading, justify="right")
+
+    def num(v: float, digits: int = 1) -> str:
+        return "-" if v != v else f"{v:.{digits}f}"
+
+    for m in results:
+        table.add_row(str(m.instrument), str(m.frames), num(m.coverage, 3), num(m.path_length), num(m.mean_speed),
+                      num(m.speed_p95), num(m.idle_share, 3), num(m.log_dimensionless_jerk, 2),
+                      num(m.spectral_arc_length, 2), f"{num(m.opening_mean)} ({num(m.opening_p5)}-{num(m.opening_p95)})",
+                      num(m.workspace, 0))
+    Console(width=160).print(table)
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps({"source": str(tracks), "fps": fps,
+                                                "instruments": [m.to_dict() for m in results]}, indent=1))
+        typer.echo(f"wrote {json_out}")
+    if csv_out is not None:
+        rows = [{k: "" if v is None else v for k, v in m.to_dict().items()} for m in results]
+        _write_csv(csv_out, rows[0].keys(), rows)
+        typer.echo(f"wrote {csv_out}")
+    if plot is not None:
+        plot_motion(plot, found, fps)
+        typer.echo(f"wrote {plot}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("register")(register_cmd)
     app.command("triangulate")(triangulate_cmd)
     app.command("track")(track_cmd)
+    app.command("motion")(motion_cmd)
     app.command("simulate-sequence")(simulate_sequence_cmd)
     app.command("simulate-stereo")(simulate_stereo_cmd)

@@ -257,7 +257,7 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
     ax_open.set_ylabel(f"jaw opening ({unit})")
     ax_open.set_xlabel(f"time ({time_unit})")
     ax_speed.legend(loc="upper right")
-    ax_speed.set_title("gaps: frames without tips")
+    ax_speed.set_title("the grasp point (midpoint of the two tips); breaks: frames without tips")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

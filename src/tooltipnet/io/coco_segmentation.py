@@ -146,7 +146,7 @@ def _instance_value(ann: dict, key: str) -> Any:
 class CocoPartMasks:
     """A COCO segmentation file, read and checked: its images, which category is which part, and per image the
     annotations kept. Nothing is decoded until iterated (one :class:`CocoPartMask` per image, in the file's order
-    of images), so that a file of a long video needs the memory of one frame.
+    of images), so that the masks of a long video are held one frame at a time.
 
     ``categories`` maps parts to category names or ids (``{"gripper": "Claspers"}``); without it the names say
     (:func:`part_of_category_name`). ``images_from`` is the dataset that a results list was predicted on.
@@ -173,6 +173,8 @@ class CocoPartMasks:
         else:
             raise InputError(f"{self.path}: not a COCO segmentation file (neither a dict with 'annotations' nor a "
                              "results list)")
+        if not isinstance(annotations, list):
+            raise InputError(f"{self.path}: 'annotations' is not a list")
         if not isinstance(meta, dict) or "images" not in meta:
             raise InputError(f"{meta_path}: not a COCO dataset (no 'images' list)")
         self.images = _images(meta, meta_path)
@@ -206,6 +208,8 @@ class CocoPartMasks:
                 instance = _instance_value(ann, instance_key)
                 if instance is None:
                     raise InputError(f"{where} has no {instance_key!r} to say which instrument it belongs to")
+                if not isinstance(instance, (str, int, float)):
+                    raise InputError(f"{where}: its {instance_key!r} {instance!r:.40} is not a number or a name")
                 keys.add(instance)
             self._check_size(ann["segmentation"], by_id[ann["image_id"]], where)
             self._kept[ann["image_id"]].append((part, ann["segmentation"], instance))

@@ -1,5 +1,6 @@
 """Commands for real masks: ``flaws-sheet`` (clean vs flawed contact sheet), ``instruments`` (split masks into
-instruments and find each one's tips) and ``calibrate`` (fit a confidence calibration on held-out masks)."""
+instruments and find each one's tips), ``calibrate`` (fit a confidence calibration on held-out masks), and the
+readers of masks as other tools write them (``merge-parts``, ``convert-masks``, ``coco-masks``)."""
 
 from __future__ import annotations
 
@@ -355,7 +356,8 @@ def coco_masks(
     category: List[str] = typer.Option([], "--category", help="PART=NAME: the category (name or id) that is this "
                                        "part, e.g. --category gripper=Claspers; repeat per part. Without it, "
                                        "categories named shaft, wrist, gripper, clasper or jaw are taken."),
-    min_score: float = typer.Option(0.5, "--min-score", help="Leave out detections scored below this."),
+    min_score: Optional[float] = typer.Option(None, "--min-score", help="Leave out detections scored below this "
+                                              "(default: tooltipnet.io.coco_segmentation.DEFAULT_MIN_SCORE, 0.5)."),
     instance_key: Optional[str] = typer.Option(None, "--instance-key", help="Annotation field (or attributes entry, "
                                                "e.g. track_id) that says which instrument a part belongs to: "
                                                "instance maps are written to OUT/instances as well."),
@@ -368,7 +370,7 @@ def coco_masks(
     segmentation network (Detectron2, MMDetection) or a labelling tool (CVAT) exports them. A pixel two parts
     claim goes to the gripper, then the wrist; an image without annotations gets a mask of background."""
     from tooltipnet.errors import InputError
-    from tooltipnet.io.coco_segmentation import CocoPartMasks, write_coco_part_masks
+    from tooltipnet.io.coco_segmentation import DEFAULT_MIN_SCORE, CocoPartMasks, write_coco_part_masks
 
     _check_written_encoding(encoding, "--encoding")
     chosen = {}
@@ -377,8 +379,8 @@ def coco_masks(
         if not sep or not part.strip() or not name.strip():
             raise InputError(f"--category {item!r}: write PART=NAME, e.g. gripper=Claspers")
         chosen[part.strip().lower()] = name.strip()
-    source = CocoPartMasks(annotations, images_from=images, categories=chosen or None, min_score=min_score,
-                           instance_key=instance_key)
+    source = CocoPartMasks(annotations, images_from=images, categories=chosen or None,
+                           min_score=DEFAULT_MIN_SCORE if min_score is None else min_score, instance_key=instance_key)
     result = write_coco_part_masks(source, out, encoding, overwrite, progress)
     named = ", ".join(f"{source.category_names[i]!r} -> {part.name.lower()}"
                       for i, part in source.part_of_category.items())

@@ -125,13 +125,10 @@ def read_coco(path: str | Path) -> list[AnnotatedImage]:
 
     Raises :class:`InputError` naming the file (and image) for anything malformed.
     """
+    from tooltipnet.io.yamlfile import read_json_file
+
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not a readable JSON file ({exc})") from None
+    doc = read_json_file(path)
     if not isinstance(doc, dict) or "images" not in doc:
         raise InputError(f"{path}: not a COCO file (no 'images' list)")
     by_id: dict[int, AnnotatedImage] = {}

@@ -21,7 +21,6 @@ need not be told apart from their labels alone (``tooltipnet instruments --insta
 
 from __future__ import annotations
 
-import json
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ import numpy as np
 
 from tooltipnet.errors import InputError
 from tooltipnet.io.masks import PART_PRIORITY, merge_part_masks
+from tooltipnet.io.yamlfile import read_json_file
 from tooltipnet.labels import INSTRUMENT_PARTS, Part
 
 #: Words that name a part in category names, as other datasets spell them. EndoVis 2017's part labels are
@@ -74,15 +74,6 @@ class CocoPartMask:
     overlap_px: int
     missing: tuple[Part, ...]
     instance_map: np.ndarray | None = None
-
-
-def _load_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not a readable JSON file ({exc})") from None
 
 
 def _images(doc: dict, path: Path) -> list[CocoImage]:
@@ -159,17 +150,17 @@ class CocoPartMasks:
                  categories: Mapping[str, str | int] | None = None, min_score: float = DEFAULT_MIN_SCORE,
                  instance_key: str | None = None) -> None:
         self.path = Path(path)
-        doc = _load_json(self.path)
+        doc = read_json_file(self.path)
         if isinstance(doc, list):
             if images_from is None:
                 raise InputError(f"{self.path}: a results list names no images; give the dataset it was predicted "
                                  "on (--images DATASET.json)")
             meta_path, annotations = Path(images_from), doc
-            meta = _load_json(meta_path)
+            meta = read_json_file(meta_path)
         elif isinstance(doc, dict) and "annotations" in doc:
             meta_path, meta, annotations = Path(images_from or self.path), doc, doc["annotations"]
             if images_from is not None:
-                meta = _load_json(meta_path)
+                meta = read_json_file(meta_path)
         else:
             raise InputError(f"{self.path}: not a COCO segmentation file (neither a dict with 'annotations' nor a "
                              "results list)")

@@ -18,7 +18,6 @@ photo, values past the labels) is an :class:`~tooltipnet.errors.InputError`.
 
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 from typing import Callable, Sequence
@@ -101,12 +100,9 @@ def no_answer_status(labels: np.ndarray) -> str | None:
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such model config (expected beside the weights)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not a readable model config ({exc})") from None
+    from tooltipnet.io.yamlfile import read_json_file
+
+    return read_json_file(path, "model config", "no such model config (expected beside the weights)")
 
 
 def _several_instruments_message(names: Sequence[str], total: int) -> str:

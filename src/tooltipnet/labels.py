@@ -21,6 +21,9 @@ class Part(IntEnum):
 #: Labels that belong to an instrument (everything but background).
 INSTRUMENT_PARTS: tuple[Part, ...] = (Part.SHAFT, Part.WRIST, Part.GRIPPER)
 
+#: The instrument parts by their names as users write them: shaft, wrist, gripper.
+INSTRUMENT_PART_NAMES: dict[str, Part] = {part.name.lower(): part for part in INSTRUMENT_PARTS}
+
 #: Number of distinct labels, background included.
 NUM_LABELS = len(Part)
 

@@ -32,7 +32,7 @@ import numpy as np
 from tooltipnet.errors import InputError
 from tooltipnet.io.masks import PART_PRIORITY, merge_part_masks
 from tooltipnet.io.yamlfile import read_json_file
-from tooltipnet.labels import INSTRUMENT_PARTS, Part
+from tooltipnet.labels import INSTRUMENT_PART_NAMES, INSTRUMENT_PARTS, Part
 
 #: Words that name a part in category names, as other datasets spell them. EndoVis 2017's part labels are
 #: "Shaft", "Wrist" and "Claspers"; others say "jaws". A category names a part when one of its words (split at
@@ -105,11 +105,8 @@ def _categories(doc: dict, path: Path, given: Mapping[str, str | int] | None) ->
     if given:
         parts: dict[int, Part] = {}
         for part_name, category in given.items():
-            try:
-                part = Part[str(part_name).upper()]
-            except KeyError:
-                part = None
-            if part not in INSTRUMENT_PARTS:
+            part = INSTRUMENT_PART_NAMES.get(str(part_name).strip().lower())
+            if part is None:
                 raise InputError(f"category {part_name}={category}: the parts are shaft, wrist and gripper")
             ids = [i for i, n in names.items() if n == str(category) or str(i) == str(category)]
             if not ids:
@@ -305,11 +302,9 @@ def write_coco_part_masks(source: CocoPartMasks, out: str | Path, encoding: str 
     images may not share one, and a file already there is replaced only with ``overwrite``."""
     from tqdm import tqdm
 
-    from tooltipnet.io.masks import write_instance_map, write_mask
+    from tooltipnet.io.masks import check_output_folder, write_instance_map, write_mask
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: is a file, not a folder")
+    out = check_output_folder(out, [], "")  # the masks come from a JSON file: no folder of them to clash with
     targets: dict[Path, str] = {}
     for image in source.images:
         target = mask_path_for(image.file_name, out)
@@ -317,12 +312,13 @@ def write_coco_part_masks(source: CocoPartMasks, out: str | Path, encoding: str 
             raise InputError(f"images {targets[target]} and {image.file_name} would both be written as {target}")
         targets[target] = image.file_name
     instance_dir = out / "instances"
-    if source.instance_key is not None and any(t.parent == instance_dir for t in targets):
-        raise InputError(f"an image would be written into {instance_dir}, where the instance maps go")
+    map_targets = {}
+    if source.instance_key is not None:
+        if any(t.parent == instance_dir for t in targets):
+            raise InputError(f"an image would be written into {instance_dir}, where the instance maps go")
+        map_targets = {t: instance_dir / t.relative_to(out) for t in targets}
     if not overwrite:
-        there = [t for t in targets if t.exists()]
-        if source.instance_key is not None:
-            there += [instance_dir / t.relative_to(out) for t in targets if (instance_dir / t.relative_to(out)).exists()]
+        there = [t for t in [*targets, *map_targets.values()] if t.exists()]
         if there:
             raise InputError(f"{there[0]} is already there ({len(there)} of the files to write are); "
                              "give --overwrite to replace them, or another --out")
@@ -335,7 +331,7 @@ def write_coco_part_masks(source: CocoPartMasks, out: str | Path, encoding: str 
         result.overlap_px += part_mask.overlap_px
         result.without_gripper += Part.GRIPPER in part_mask.missing
         if part_mask.instance_map is not None:
-            map_path = instance_dir / target.relative_to(out)
+            map_path = map_targets[target]
             map_path.parent.mkdir(parents=True, exist_ok=True)
             write_instance_map(map_path, part_mask.instance_map)
             result.instance_maps.append(map_path)

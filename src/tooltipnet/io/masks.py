@@ -29,7 +29,7 @@ import yaml
 
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.io.atomic import atomic_path, write_bytes_atomic
-from tooltipnet.labels import INSTRUMENT_PARTS, PART_COLOURS, Part
+from tooltipnet.labels import INSTRUMENT_PART_NAMES, INSTRUMENT_PARTS, PART_COLOURS, Part
 
 logger = logging.getLogger(__name__)
 
@@ -620,7 +620,7 @@ def merge_part_folders(parts: Mapping[str, str | Path], out: str | Path, encodin
     frame's files are checked before anything is written."""
     from tooltipnet.io.keypoints import frame_key, frame_number
 
-    unknown = [part for part in parts if part not in {p.name.lower() for p in INSTRUMENT_PARTS}]
+    unknown = [part for part in parts if part not in INSTRUMENT_PART_NAMES]
     if unknown:
         raise InputError(f"unknown part {unknown[0]!r}; the parts are shaft, wrist and gripper")
     listed = {part: collect_mask_files([where]) for part, where in parts.items()}

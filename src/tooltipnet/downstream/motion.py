@@ -84,14 +84,28 @@ def unbroken_runs(frames: np.ndarray, present: np.ndarray) -> list[np.ndarray]:
     return runs
 
 
-def log_dimensionless_jerk(points: np.ndarray, dt: float) -> float:
-    """LDLJ of one run of positions ``(N, D)`` sampled every ``dt``, from its speed profile."""
-    speed = np.linalg.norm(np.gradient(points, dt, axis=0), axis=1)
+def grasp_point(tips: np.ndarray) -> np.ndarray:
+    """(F, D): the midpoint of each frame's two tips ``(F, 2, D)``, the point the motion metrics follow."""
+    return tips.mean(axis=1)
+
+
+def jaw_opening(tips: np.ndarray) -> np.ndarray:
+    """(F,): the distance between each frame's two tips."""
+    return np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
+
+
+def speed_profile(points: np.ndarray, dt: float) -> np.ndarray:
+    """(N,): the speed along one unbroken run of positions ``(N, D)`` sampled every ``dt``."""
+    return np.linalg.norm(np.gradient(points, dt, axis=0), axis=1)
+
+
+def log_dimensionless_jerk(speed: np.ndarray, dt: float) -> float:
+    """LDLJ of one speed profile sampled every ``dt`` (:func:`speed_profile`)."""
     peak = speed.max()
-    if len(points) < 5 or peak <= 0:
+    if len(speed) < 5 or peak <= 0:
         return float("nan")
     second = np.gradient(np.gradient(speed, dt), dt)
-    duration = dt * (len(points) - 1)
+    duration = dt * (len(speed) - 1)
     integral = np.trapezoid(second ** 2, dx=dt)
     return float(-np.log(duration ** 3 / peak ** 2 * integral)) if integral > 0 else float("nan")
 
@@ -140,8 +154,8 @@ def motion_metrics(frames: Sequence[int], tips: np.ndarray, fps: float | None = 
         raise InputError(f"motion: fps must be positive, got {fps}")
     dt = 1.0 / fps if fps else 1.0
     present = np.isfinite(tips).all(axis=(1, 2))
-    grasp = tips.mean(axis=1)
-    opening = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
+    grasp = grasp_point(tips)
+    opening = jaw_opening(tips)
     runs = [r for r in unbroken_runs(frames, present) if len(r) >= 2]
     steps = np.concatenate([np.linalg.norm(np.diff(grasp[r], axis=0), axis=1) for r in runs]) if runs else np.zeros(0)
     moving_time = dt * len(steps)
@@ -155,9 +169,9 @@ def motion_metrics(frames: Sequence[int], tips: np.ndarray, fps: float | None = 
         ok = np.isfinite(values_arr)
         return float(np.average(values_arr[ok], weights=weights[ok])) if ok.any() else float("nan")
 
-    ldlj = weighted([log_dimensionless_jerk(grasp[r], dt) for r in smooth_runs])
-    sparc = weighted([spectral_arc_length(np.linalg.norm(np.gradient(grasp[r], dt, axis=0), axis=1), 1.0 / dt)
-                      for r in smooth_runs])
+    profiles = [speed_profile(grasp[r], dt) for r in smooth_runs]
+    ldlj = weighted([log_dimensionless_jerk(speed, dt) for speed in profiles])
+    sparc = weighted([spectral_arc_length(speed, 1.0 / dt) for speed in profiles])
     seen = opening[present]
     nan = float("nan")
     return MotionMetrics(
@@ -245,13 +259,13 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
     time_unit = "s" if fps else "frame"
     for track in tracks:
         t = track.frames / fps if fps else track.frames.astype(float)
-        grasp = track.tips.mean(axis=1)
+        grasp = grasp_point(track.tips)
         speed = np.full(len(t), np.nan)
         consecutive = np.diff(track.frames) == 1
         step = np.linalg.norm(np.diff(grasp, axis=0), axis=1) * (fps or 1.0)
         speed[1:][consecutive] = step[consecutive]
         ax_speed.plot(t, speed, label=f"instrument {track.instrument}")
-        ax_open.plot(t, np.linalg.norm(track.tips[:, 0] - track.tips[:, 1], axis=1))
+        ax_open.plot(t, jaw_opening(track.tips))
     unit = tracks[0].length_unit if tracks else "px"
     ax_speed.set_ylabel(f"grasp point speed ({unit}/{time_unit})")
     ax_open.set_ylabel(f"jaw opening ({unit})")
@@ -264,5 +278,6 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
     plt.close(fig)
 
 
-__all__ = ("MIN_RUN_FRAMES", "IDLE_FRACTION", "MotionMetrics", "unbroken_runs", "log_dimensionless_jerk",
-           "spectral_arc_length", "motion_metrics", "TipTrack", "read_tip_tracks", "plot_motion")
+__all__ = ("MIN_RUN_FRAMES", "IDLE_FRACTION", "MotionMetrics", "unbroken_runs", "grasp_point", "jaw_opening",
+           "speed_profile", "log_dimensionless_jerk", "spectral_arc_length", "motion_metrics", "TipTrack",
+           "read_tip_tracks", "plot_motion")

@@ -192,6 +192,10 @@ def track_cmd(
                                          "PSM1/PSM3, COCO with track_id, or CSV): score each true instrument's "
                                          "following track; writes track_scores.json. Its frames meet the masks by the "
                                          "last number in their names, as the masks are ordered."),
+    fill_hidden: bool = typer.Option(False, "--fill-hidden", help="Where the detector puts both tips on one jaw "
+                                     "(the other hidden) while the frames around show them apart, put the hidden "
+                                     "tip back from those frames; flagged in the CSV's inferred column, with the frames to "
+                                     "the nearest one showing both jaws in inferred_gap."),
     device: str = device_option(),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
@@ -242,7 +246,8 @@ def track_cmd(
         warnings.simplefilter("always", UserWarning)
         trajectories, first = track_masks(iter_mask_frames(frames, mask_encoding, chosen), detector, smoothing,
                                           measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
-                                          total=total, instance_maps=instance_maps, split=split)
+                                          total=total, instance_maps=instance_maps, split=split,
+                                          fill_hidden=fill_hidden)
     for w in caught:  # one line each, as the other commands print theirs
         typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -259,6 +264,7 @@ def track_cmd(
             f"{int(seen[:, 1].sum())}, gaps {int((~seen).any(axis=1).sum())} frames, detector order swapped "
             f"in {int(tr.reordered.sum())}; noise {tr.measurement_std:.2f} px, accel {tr.accel_std:.2f} px/frame^2; "
             f"median speed {np.median(speed) if speed.size else float('nan'):.2f} px/frame"
+            + (f"; a hidden tip put back in {int(tr.inferred.any(axis=1).sum())} frames" if fill_hidden else "")
         )
     if true_tracks is not None:
         _score_tracks(console, out_dir / "track_scores.json", trajectories, true_tracks, truth)

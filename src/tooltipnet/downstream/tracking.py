@@ -18,6 +18,9 @@ strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with i
    on detectors whose errors come in runs (the SVD baseline) it made the error larger on simulated sequences.
 4. **Gaps**: a frame where the detector gives no tip stays NaN in every output. The filter predicts through it,
    but no point is invented for it.
+5. **Hidden jaws** (``fill_hidden``, off by default): where the detector gave both tips on one point while the
+   frames around show the jaws apart, the hidden jaw's tip is put back from them before association
+   (:mod:`tooltipnet.downstream.hidden_tips`) and flagged in ``Trajectory.inferred``.
 """
 
 from __future__ import annotations
@@ -455,6 +458,14 @@ class Trajectory:
     mode: str
     measurement_std: float
     accel_std: float
+    inferred: np.ndarray | None = None
+    inferred_gap: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.inferred is None:
+            self.inferred = np.zeros(self.tips.shape[:2], bool)
+        if self.inferred_gap is None:
+            self.inferred_gap = np.full(len(self.frames), np.nan)
 
     @property
     def speed(self) -> np.ndarray:
@@ -470,10 +481,11 @@ class Trajectory:
 def track_detections(
     frames: Sequence[int], tips: np.ndarray, confidence: np.ndarray | None = None, mode: str = "offline",
     measurement_std: float | None = None, accel_std: float | None = None, gate: float | None = None,
-    associate: bool = True, status: Sequence[str] | None = None, instance_id: int = 0,
+    associate: bool = True, status: Sequence[str] | None = None, instance_id: int = 0, fill_hidden: bool = False,
 ) -> Trajectory:
     """Associate and smooth one instrument's detections: ``tips`` (F, 2, 2) (NaN = no tip), ``confidence`` (F, 2)
-    (NaN = none given; it scales the measurement noise as 1 / confidence).
+    (NaN = none given; it scales the measurement noise as 1 / confidence). ``fill_hidden``: put back the tip of
+    a jaw hidden for some frames (module docstring, step 5; causal in ``mode="online"``).
 
     ``measurement_std`` (px) and ``accel_std`` (px/frame^2): None estimates them from the data (see the module
     docstring).
@@ -486,7 +498,16 @@ def track_detections(
         raise InputError(f"tips must have shape ({len(frames)}, 2, 2) for {len(frames)} frames, got {tips.shape}")
     tips = tips.copy()
     tips[~np.isfinite(tips).all(axis=-1)] = np.nan
+    raw = tips.copy()
     conf = np.full((len(frames), 2), np.nan) if confidence is None else np.asarray(confidence, np.float64)
+    inferred = np.zeros((len(frames), 2), bool)
+    inferred_gap = np.full(len(frames), np.nan)
+    if fill_hidden:
+        from tooltipnet.downstream.hidden_tips import fill_hidden_tips
+
+        fill = fill_hidden_tips(frames, tips, causal=mode == "online")
+        tips, inferred, inferred_gap = fill.tips, fill.inferred, fill.anchor_distance
+        conf = np.where(inferred, np.nan, conf)
     weights = np.where(np.isfinite(conf), np.clip(conf, 0.0, 1.0), 1.0)
 
     # Pass 1 associates with rough noise settings so the noise estimate sees each jaw's own motion.
@@ -525,13 +546,16 @@ def track_detections(
     out[~seen] = np.nan
     vel[~seen] = np.nan
     conf_assoc = np.full_like(conf, np.nan)
+    inferred_assoc = np.zeros_like(inferred)
     for t in range(2):
         has = run.order[:, t] >= 0
         conf_assoc[has, t] = conf[np.flatnonzero(has), run.order[has, t]]
+        inferred_assoc[has, t] = inferred[np.flatnonzero(has), run.order[has, t]]
     reordered = (run.order[:, 0] == 1) | (run.order[:, 1] == 0)
-    return Trajectory(instance_id, frames, tips, assoc, out, vel, conf_assoc,
+    return Trajectory(instance_id, frames, raw, assoc, out, vel, conf_assoc,
                       list(status) if status is not None else ["ok"] * len(frames), reordered, mode,
-                      float(measurement_std), float(accel_std))
+                      float(measurement_std), float(accel_std), inferred_assoc,
+                      inferred_gap)
 
 
 def _continuous_opening(tips: np.ndarray, order: np.ndarray, min_opening: float = 0.0) -> np.ndarray:
@@ -887,12 +911,12 @@ def run_detector(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: D
 def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: Detector, mode: str = "offline",
                 measurement_std: float | None = None, accel_std: float | None = None,
                 gate: float | None = None, progress: bool = False, total: int | None = None,
-                instance_maps: Iterable[np.ndarray] | None = None, split: bool = False,
+                instance_maps: Iterable[np.ndarray] | None = None, split: bool = False, fill_hidden: bool = False,
                 ) -> tuple[list[Trajectory], np.ndarray | None]:
     """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask.
     ``instance_maps``: which instrument each pixel is, one map per frame; ``split``: find the instruments with the
     splitter and link them across frames (:func:`run_detector`; offline, it also goes back through a start where
-    the instruments are merged)."""
+    the instruments are merged); ``fill_hidden``: :func:`track_detections`'s."""
     frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps, split,
                                                rewind=mode == "offline")
     trajectories = []
@@ -900,7 +924,7 @@ def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: De
         e = per_instance[instance_id]
         trajectories.append(track_detections(frames, np.array(e["tips"]), np.array(e["confidence"]), mode,
                                              measurement_std, accel_std, gate, status=e["status"],
-                                             instance_id=instance_id))
+                                             instance_id=instance_id, fill_hidden=fill_hidden))
     return trajectories, first
 
 
@@ -992,7 +1016,7 @@ def score_instrument_tracks(trajectories: Sequence[Trajectory], true_tips: np.nd
 # --------------------------------------------------------------------------------------------- outputs
 
 TRAJECTORY_COLUMNS = ("instrument", "frame", "tip", "x", "y", "speed_px_per_frame", "speed_px_per_s", "confidence",
-                      "raw_x", "raw_y", "status")
+                      "raw_x", "raw_y", "status", "inferred", "inferred_gap")
 
 
 def trajectory_rows(trajectories: list[Trajectory], fps: float | None = None) -> list[dict]:
@@ -1013,7 +1037,8 @@ def trajectory_rows(trajectories: list[Trajectory], fps: float | None = None) ->
                     "speed_px_per_s": cell(speed[k, t] * fps) if fps else "",
                     "confidence": cell(tr.confidence[k, t], 4),
                     "raw_x": cell(tr.associated[k, t, 0]), "raw_y": cell(tr.associated[k, t, 1]),
-                    "status": tr.status[k],
+                    "status": tr.status[k], "inferred": int(tr.inferred[k, t]),
+                    "inferred_gap": str(int(tr.inferred_gap[k])) if tr.inferred[k, t] else "",
                 })
     return rows
 
@@ -1071,7 +1096,8 @@ def plot_trajectories(path: str | Path, trajectories: list[Trajectory], backgrou
 
 def draw_overlay(labels: np.ndarray, trajectories: list[Trajectory], k: int, trail: int = 15) -> np.ndarray:
     """RGB (H, W, 3) of frame index ``k``: the mask, each tip's last ``trail`` output positions, the raw detection
-    (small ring) and the output tip (filled dot)."""
+    (small ring) and the output tip (filled dot; a ring with a cross where the tip was put back from the
+    neighbouring frames, ``Trajectory.inferred``)."""
     import cv2
 
     from tooltipnet.labels import TIP_COLOURS_PRED, colourize
@@ -1092,7 +1118,10 @@ def draw_overlay(labels: np.ndarray, trajectories: list[Trajectory], k: int, tra
             if np.isfinite(tr.associated[k, t]).all():
                 cv2.circle(img, pt(tr.associated[k, t]), 5 << shift, colour, 1, cv2.LINE_AA, shift)
             if np.isfinite(tr.tips[k, t]).all():
-                cv2.circle(img, pt(tr.tips[k, t]), 3 << shift, colour, -1, cv2.LINE_AA, shift)
+                cv2.circle(img, pt(tr.tips[k, t]), 3 << shift, colour, 1 if tr.inferred[k, t] else -1, cv2.LINE_AA,
+                           shift)
+                if tr.inferred[k, t]:
+                    cv2.drawMarker(img, tuple(int(round(v)) for v in tr.tips[k, t]), colour, cv2.MARKER_CROSS, 7)
     if trajectories and img.shape[1] >= 240:
         caption = f"frame {int(trajectories[0].frames[k])}  ring: detection  dot: output ({trajectories[0].mode})"
         cv2.putText(img, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (230, 230, 230), 1, cv2.LINE_AA)

@@ -1,0 +1,137 @@
+"""A jaw hidden for a while in a video: put its tip back from the frames around it.
+
+Where one jaw hides behind the other or behind the wrist, a single-frame detector sees one tip and hands it back
+twice: both tips on the visible one ("collapsed"; ToolTipNet does this on most of its misses, docs/bench-model.md,
+"Session 9"). In a video the frames before and after still show both jaws. The hidden jaw's tip is then placed
+at the visible tip plus the opening vector (hidden tip minus visible tip) of those frames: held from the one
+frame next to the run, or interpolated linearly between the frames on both sides.
+
+A collapse is told from jaws that really shut by two tests, each with a parameter:
+
+* the answer before (or after) it had the tips at least ``jump_px`` apart, at most ``max_gap`` frame numbers
+  away: jaws that close pass through small openings on the way;
+* the collapsed point lies on one of that frame's tips (within ``near_share`` of the opening): a pair of jaws
+  that shuts meets near the middle (0.5 of the opening from each tip), a hidden jaw leaves the visible one where
+  it was.
+
+Inside a run the two jaws are carried from frame to frame: a detector may put the collapsed point on one jaw,
+then on the other, and the point is taken for whichever jaw it lies nearer. ``causal=True`` (online tracking) uses
+the frames before a run only.
+
+Shapes: F frames, 2 tips, 2 pixel coordinates (project convention); NaN = no answer. Nothing is filled for a
+frame without an answer, and every filled tip is flagged, so a user can keep or drop it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+#: A frame's two tips closer than this (px) are one answer given for both jaws.
+COLLAPSE_PX = 3.0
+#: The frame next to a collapse must have had its tips at least this far apart (px).
+JUMP_PX = 15.0
+#: The collapsed point must lie within this share of that frame's opening from one of its tips. On 34 collapse
+#: edges of the bundled model in 20 simulated sequences (``benchmarks/bench_hidden_tips.py --seed 5``) the share
+#: was 0.05-0.30 for 30 of them; jaws shutting symmetrically meet at 0.5.
+NEAR_SHARE = 0.35
+#: Inside a run, a collapsed point farther than this share of the opening from both carried jaws lies on
+#: neither, and its frame is left as it is (on those sequences 0.6 filled 216 frames and fixed 97, 1.0 filled
+#: 259 and fixed 108, no limit 263 and 108 with a larger RMSE).
+WALK_SHARE = 1.0
+#: At most this many frame numbers between the collapse and the frame whose opening is carried over.
+MAX_GAP = 3
+
+
+@dataclass
+class HiddenTipFill:
+    """``tips`` (F, 2, 2): the detections with each collapsed frame's second tip put back (tip 0 the visible one,
+    tip 1 the filled one there; elsewhere as given); ``inferred`` (F, 2) bool: True for a filled tip;
+    ``anchor_distance`` (F,): frame numbers to the nearest frame whose opening was carried over (NaN where
+    nothing was filled)."""
+
+    tips: np.ndarray
+    inferred: np.ndarray
+    anchor_distance: np.ndarray
+
+    @property
+    def filled_frames(self) -> int:
+        return int(self.inferred.any(axis=1).sum())
+
+
+def collapsed(tips: np.ndarray, collapse_px: float = COLLAPSE_PX) -> np.ndarray:
+    """(F,) bool: frames answered with both tips within ``collapse_px`` of each other."""
+    tips = np.asarray(tips, np.float64)
+    answered = np.isfinite(tips).all(axis=(1, 2))
+    opening = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
+    return answered & (np.nan_to_num(opening, nan=np.inf) < collapse_px)
+
+
+def _on_a_tip(tips_anchor: np.ndarray, point: np.ndarray, near_share: float) -> bool:
+    """Whether ``point`` lies within ``near_share`` of the opening from one of an anchor frame's tips (2, 2)."""
+    opening = float(np.linalg.norm(tips_anchor[0] - tips_anchor[1]))
+    return float(np.linalg.norm(tips_anchor - point, axis=1).min()) <= near_share * opening
+
+
+def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float = COLLAPSE_PX,
+                     jump_px: float = JUMP_PX, near_share: float = NEAR_SHARE, max_gap: int = MAX_GAP,
+                     causal: bool = False) -> HiddenTipFill:
+    """Put back the second tip of collapsed frames from the frames around them (module docstring).
+
+    ``frames`` (F,) strictly increasing frame numbers; ``tips`` (F, 2, 2). A run of collapsed frames is the
+    answered frames between two answered frames that are not collapsed; frames without an answer inside it are
+    skipped, not filled.
+    """
+    frames = np.asarray(frames, np.int64)
+    tips = np.asarray(tips, np.float64)
+    out = tips.copy()
+    inferred = np.zeros(tips.shape[:2], bool)
+    anchor_distance = np.full(len(tips), np.nan)
+    answered = np.flatnonzero(np.isfinite(tips).all(axis=(1, 2)))
+    is_collapsed = collapsed(tips, collapse_px)
+    opening = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
+
+    i = 0
+    while i < len(answered):
+        if not is_collapsed[answered[i]]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < len(answered) and is_collapsed[answered[j + 1]]:
+            j += 1
+        run = answered[i:j + 1]
+        before = answered[i - 1] if i > 0 else None
+        after = answered[j + 1] if j + 1 < len(answered) and not causal else None
+        i = j + 1
+        anchors = [a for a, edge in ((before, run[0]), (after, run[-1]))
+                   if a is not None and opening[a] >= jump_px and abs(frames[a] - frames[edge]) <= max_gap
+                   and _on_a_tip(tips[a], tips[edge].mean(axis=0), near_share)]
+        if not anchors:
+            continue
+        # The opening vector (jaw 1 minus jaw 0) of each anchor, the right one turned to agree with the left one:
+        # within a run the jaws turn far less than half a turn.
+        openings = [tips[a, 1] - tips[a, 0] for a in anchors]
+        if len(anchors) == 2 and openings[0] @ openings[1] < 0:
+            openings[1] = -openings[1]
+        # Walk away from the first anchor, carrying both jaws: the collapsed point is whichever jaw it lies on
+        # (a detector may put it on one jaw, then on the other), the other jaw sits the opening away.
+        jaws = tips[anchors[0]].copy()
+        order = run if anchors[0] == before else run[::-1]
+        for k in order:
+            if len(anchors) == 2:
+                w = (frames[k] - frames[anchors[0]]) / (frames[anchors[1]] - frames[anchors[0]])
+                offset = (1.0 - w) * openings[0] + w * openings[1]
+            else:
+                offset = openings[0]
+            point = tips[k].mean(axis=0)
+            dist = np.linalg.norm(jaws - point, axis=1)
+            if dist.min() > WALK_SHARE * float(np.linalg.norm(offset)):
+                continue  # on neither jaw: left as the detector gave it
+            jaws = np.stack([point, point + offset]) if dist[0] <= dist[1] else np.stack([point - offset, point])
+            visible = int(np.argmin(dist))
+            out[k, 0], out[k, 1] = jaws[visible], jaws[1 - visible]
+            inferred[k, 1] = True
+            anchor_distance[k] = min(abs(frames[k] - frames[a]) for a in anchors)
+    return HiddenTipFill(out, inferred, anchor_distance)

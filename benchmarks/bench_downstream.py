@@ -149,7 +149,8 @@ def bench_pair_tracking(args, figures: Path | None) -> None:
         for name, det in detectors.items():
             for how in ("instance maps", "splitter"):
                 tracks, _ = track_masks(seq.frames(), det, "offline", split=how == "splitter",
-                                        instance_maps=seq.instances if how == "instance maps" else None)
+                                        instance_maps=seq.instances if how == "instance maps" else None,
+                                        fill_hidden=args.fill_hidden)
                 rows.setdefault((name, how), []).append((score_instrument_tracks(tracks, seq.tips, valid),
                                                          len(tracks)))
                 if figures is not None and s == 0 and name == "tooltipnet":
@@ -158,7 +159,7 @@ def bench_pair_tracking(args, figures: Path | None) -> None:
                                       title=f"two instruments, pair sequence 0, the bundled model, told apart "
                                             f"by the {how} (a colour per track; jaw 2 dotted)")
             for i, alone in enumerate(seq.alone):
-                tracks, _ = track_masks(alone.frames(), det, "offline")
+                tracks, _ = track_masks(alone.frames(), det, "offline", fill_hidden=args.fill_hidden)
                 rows.setdefault((name, "alone"), []).append(
                     (score_instrument_tracks(tracks, alone.tips[:, None], valid[:, i:i + 1]), len(tracks)))
         overlap = int(((seq.alone[0].labels > 0) & (seq.alone[1].labels > 0)).any(axis=(1, 2)).sum())
@@ -166,7 +167,8 @@ def bench_pair_tracking(args, figures: Path | None) -> None:
               f"image: instrument 1 in "
               f"{int(valid[:, 0].sum())}, instrument 2 in {int(valid[:, 1].sum())} "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    print(f"\n{args.pair_sequences} two-instrument sequences of {args.frames} frames, offline smoothing")
+    print(f"\n{args.pair_sequences} two-instrument sequences of {args.frames} frames, offline smoothing"
+          + (", hidden tips filled" if args.fill_hidden else ""))
     print("| detector | instruments told apart by | instrument-frames | accuracy of the following track | "
           "frames it follows | track changes | tracks per sequence |")
     print("|---|---|---:|---:|---:|---:|---:|")
@@ -346,6 +348,7 @@ def main() -> None:
     parser.add_argument("--baselines", type=float, nargs="+", default=[4.5], help="mm")
     parser.add_argument("--checkpoint", default=None, help="ToolTipNet checkpoint to add as a detector")
     parser.add_argument("--figures", type=Path, default=None, help="folder for the PNG figures")
+    parser.add_argument("--fill-hidden", action="store_true", help="track with fill_hidden (track --fill-hidden)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip", nargs="*", default=[], choices=["tracking", "pair-tracking", "stereo", "stereo-noise", "registration", "pipeline"])
     args = parser.parse_args()

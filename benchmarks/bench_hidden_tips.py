@@ -1,7 +1,7 @@
 """Putting back a jaw hidden for some frames (``tooltipnet track --fill-hidden``), measured on simulated sequences.
 
     python benchmarks/bench_hidden_tips.py [--sequences 20] [--frames 90] [--seed 6] [--checkpoint DIR_OR_CKPT]
-        [--figure docs/figures/bench-hidden-tips.png]
+        [--figure docs/figures/bench-hidden-tips.png] [--realistic]
 
 Each sequence is rendered by the simulator (``tooltipnet simulate-sequence``'s motion, 30 fps) and every mask goes
 through the bundled model (or ``--checkpoint``). The detections are then tracked as ``tooltipnet track`` tracks
@@ -15,6 +15,8 @@ lie on the image, best pairing, as Table 1). Printed:
   true tips themselves (with 1 px of noise), which only a real closure mistaken for a hidden jaw can cause;
 * the median error and rank correlation (Spearman, over the sequences) of the jaw-opening and smoothness metrics
   of ``tooltipnet motion``, with and without the fill;
+* ``--realistic``: every mask gets the flaws of ``tooltipnet simulate --realistic``, drawn afresh for each frame
+  (masks that flicker from frame to frame, harsher than a video segmenter's), before the model sees it;
 * ``--figure``: the jaw opening over time in the sequence with the most filled frames (truth, detections, filled).
 
 The fill's parameters were chosen on the first 20 sequences of seed 5 (``--seed 5``); the default seed is another.
@@ -35,6 +37,7 @@ from tooltipnet.downstream.motion import motion_metrics
 from tooltipnet.downstream.tracking import track_detections
 from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse
 from tooltipnet.models.detector import TipDetector
+from tooltipnet.sim.flaws import make_realistic
 from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence
 
 MODES = ("none", "online", "offline")
@@ -55,11 +58,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=6)
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--figure", type=Path, default=None, help="PNG of the opening over time")
+    parser.add_argument("--realistic", action="store_true", help="flaw every mask, drawn afresh per frame")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
 
     rng = np.random.default_rng(args.seed)  # the sequences alone draw from it, so a seed gives the same ones here
     noise_rng = np.random.default_rng(args.seed + 1_000)  # as in any script that renders with render_sequence
+    flaw_rng = np.random.default_rng(args.seed + 2_000)
     config = SequenceConfig(n_frames=args.frames)
     camera = default_camera(640, 512, 800.0)
     detector = TipDetector.pretrained() if args.checkpoint is None else TipDetector.from_checkpoint(args.checkpoint)
@@ -74,7 +79,8 @@ def main() -> None:
     start = time.perf_counter()
     for s in range(args.sequences):
         seq = render_sequence(rng, config, camera=camera)
-        preds = detector.predict_batch(list(seq.labels), batch_size=16)
+        masks = [make_realistic(m, flaw_rng) for m in seq.labels] if args.realistic else list(seq.labels)
+        preds = detector.predict_batch(masks, batch_size=16)
         tips = np.array([p.tips for p in preds])
         conf = np.array([p.confidence for p in preds])
         true = seq.tips
@@ -110,7 +116,8 @@ def main() -> None:
         print(f"sequence {s}: {len(seq)} frames, both tips on the image in {int(valid.sum())}, "
               f"{time.perf_counter() - start:.0f} s", flush=True)
 
-    print(f"\n{args.sequences} sequences of {args.frames} frames, seed {args.seed}; "
+    print(f"\n{args.sequences} sequences of {args.frames} frames, seed {args.seed}"
+          + (", flawed masks" if args.realistic else "") + "; "
           f"fill_hidden_tips {1000 * t_fill / n_fill:.3f} ms per frame\n")
     print("| frame rate | smoothing | accuracy | mean RMSE px | with the fill: accuracy | mean RMSE px |")
     print("|---|---|---:|---:|---:|---:|")

@@ -11,6 +11,7 @@ from tooltipnet.cli import app
 from tooltipnet.downstream import tracking
 from tooltipnet.downstream.hidden_tips import collapsed, fill_hidden_tips
 from tooltipnet.downstream.tracking import track_detections
+from tooltipnet.errors import InputError
 from tooltipnet.eval.metrics import frame_rmse
 from tooltipnet.labels import Part
 from tooltipnet.prediction import TipPrediction
@@ -88,6 +89,14 @@ def test_gaps_are_not_filled_and_a_far_anchor_is_not_used():
     assert fill_hidden_tips(frames, det, max_gap=6).filled_frames == 0
     # 6 frames of motion (20 px) also move the collapsed point 0.5 of the opening off the anchors' tips
     assert fill_hidden_tips(frames, det, max_gap=6, near_share=0.6).filled_frames == 9
+
+
+def test_bad_shapes_and_frame_order_are_one_line_errors():
+    frames, true = _moving_jaws(10)
+    with pytest.raises(InputError, match="shape"):
+        fill_hidden_tips(frames, true[:, 0])
+    with pytest.raises(InputError, match="increase"):
+        fill_hidden_tips(frames[::-1], true)
 
 
 def test_tracking_flags_the_filled_tips_and_gives_them_no_confidence():

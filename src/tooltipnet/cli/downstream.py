@@ -194,8 +194,8 @@ def track_cmd(
                                          "last number in their names, as the masks are ordered."),
     fill_hidden: bool = typer.Option(False, "--fill-hidden", help="Where the detector puts both tips on one jaw "
                                      "(the other hidden) while the frames around show them apart, put the hidden "
-                                     "tip back from those frames; flagged in the CSV's inferred column, with the frames to "
-                                     "the nearest one showing both jaws in inferred_gap."),
+                                     "tip back from those frames; flagged in the CSV's inferred column, with the "
+                                     "frames to the nearest one showing both jaws in inferred_gap."),
     device: str = device_option(),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from

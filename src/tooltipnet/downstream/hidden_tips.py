@@ -29,6 +29,8 @@ from typing import Sequence
 
 import numpy as np
 
+from tooltipnet.errors import InputError
+
 #: A frame's two tips closer than this (px) are one answer given for both jaws.
 COLLAPSE_PX = 3.0
 #: The frame next to a collapse must have had its tips at least this far apart (px).
@@ -86,6 +88,10 @@ def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float
     """
     frames = np.asarray(frames, np.int64)
     tips = np.asarray(tips, np.float64)
+    if tips.shape != (len(frames), 2, 2):
+        raise InputError(f"tips must have shape ({len(frames)}, 2, 2) for {len(frames)} frames, got {tips.shape}")
+    if len(frames) > 1 and not (np.diff(frames) > 0).all():
+        raise InputError("frame numbers must increase strictly")
     out = tips.copy()
     inferred = np.zeros(tips.shape[:2], bool)
     anchor_distance = np.full(len(tips), np.nan)

@@ -121,6 +121,32 @@ def test_the_command_reads_track_and_triangulate_csvs_and_writes_json_csv_and_a_
         motion_metrics(np.arange(40), points).path_length, rel=1e-5)
 
 
+def test_the_command_counts_or_drops_the_tips_that_track_put_back(tmp_path):
+    from tooltipnet.cli.downstream import _write_csv
+    from tooltipnet.downstream.tracking import track_detections, trajectory_rows
+
+    tips = _tips_about(_circle(91, 40.0), 20.0)
+    tips[30:33] = np.nan
+    detected = tips.copy()
+    detected[50:60] = tips[50:60, :1]  # both tips on jaw 1: jaw 2 hidden for 10 frames
+    trajectory = track_detections(np.arange(91), detected, None, mode="none", fill_hidden=True)
+    assert trajectory.inferred.any(axis=1).sum() == 10
+    rows = trajectory_rows([trajectory], fps=30.0)
+    _write_csv(tmp_path / "trajectory.csv", rows[0].keys(), rows)
+    (track,) = read_tip_tracks(tmp_path / "trajectory.csv")
+    np.testing.assert_array_equal(np.flatnonzero(track.inferred), np.arange(50, 60))
+    for extra, coverage, share in (([], 88 / 91, 10 / 88), (["--drop-inferred"], 78 / 91, 0.0)):
+        r = runner.invoke(app, ["motion", str(tmp_path / "trajectory.csv"), "--json", str(tmp_path / "m.json"),
+                                *extra])
+        assert r.exit_code == 0, r.output
+        (metrics,) = json.loads((tmp_path / "m.json").read_text())["instruments"]
+        assert metrics["coverage"] == pytest.approx(coverage) and metrics["inferred_share"] == pytest.approx(share)
+        # the filled tips lie where the hidden jaw was, so the opening stays the true one (the collapse gave 0)
+        assert metrics["opening_mean"] == pytest.approx(motion_metrics(np.arange(91), tips).opening_mean, abs=0.05)
+    # a source that does not say which tips were put back (triangulate's CSV) reports no share
+    assert np.isnan(motion_metrics(np.arange(91), tips).inferred_share)
+
+
 def test_bad_tip_files_give_one_line(tmp_path):
     (tmp_path / "other.csv").write_text("a,b\n1,2\n")
     (tmp_path / "tip3.csv").write_text("frame,tip,x,y\n0,3,1,2\n")

@@ -423,6 +423,8 @@ def motion_cmd(
     csv_out: Optional[Path] = typer.Option(None, "--csv", help="Write the metrics as CSV, one row per instrument."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the grasp point's speed and the jaw opening "
                                         "against time into this PNG."),
+    drop_inferred: bool = typer.Option(False, "--drop-inferred", help="Treat the frames with a tip put back by "
+                                       "track --fill-hidden as gaps (default: use them, and report their share)."),
 ) -> None:
     """Motion metrics of each instrument for skill assessment: path length, speed, idle share, smoothness (log
     dimensionless jerk, SPARC), jaw opening and workspace of the grasp point (the midpoint of the two tips).
@@ -434,14 +436,16 @@ def motion_cmd(
     from tooltipnet.io.atomic import write_text_atomic
 
     found = read_tip_tracks(tracks)
-    results = [motion_metrics(t.frames, t.tips, fps, t.instrument, t.length_unit) for t in found]
+    if drop_inferred:
+        found = [t.without_inferred() for t in found]
+    results = [motion_metrics(t.frames, t.tips, fps, t.instrument, t.length_unit, t.inferred) for t in found]
     first = results[0]
     length, time_unit = first.length_unit, first.time_unit
     area = f"{length}^{found[0].tips.shape[2]}"
     table = Table(title=f"motion of {tracks}")
     for heading in ("instrument", "frames", "coverage", f"path ({length})", f"mean speed ({length}/{time_unit})",
                     f"p95 speed ({length}/{time_unit})", "idle", "LDLJ", "SPARC", f"opening ({length})",
-                    f"workspace ({area})"):
+                    f"workspace ({area})", "tips put back"):
         table.add_column(heading, justify="right")
 
     def num(v: float, digits: int = 1) -> str:
@@ -451,7 +455,7 @@ def motion_cmd(
         table.add_row(str(m.instrument), str(m.frames), num(m.coverage, 3), num(m.path_length), num(m.mean_speed),
                       num(m.speed_p95), num(m.idle_share, 3), num(m.log_dimensionless_jerk, 2),
                       num(m.spectral_arc_length, 2), f"{num(m.opening_mean)} ({num(m.opening_p5)}-{num(m.opening_p95)})",
-                      num(m.workspace, 0))
+                      num(m.workspace, 0), num(m.inferred_share, 3))
     Console(width=160).print(table)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps({"source": str(tracks), "fps": fps,

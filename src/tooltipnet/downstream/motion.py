@@ -66,6 +66,9 @@ class MotionMetrics:
     opening_p5: float
     opening_p95: float
     workspace: float  # convex hull area (2-D, unit^2) or volume (3-D, unit^3) of the grasp point's positions
+    #: Share of the frames with tips where a tip was put back from the frames around (``track --fill-hidden``);
+    #: NaN where the source does not say.
+    inferred_share: float = float("nan")
 
     def to_dict(self) -> dict:
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in asdict(self).items()}
@@ -141,9 +144,11 @@ def _workspace(points: np.ndarray) -> float:
 
 
 def motion_metrics(frames: Sequence[int], tips: np.ndarray, fps: float | None = None, instrument: int = 1,
-                   length_unit: str = "px") -> MotionMetrics:
+                   length_unit: str = "px", inferred: np.ndarray | None = None) -> MotionMetrics:
     """The metrics of one instrument: ``frames`` (F,) strictly increasing frame numbers, ``tips`` (F, 2, D) its
-    two tips (D = 2 pixels, or 3 for triangulated points), NaN where there is none; ``fps`` makes times seconds."""
+    two tips (D = 2 pixels, or 3 for triangulated points), NaN where there is none; ``fps`` makes times seconds;
+    ``inferred`` (F,) bool: frames where a tip was put back rather than seen (only counted, as
+    ``inferred_share``)."""
     frames = np.asarray(frames, dtype=np.int64)
     tips = np.asarray(tips, dtype=np.float64)
     if tips.ndim != 3 or tips.shape[1] != 2 or tips.shape[2] not in (2, 3) or len(tips) != len(frames):
@@ -186,17 +191,29 @@ def motion_metrics(frames: Sequence[int], tips: np.ndarray, fps: float | None = 
         opening_p5=float(np.percentile(seen, 5)) if len(seen) else nan,
         opening_p95=float(np.percentile(seen, 95)) if len(seen) else nan,
         workspace=_workspace(grasp[present]),
+        inferred_share=(float(np.asarray(inferred, bool)[present].mean()) if inferred is not None and present.any()
+                        else nan),
     )
 
 
 @dataclass
 class TipTrack:
-    """Tips of one instrument as read from a CSV: ``frames`` (F,), ``tips`` (F, 2, D)."""
+    """Tips of one instrument as read from a CSV: ``frames`` (F,), ``tips`` (F, 2, D); ``inferred`` (F,) bool,
+    frames with a tip put back by ``track --fill-hidden``, where the CSV has the column (else None)."""
 
     instrument: int
     frames: np.ndarray
     tips: np.ndarray
     length_unit: str
+    inferred: np.ndarray | None = None
+
+    def without_inferred(self) -> "TipTrack":
+        """The same track with the frames holding a put-back tip emptied (gaps, as frames without tips)."""
+        if self.inferred is None:
+            return self
+        tips = self.tips.copy()
+        tips[self.inferred] = np.nan
+        return TipTrack(self.instrument, self.frames, tips, self.length_unit, np.zeros_like(self.inferred))
 
 
 def read_tip_tracks(path: str | Path) -> list[TipTrack]:
@@ -223,6 +240,8 @@ def read_tip_tracks(path: str | Path) -> list[TipTrack]:
     if not {"frame", "tip"} <= columns:
         raise InputError(f"{path}: needs the columns frame and tip")
     by_instrument: dict[int, dict[int, np.ndarray]] = {}
+    inferred: dict[int, set[int]] = {}  # instrument -> frames with a put-back tip
+    has_inferred = "inferred" in columns
     for line, row in enumerate(rows, start=2):
         try:
             instrument = int(row.get("instrument") or 1)
@@ -238,11 +257,14 @@ def read_tip_tracks(path: str | Path) -> list[TipTrack]:
             raise InputError(f"{path}, line {line}: tip must be 1 or 2, got {tip}")
         frames = by_instrument.setdefault(instrument, {})
         frames.setdefault(frame, np.full((2, len(axes)), np.nan))[tip - 1] = point
+        if has_inferred and (row["inferred"] or "0").strip() not in ("0", ""):
+            inferred.setdefault(instrument, set()).add(frame)
     tracks = []
     for instrument in sorted(by_instrument):
         numbers = sorted(by_instrument[instrument])
+        flagged = inferred.get(instrument, set())
         tracks.append(TipTrack(instrument, np.array(numbers), np.stack([by_instrument[instrument][n] for n in numbers]),
-                               unit))
+                               unit, np.array([n in flagged for n in numbers]) if has_inferred else None))
     return tracks
 
 

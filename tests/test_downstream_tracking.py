@@ -473,3 +473,24 @@ def test_cli_track_truth_meets_masks_by_the_number_in_their_names(tmp_path):
     r = CliRunner().invoke(app, ["track", str(named), "--method", "svd", "--truth", str(tmp_path / "twice.csv"),
                                  "--out-dir", str(tmp_path / "bad"), "--overlay", "none"])
     assert r.exit_code == 2 and "both have the frame number 1" in r.output
+
+
+def test_cli_track_runs_the_bundled_models_int8_pipeline(tmp_path):
+    from tooltipnet.models.detector import ASSET_DIR
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k, path in enumerate(sorted((ASSET_DIR.parent / "samples" / "clean" / "masks").glob("*.png"))[:6]):
+        (frames / f"frame_{k:03d}.png").write_bytes(path.read_bytes())
+    raw = {}
+    for runtime in ("torch", "onnx-int8"):
+        out = tmp_path / runtime
+        r = CliRunner().invoke(app, ["track", str(frames), "--out-dir", str(out), "--overlay", "none",
+                                     "--smoothing", "none", "--runtime", runtime])
+        assert r.exit_code == 0, r.output
+        rows = list(csv.DictReader((out / "trajectory.csv").open()))
+        raw[runtime] = np.array([[float(row["raw_x"]), float(row["raw_y"])] for row in rows]).reshape(-1, 2, 2)
+    assert raw["torch"].shape == (6, 2, 2)
+    assert np.median(frame_rmse(raw["onnx-int8"], raw["torch"])) < 0.5
+    r = CliRunner().invoke(app, ["track", str(frames), "--method", "svd", "--runtime", "onnx"])
+    assert r.exit_code == 2 and "only --method model" in r.output

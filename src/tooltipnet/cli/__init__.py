@@ -28,6 +28,13 @@ def device_option(what: str = "ToolTipNet's network"):
     return typer.Option("cpu", "--device", help=f"Where {what} runs: cpu, cuda, cuda:N or mps.")
 
 
+def runtime_option():
+    """The ``--runtime`` option of every command that runs ToolTipNet (:data:`tooltipnet.models.detector.RUNTIMES`)."""
+    return typer.Option("torch", "--runtime", help="torch, onnx or onnx-int8 (onnxruntime on the model.onnx / "
+                        "model.int8.onnx beside the weights; the bundled model ships the int8 one, about 2x "
+                        "faster on CPUs with VNNI/AMX).")
+
+
 def mask_encoding_option(what: str = "the masks"):
     """The ``--mask-encoding`` option of every command that reads masks (:mod:`tooltipnet.io.masks`)."""
     return typer.Option("auto", "--mask-encoding", help=f"Encoding of {what}: auto, indexed, endovis, colour or "

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option, runtime_option
 
 
 def register_cmd(
@@ -89,6 +89,7 @@ def triangulate_cmd(
     method: str = typer.Option("model", help="Tip detector for masks: model (ToolTipNet) or svd (baseline)."),
     checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
                                                          "(default: the bundled weights)."),
+    runtime: str = runtime_option(),
     mask_encoding: str = mask_encoding_option("--left/--right"),
     palette: Optional[str] = palette_option("--left/--right"),
     transpose_rotation: bool = typer.Option(False, "--transpose-rotation",
@@ -134,7 +135,7 @@ def triangulate_cmd(
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
                              "sorted order, so the counts must match")
-        detector = load_detector(method, checkpoint, device=device)
+        detector = load_detector(method, checkpoint, device=device, runtime=runtime)
         frames, lt, rt = [], [], []
         for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
             lm, rm = read_mask(lf, mask_encoding, chosen), read_mask(rf, mask_encoding, chosen)
@@ -180,6 +181,7 @@ def track_cmd(
     fps: Optional[float] = typer.Option(None, help="Frame rate for speeds in px/s (default: the video's)."),
     overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
                                                    "'none' for no overlay."),
+    runtime: str = runtime_option(),
     mask_encoding: str = mask_encoding_option(),
     palette: Optional[str] = palette_option(),
     instances: Optional[Path] = typer.Option(None, "--instances", help="Folder of instance maps, one per mask "
@@ -239,7 +241,7 @@ def track_cmd(
         from tooltipnet.io.keypoints import read_instrument_tracks
 
         true_tracks = read_instrument_tracks(truth)  # before any detection: a bad file costs nothing
-    detector = load_detector(method, checkpoint, device=device)
+    detector = load_detector(method, checkpoint, device=device, runtime=runtime)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     with warnings.catch_warnings(record=True) as caught:

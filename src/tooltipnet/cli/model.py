@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option, runtime_option
 
 
 def register(app: typer.Typer) -> None:
@@ -51,9 +51,7 @@ def register(app: typer.Typer) -> None:
                                                        "tips within 10 px is lower (e.g. 0.5)."),
         precision: str = typer.Option("32", "--precision", help="32, or bf16 (autocast; faster on CPUs with bf16 "
                                       "units, tips move by ~0.02 px median)."),
-        runtime: str = typer.Option("torch", "--runtime", help="torch, onnx or onnx-int8 (onnxruntime on the "
-                                    "model.onnx / model.int8.onnx beside the weights; the bundled model ships "
-                                    "the int8 one)."),
+        runtime: str = runtime_option(),
         device: str = device_option("the torch runtime's network"),
     ) -> None:
         """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a

@@ -9,7 +9,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option
+from tooltipnet.cli import device_option, mask_encoding_option, palette_option, runtime_option
 
 
 def flaws_sheet(
@@ -72,6 +72,7 @@ def instruments(
                                            "instrument outlined with its id, its tips marked."),
     mask_encoding: str = mask_encoding_option(),
     palette: Optional[str] = palette_option(),
+    runtime: str = runtime_option(),
     device: str = device_option(),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
@@ -114,7 +115,8 @@ def instruments(
         overlay.mkdir(parents=True, exist_ok=True)
     from tooltipnet.downstream.tracking import load_detector
 
-    detector = load_detector(method, checkpoint, device=device)  # the bundled weights where no checkpoint is given
+    # the bundled weights where no checkpoint is given
+    detector = load_detector(method, checkpoint, device=device, runtime=runtime)
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     swapped = SwappedPartsCheck()

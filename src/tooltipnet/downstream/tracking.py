@@ -62,14 +62,17 @@ ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
 
 
 def load_detector(method: str = "model", checkpoint: str | Path | None = None, calibrated: bool = True,
-                  device: str = "cpu") -> Detector:
+                  device: str = "cpu", runtime: str = "torch") -> Detector:
     """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights;
     ``calibrated=False``: its raw confidence, which a calibration is fitted to; ``device``: where its network runs,
-    ``TipDetector.to``), ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable
-    mask -> TipPrediction). Imported only when asked for, so tracking works without torch."""
+    ``TipDetector.to``; ``runtime``: torch, or onnxruntime on the exported ``onnx`` / ``onnx-int8`` pipeline),
+    ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction).
+    Imported only when asked for, so tracking works without torch."""
     if method != "model" and device != "cpu":
         raise InputError(f"--device {device}: only --method model (ToolTipNet) runs on a device; {method} runs on "
                          "the CPU")
+    if method != "model" and runtime != "torch":
+        raise InputError(f"--runtime {runtime}: only --method model (ToolTipNet) has an ONNX pipeline")
     if method == "svd":
         from tooltipnet.baseline.svd import detect_tips_svd
 
@@ -81,8 +84,8 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
         if checkpoint is None:
             # the bundled weights; an error where none ship
-            return TipDetector.pretrained(calibrated=calibrated, device=device)
-        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated, device=device)
+            return TipDetector.pretrained(calibrated=calibrated, device=device, runtime=runtime)
+        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated, device=device, runtime=runtime)
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib

@@ -15,8 +15,9 @@ lie on the image, best pairing, as Table 1). Printed:
   true tips themselves (with 1 px of noise), which only a real closure mistaken for a hidden jaw can cause;
 * the median error and rank correlation (Spearman, over the sequences) of the jaw-opening and smoothness metrics
   of ``tooltipnet motion``, with and without the fill;
-* ``--realistic``: every mask gets the flaws of ``tooltipnet simulate --realistic``, drawn afresh for each frame
-  (masks that flicker from frame to frame, harsher than a video segmenter's), before the model sees it;
+* ``--realistic``: the masks get the flaws of ``tooltipnet simulate-sequence --realistic`` before the model sees
+  them (:func:`tooltipnet.sim.flaws.flaw_sequence`: one kind and amount of flaw per sequence, placed afresh in
+  each frame, so they flicker more than a video segmenter's);
 * ``--figure``: the jaw opening over time in the sequence with the most filled frames (truth, detections, filled).
 
 The fill's parameters were chosen on the first 20 sequences of seed 5 (``--seed 5``); the default seed is another.
@@ -37,7 +38,7 @@ from tooltipnet.downstream.motion import motion_metrics
 from tooltipnet.downstream.tracking import track_detections
 from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse
 from tooltipnet.models.detector import TipDetector
-from tooltipnet.sim.flaws import make_realistic
+from tooltipnet.sim.flaws import flaw_sequence
 from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence
 
 MODES = ("none", "online", "offline")
@@ -58,7 +59,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=6)
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--figure", type=Path, default=None, help="PNG of the opening over time")
-    parser.add_argument("--realistic", action="store_true", help="flaw every mask, drawn afresh per frame")
+    parser.add_argument("--realistic", action="store_true", help="flawed masks, as simulate-sequence --realistic")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
 
@@ -79,7 +80,7 @@ def main() -> None:
     start = time.perf_counter()
     for s in range(args.sequences):
         seq = render_sequence(rng, config, camera=camera)
-        masks = [make_realistic(m, flaw_rng) for m in seq.labels] if args.realistic else list(seq.labels)
+        masks = list(flaw_sequence(seq.labels, flaw_rng)[0] if args.realistic else seq.labels)
         preds = detector.predict_batch(masks, batch_size=16)
         tips = np.array([p.tips for p in preds])
         conf = np.array([p.confidence for p in preds])

@@ -216,3 +216,29 @@ def test_cli_simulate_sequence_of_two_instruments(tmp_path):
     assert (tmp_path / "two" / "keypoints.yaml").is_file()
     bad = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "three"), "--instruments", "3"])
     assert bad.exit_code == 2 and "1 or 2 instruments" in bad.output and not (tmp_path / "three").exists()
+
+
+def test_cli_simulate_sequence_realistic_flaws_the_masks_not_the_truth(tmp_path):
+    import json
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    args = ["--frames", "4", "--size", "320x256", "--focal", "400", "--seed", "5"]
+    r = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "clean"), *args])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "real"), *args, "--realistic",
+                                 "--flaw-strength", "3"])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "real" / "sequence.json").read_text())
+    names = [name for name, _ in meta["flaws"]["plan"]]
+    assert names and "flaws: " + ", ".join(names) in r.output
+    assert (tmp_path / "real" / "ground_truth.csv").read_text() == (tmp_path / "clean" / "ground_truth.csv").read_text()
+    changed = [not np.array_equal(cv2.imread(str(tmp_path / "real" / "masks" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED),
+                                  cv2.imread(str(tmp_path / "clean" / "masks" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED))
+               for k in range(4)]
+    assert all(changed)
+    bad = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "pair"), "--instruments", "2", "--realistic"])
+    assert bad.exit_code == 2 and "one instrument" in bad.output and not (tmp_path / "pair").exists()

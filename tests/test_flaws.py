@@ -15,6 +15,7 @@ from tooltipnet.sim.flaws import (
     draw_flaws,
     find_jaws,
     flaw_contact_sheet,
+    flaw_sequence,
     instrument_width_px,
     make_realistic,
 )
@@ -50,6 +51,19 @@ def test_same_seed_same_mask_and_other_seed_differs(clean):
     assert a.dtype == np.uint8 and a.shape == clean.labels.shape
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_a_video_shares_one_plan_whose_flaws_fall_afresh_in_each_frame(clean):
+    frames = np.stack([clean.labels] * 4)
+    flawed, plan = flaw_sequence(frames, np.random.default_rng(3), strength=3.0)
+    again, same_plan = flaw_sequence(frames, np.random.default_rng(3), strength=3.0)
+    assert flawed.shape == frames.shape and flawed.dtype == np.uint8 and np.array_equal(flawed, again)
+    assert plan.names() == same_plan.names() and len(plan.names()) >= 3
+    # the same clean frame, four times: the kinds of flaw are shared, where they fall is not
+    assert all(not np.array_equal(f, clean.labels) for f in flawed)
+    assert not np.array_equal(flawed[0], flawed[1])
+    clean_video, empty = flaw_sequence(frames, np.random.default_rng(3), strength=0.0)
+    assert np.array_equal(clean_video, frames) and not empty.flaws
 
 
 def test_strength_zero_is_clean_and_strength_scales_the_change(clean):

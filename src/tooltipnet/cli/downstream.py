@@ -340,6 +340,10 @@ def simulate_sequence_cmd(
     video: bool = typer.Option(False, "--video/--no-video", help="Also write sequence.avi of colour masks."),
     instruments: int = typer.Option(1, "--instruments", help="1, or 2: two instruments in one view, with "
                                     "instances/ maps and SurgPose keypoints.yaml (PSM1, PSM3)."),
+    realistic: bool = typer.Option(False, "--realistic", help="Give the masks the flaws of real masks (simulate "
+                                   "--realistic): one kind and amount of flaw for the whole video, placed afresh "
+                                   "in each frame; the ground truth stays the clean tips."),
+    flaw_strength: float = typer.Option(1.0, "--flaw-strength", help="Scale of the flaws with --realistic."),
 ) -> None:
     """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
     try `tooltipnet track` on."""
@@ -353,11 +357,22 @@ def simulate_sequence_cmd(
         raise InputError(f"--frames {frames}: need at least one frame")
     if instruments not in (1, 2):
         raise InputError(f"--instruments {instruments}: sequences hold 1 or 2 instruments")
+    if realistic and instruments != 1:
+        raise InputError("--realistic: flawed sequences hold one instrument (the flaws would blur which pixel is "
+                         "whose)")
+    if not flaw_strength >= 0:
+        raise InputError(f"--flaw-strength {flaw_strength}: must be 0 or more")
     w, h = _size(size, "--size")
     render, write = (render_sequence, write_sequence) if instruments == 1 else (render_pair_sequence,
                                                                              write_pair_sequence)
-    seq = render(np.random.default_rng(seed), SequenceConfig(n_frames=frames, fps=fps),
-                 camera=default_camera(w, h, focal), progress=True)
+    rng = np.random.default_rng(seed)
+    seq = render(rng, SequenceConfig(n_frames=frames, fps=fps), camera=default_camera(w, h, focal), progress=True)
+    if realistic:
+        from tooltipnet.sim.flaws import flaw_sequence
+
+        seq.labels, plan = flaw_sequence(seq.labels, rng, flaw_strength)
+        seq.meta["flaws"] = {"strength": flaw_strength, "plan": [[f.name, round(f.amount, 4)] for f in plan.flaws]}
+    flaw_note = f"; flaws: {', '.join(plan.names()) or 'none drawn'}" if realistic else ""
     write(out, seq)
     if video:
         import cv2
@@ -372,7 +387,7 @@ def simulate_sequence_cmd(
             writer.release()
     typer.echo(f"wrote {len(seq)} frames to {out} (masks/, "
                + ("instances/, keypoints.yaml, " if instruments == 2 else "") + "ground_truth.csv, sequence.json"
-               + (", sequence.avi)" if video else ")"))
+               + (", sequence.avi)" if video else ")") + flaw_note)
 
 
 def simulate_stereo_cmd(

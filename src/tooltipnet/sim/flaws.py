@@ -526,6 +526,19 @@ def make_realistic(labels: np.ndarray, rng: np.random.Generator, strength: float
     return apply_flaws(labels, plan, rng, config)
 
 
+
+def flaw_sequence(labels: np.ndarray, rng: np.random.Generator, strength: float = 1.0,
+                  config: FlawConfig | None = None) -> tuple[np.ndarray, FlawPlan]:
+    """The frames ``(F, H, W)`` of one video with real-mask flaws -> flawed frames and the plan they share.
+
+    One plan (which flaws, how much) is drawn for the whole video, as a segmenter run on one video makes the same
+    kind of mistake throughout (a missing wrist label, clipped tips, blocky upsampling); where each flaw falls is
+    drawn afresh in every frame, so the flaws also flicker, which a video segmenter's do less.
+    """
+    plan = draw_flaws(rng, strength, config)
+    return np.stack([apply_flaws(frame, plan, rng, config) for frame in labels]), plan
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Contact sheet
 

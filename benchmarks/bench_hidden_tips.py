@@ -1,23 +1,23 @@
 """Putting back a jaw hidden for some frames (``tooltipnet track --fill-hidden``), measured on simulated sequences.
 
     python benchmarks/bench_hidden_tips.py [--sequences 20] [--frames 90] [--seed 6] [--checkpoint DIR_OR_CKPT]
-        [--figure docs/figures/bench-hidden-tips.png] [--realistic]
+        [--figure docs/figures/bench-hidden-tips.png] [--realistic [--flicker]]
 
 Each sequence is rendered by the simulator (``tooltipnet simulate-sequence``'s motion, 30 fps) and every mask goes
 through the bundled model (or ``--checkpoint``). The detections are then tracked as ``tooltipnet track`` tracks
 them, with and without ``fill_hidden``, and scored frame by frame against the true tips (the frames whose two tips
 lie on the image, best pairing, as Table 1). Printed:
 
-* accuracy (< 10 px) and mean RMSE for each smoothing mode with and without the fill, the frames filled, and the
-  frames the fill moved across 10 px either way;
+* accuracy (< 10 px) and mean RMSE for each smoothing mode (and offline with ``--gate``) with and without the
+  fill, the frames filled, and the frames the fill moved across 10 px either way;
 * the filled frames' accuracy by how many frames away the nearest frame showing both jaws was;
 * the same at 7.5 fps (every fourth frame), where jaws close four times as fast per frame, and the fills on the
   true tips themselves (with 1 px of noise), which only a real closure mistaken for a hidden jaw can cause;
 * the median error and rank correlation (Spearman, over the sequences) of the jaw-opening and smoothness metrics
   of ``tooltipnet motion``, with and without the fill;
 * ``--realistic``: the masks get the flaws of ``tooltipnet simulate-sequence --realistic`` before the model sees
-  them (:func:`tooltipnet.sim.flaws.flaw_sequence`: one kind and amount of flaw per sequence, placed afresh in
-  each frame, so they flicker more than a video segmenter's);
+  them (:func:`tooltipnet.sim.flaws.flaw_sequence`: one kind and amount of flaw per sequence, the same random
+  choices in every frame); ``--flicker`` places them afresh in each frame, a harsher test;
 * ``--figure``: the jaw opening over time in the sequence with the most filled frames (truth, detections, filled).
 
 The fill's parameters were chosen on the first 20 sequences of seed 5 (``--seed 5``); the default seed is another.
@@ -35,13 +35,15 @@ from scipy.stats import spearmanr
 
 from tooltipnet.downstream.hidden_tips import fill_hidden_tips
 from tooltipnet.downstream.motion import motion_metrics
-from tooltipnet.downstream.tracking import track_detections
+from tooltipnet.downstream.tracking import DEFAULT_GATE, track_detections
 from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse
 from tooltipnet.models.detector import TipDetector
 from tooltipnet.sim.flaws import flaw_sequence
 from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence
 
-MODES = ("none", "online", "offline")
+#: (label, smoothing mode, innovation gate): ``tooltipnet track --smoothing MODE [--gate]``
+MODES = (("none", "none", None), ("online", "online", None), ("offline", "offline", None),
+         ("offline, gated", "offline", DEFAULT_GATE))
 DISTANCE_BINS = ((1, 3), (3, 6), (6, 10), (10, 20), (20, 10_000))
 METRICS = ("opening_mean", "log_dimensionless_jerk", "spectral_arc_length", "path_length")
 
@@ -60,6 +62,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--figure", type=Path, default=None, help="PNG of the opening over time")
     parser.add_argument("--realistic", action="store_true", help="flawed masks, as simulate-sequence --realistic")
+    parser.add_argument("--flicker", action="store_true", help="with --realistic: flaws placed afresh per frame")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
 
@@ -80,7 +83,7 @@ def main() -> None:
     start = time.perf_counter()
     for s in range(args.sequences):
         seq = render_sequence(rng, config, camera=camera)
-        masks = list(flaw_sequence(seq.labels, flaw_rng)[0] if args.realistic else seq.labels)
+        masks = list(flaw_sequence(seq.labels, flaw_rng, flicker=args.flicker)[0] if args.realistic else seq.labels)
         preds = detector.predict_batch(masks, batch_size=16)
         tips = np.array([p.tips for p in preds])
         conf = np.array([p.confidence for p in preds])
@@ -91,12 +94,12 @@ def main() -> None:
         for rate, step in (("30 fps", 1), ("7.5 fps", 4)):
             # a 7.5 fps video numbers its frames 0, 1, 2, ... as a 30 fps one does
             f, d, c, t, v = frames[:len(frames[::step])], tips[::step], conf[::step], true[::step], valid[::step]
-            for mode in MODES:
+            for label, mode, gate in MODES:
                 for fill in (False, True):
-                    tr = track_detections(f, d, c, mode=mode, fill_hidden=fill)
+                    tr = track_detections(f, d, c, mode=mode, gate=gate, fill_hidden=fill)
                     out = tr.associated if mode == "none" else tr.tips
-                    scores.setdefault((rate, mode, fill), []).append(_rmse(out, t, v))
-                    if mode == "offline" and rate == "30 fps":
+                    scores.setdefault((rate, label, fill), []).append(_rmse(out, t, v))
+                    if label == "offline" and rate == "30 fps":
                         name = "ToolTipNet, offline" + (", hidden tips filled" if fill else "")
                         metrics.setdefault(name, []).append(motion_metrics(f, tr.tips, seq.fps))
             t0 = time.perf_counter()
@@ -118,17 +121,17 @@ def main() -> None:
               f"{time.perf_counter() - start:.0f} s", flush=True)
 
     print(f"\n{args.sequences} sequences of {args.frames} frames, seed {args.seed}"
-          + (", flawed masks" if args.realistic else "") + "; "
+          + ((", flickering flawed masks" if args.flicker else ", flawed masks") if args.realistic else "") + "; "
           f"fill_hidden_tips {1000 * t_fill / n_fill:.3f} ms per frame\n")
     print("| frame rate | smoothing | accuracy | mean RMSE px | with the fill: accuracy | mean RMSE px |")
     print("|---|---|---:|---:|---:|---:|")
     for rate in moved:
-        for mode in MODES:
+        for label, _, _ in MODES:
             cells = []
             for fill in (False, True):
-                r = np.concatenate(scores[(rate, mode, fill)])
+                r = np.concatenate(scores[(rate, label, fill)])
                 cells += [f"{np.mean(r < DEFAULT_THRESHOLD_PX):.3f}", f"{np.mean(r[np.isfinite(r)]):.2f}"]
-            print(f"| {rate} | {mode} | " + " | ".join(cells) + " |")
+            print(f"| {rate} | {label} | " + " | ".join(cells) + " |")
     print("\n| frame rate | frames filled | fixed | broken | fills on the true tips (1 px noise) |")
     print("|---|---:|---:|---:|---:|")
     for rate, (filled, fixed, broken) in moved.items():

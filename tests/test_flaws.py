@@ -53,15 +53,20 @@ def test_same_seed_same_mask_and_other_seed_differs(clean):
     assert not np.array_equal(a, c)
 
 
-def test_a_video_shares_one_plan_whose_flaws_fall_afresh_in_each_frame(clean):
+def test_a_video_shares_one_plan_and_flickers_only_when_asked(clean):
     frames = np.stack([clean.labels] * 4)
     flawed, plan = flaw_sequence(frames, np.random.default_rng(3), strength=3.0)
     again, same_plan = flaw_sequence(frames, np.random.default_rng(3), strength=3.0)
     assert flawed.shape == frames.shape and flawed.dtype == np.uint8 and np.array_equal(flawed, again)
     assert plan.names() == same_plan.names() and len(plan.names()) >= 3
-    # the same clean frame, four times: the kinds of flaw are shared, where they fall is not
-    assert all(not np.array_equal(f, clean.labels) for f in flawed)
-    assert not np.array_equal(flawed[0], flawed[1])
+    # the same clean frame four times: the same flaws, in the same places ...
+    assert not np.array_equal(flawed[0], clean.labels)
+    assert all(np.array_equal(f, flawed[0]) for f in flawed[1:])
+    # ... unless they flicker: the same kinds of flaw, falling afresh in each frame
+    flickering, flicker_plan = flaw_sequence(frames, np.random.default_rng(3), strength=3.0, flicker=True)
+    assert flicker_plan.names() == plan.names()
+    assert all(not np.array_equal(f, clean.labels) for f in flickering)
+    assert not np.array_equal(flickering[0], flickering[1])
     clean_video, empty = flaw_sequence(frames, np.random.default_rng(3), strength=0.0)
     assert np.array_equal(clean_video, frames) and not empty.flaws
 

@@ -341,9 +341,11 @@ def simulate_sequence_cmd(
     instruments: int = typer.Option(1, "--instruments", help="1, or 2: two instruments in one view, with "
                                     "instances/ maps and SurgPose keypoints.yaml (PSM1, PSM3)."),
     realistic: bool = typer.Option(False, "--realistic", help="Give the masks the flaws of real masks (simulate "
-                                   "--realistic): one kind and amount of flaw for the whole video, placed afresh "
-                                   "in each frame; the ground truth stays the clean tips."),
+                                   "--realistic): one kind and amount of flaw for the whole video, making the "
+                                   "same random choices in each frame; the ground truth stays the clean tips."),
     flaw_strength: float = typer.Option(1.0, "--flaw-strength", help="Scale of the flaws with --realistic."),
+    flicker: bool = typer.Option(False, "--flicker", help="With --realistic: place the flaws afresh in each "
+                                 "frame (a harsher test than a video segmenter gives)."),
 ) -> None:
     """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
     try `tooltipnet track` on."""
@@ -362,6 +364,8 @@ def simulate_sequence_cmd(
                          "whose)")
     if not flaw_strength >= 0:
         raise InputError(f"--flaw-strength {flaw_strength}: must be 0 or more")
+    if flicker and not realistic:
+        raise InputError("--flicker places the flaws of --realistic; give --realistic too")
     w, h = _size(size, "--size")
     render, write = (render_sequence, write_sequence) if instruments == 1 else (render_pair_sequence,
                                                                              write_pair_sequence)
@@ -370,8 +374,9 @@ def simulate_sequence_cmd(
     if realistic:
         from tooltipnet.sim.flaws import flaw_sequence
 
-        seq.labels, plan = flaw_sequence(seq.labels, rng, flaw_strength)
-        seq.meta["flaws"] = {"strength": flaw_strength, "plan": [[f.name, round(f.amount, 4)] for f in plan.flaws]}
+        seq.labels, plan = flaw_sequence(seq.labels, rng, flaw_strength, flicker=flicker)
+        seq.meta["flaws"] = {"strength": flaw_strength, "flicker": flicker,
+                             "plan": [[f.name, round(f.amount, 4)] for f in plan.flaws]}
     flaw_note = f"; flaws: {', '.join(plan.names()) or 'none drawn'}" if realistic else ""
     write(out, seq)
     if video:

@@ -528,15 +528,20 @@ def make_realistic(labels: np.ndarray, rng: np.random.Generator, strength: float
 
 
 def flaw_sequence(labels: np.ndarray, rng: np.random.Generator, strength: float = 1.0,
-                  config: FlawConfig | None = None) -> tuple[np.ndarray, FlawPlan]:
+                  config: FlawConfig | None = None, flicker: bool = False) -> tuple[np.ndarray, FlawPlan]:
     """The frames ``(F, H, W)`` of one video with real-mask flaws -> flawed frames and the plan they share.
 
     One plan (which flaws, how much) is drawn for the whole video, as a segmenter run on one video makes the same
-    kind of mistake throughout (a missing wrist label, clipped tips, blocky upsampling); where each flaw falls is
-    drawn afresh in every frame, so the flaws also flicker, which a video segmenter's do less.
+    kind of mistake throughout (a missing wrist label, clipped tips, blocky upsampling). Every frame also draws
+    where its flaws fall from the same seed, so the same random choices come back each frame: the same part goes
+    missing, the same jaw is clipped, the wandering edge keeps its pattern. ``flicker=True`` draws those choices
+    afresh in every frame instead, a harsher test than any video segmenter gives (a gripper read as wrist in
+    every other frame).
     """
     plan = draw_flaws(rng, strength, config)
-    return np.stack([apply_flaws(frame, plan, rng, config) for frame in labels]), plan
+    seed = int(rng.integers(2**63))
+    frames = [apply_flaws(frame, plan, rng if flicker else np.random.default_rng(seed), config) for frame in labels]
+    return np.stack(frames), plan
 
 
 # ---------------------------------------------------------------------------------------------------------------

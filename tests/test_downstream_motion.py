@@ -137,12 +137,13 @@ def test_the_command_counts_or_drops_the_tips_that_track_put_back(tmp_path):
     np.testing.assert_array_equal(np.flatnonzero(track.inferred), np.arange(50, 60))
     for extra, coverage, share in (([], 88 / 91, 10 / 88), (["--drop-inferred"], 78 / 91, 0.0)):
         r = runner.invoke(app, ["motion", str(tmp_path / "trajectory.csv"), "--json", str(tmp_path / "m.json"),
-                                *extra])
+                                "--plot", str(tmp_path / "m.png"), *extra])
         assert r.exit_code == 0, r.output
         (metrics,) = json.loads((tmp_path / "m.json").read_text())["instruments"]
         assert metrics["coverage"] == pytest.approx(coverage) and metrics["inferred_share"] == pytest.approx(share)
         # the filled tips lie where the hidden jaw was, so the opening stays the true one (the collapse gave 0)
         assert metrics["opening_mean"] == pytest.approx(motion_metrics(np.arange(91), tips).opening_mean, abs=0.05)
+        assert cv2.imread(str(tmp_path / "m.png")) is not None
     # a source that does not say which tips were put back (triangulate's CSV) reports no share
     assert np.isnan(motion_metrics(np.arange(91), tips).inferred_share)
 

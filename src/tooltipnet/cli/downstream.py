@@ -128,9 +128,9 @@ def triangulate_cmd(
         if left is None or right is None:
             raise InputError("--left and --right must both be given")
         from tooltipnet.downstream.tracking import as_predictions, load_detector
-        from tooltipnet.io.masks import parse_palette, read_mask
+        from tooltipnet.io.masks import optional_palette, read_mask
 
-        chosen = None if palette is None else parse_palette(palette)
+        chosen = optional_palette(palette)
         left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
@@ -215,9 +215,9 @@ def track_cmd(
     if smoothing not in SMOOTHING_MODES:
         raise InputError(f"--smoothing {smoothing!r}: choose one of {', '.join(SMOOTHING_MODES)}")
     from tooltipnet.downstream.tracking import check_file_order
-    from tooltipnet.io.masks import parse_palette
+    from tooltipnet.io.masks import optional_palette
 
-    chosen = None if palette is None else parse_palette(palette)
+    chosen = optional_palette(palette)
 
     if len(sources) > 1:
         check_file_order(sources)  # before any detector is loaded

@@ -86,10 +86,10 @@ def instruments(
     from tooltipnet.io.atomic import write_text_atomic
     from tooltipnet.io.keypoints import frame_matcher, read_instrument_tips
     from tooltipnet.io.masks import (
-        SwappedPartsCheck, collect_mask_files, instance_map_path, parse_palette, read_instance_map, read_mask,
+        SwappedPartsCheck, collect_mask_files, instance_map_path, optional_palette, read_instance_map, read_mask,
     )
 
-    palette = None if palette is None else parse_palette(palette)
+    palette = optional_palette(palette)
     if method not in ("model", "svd"):
         raise InputError(f"--method {method!r}: choose model or svd")
     if method == "svd" and checkpoint is not None:
@@ -330,7 +330,7 @@ def convert_masks(
     from tqdm import tqdm
 
     from tooltipnet.errors import InputError
-    from tooltipnet.io.masks import check_output_folder, collect_mask_files, parse_palette, read_mask, write_mask
+    from tooltipnet.io.masks import check_output_folder, collect_mask_files, optional_palette, read_mask, write_mask
 
     _check_written_encoding(to, "--to")
     files = collect_mask_files(masks)
@@ -339,7 +339,7 @@ def convert_masks(
         if f.stem in stems:
             raise InputError(f"{stems[f.stem]} and {f} would both be written as {f.stem}.png")
         stems[f.stem] = f
-    chosen = None if palette is None else parse_palette(palette)
+    chosen = optional_palette(palette)
     out = check_output_folder(out, files, "is where the masks are; write the converted ones to another folder")
     out.mkdir(parents=True, exist_ok=True)
     for f in tqdm(files, desc="convert", unit="mask", disable=not progress):

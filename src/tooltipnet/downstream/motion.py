@@ -269,7 +269,8 @@ def read_tip_tracks(path: str | Path) -> list[TipTrack]:
 
 
 def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None = None) -> None:
-    """Speed of the grasp point and jaw opening against time, one line per instrument."""
+    """Speed of the grasp point and jaw opening against time, one line per instrument; rings on the opening mark
+    the frames whose tip ``track --fill-hidden`` put back."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -287,12 +288,18 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
         step = np.linalg.norm(np.diff(grasp, axis=0), axis=1) * (fps or 1.0)
         speed[1:][consecutive] = step[consecutive]
         ax_speed.plot(t, speed, label=f"instrument {track.instrument}")
-        ax_open.plot(t, jaw_opening(track.tips))
+        line, = ax_open.plot(t, jaw_opening(track.tips))
+        if track.inferred is not None and track.inferred.any():
+            put_back = track.inferred
+            ax_open.plot(t[put_back], jaw_opening(track.tips)[put_back], "o", ms=3, mfc="none",
+                         color=line.get_color(), label=f"instrument {track.instrument}: a tip put back")
     unit = tracks[0].length_unit if tracks else "px"
     ax_speed.set_ylabel(f"grasp point speed ({unit}/{time_unit})")
     ax_open.set_ylabel(f"jaw opening ({unit})")
     ax_open.set_xlabel(f"time ({time_unit})")
     ax_speed.legend(loc="upper right")
+    if ax_open.get_legend_handles_labels()[0]:
+        ax_open.legend(loc="best", fontsize=8)
     ax_speed.set_title("the grasp point (midpoint of the two tips); breaks: frames without tips")
     fig.tight_layout()
     with atomic_path(path) as tmp:

@@ -155,6 +155,11 @@ def palette_from_mapping(mapping: Mapping, where: str = "palette") -> Palette:
     return Palette(entries, "palette")
 
 
+def optional_palette(spec: str | Path | Mapping | Palette | None) -> Palette | None:
+    """:func:`parse_palette` of a ``--palette`` option that may be left out (None: the encoding decides)."""
+    return None if spec is None else parse_palette(spec)
+
+
 def parse_palette(spec: str | Path | Mapping | Palette) -> Palette:
     """A palette from a YAML file path, a command-line string or a mapping.
 

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from tooltipnet.errors import InputError
-from tooltipnet.io.masks import SwappedPartsCheck, collect_mask_files, parse_palette
+from tooltipnet.io.masks import SwappedPartsCheck, collect_mask_files, optional_palette
 from tooltipnet.labels import TIP_COLOURS_PRED, colourize
 from tooltipnet.prediction import TipPrediction
 
@@ -84,7 +84,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
 
     files = collect_mask_files(inputs)
     # A bad palette is an error before the model loads.
-    mask_format = (mask_encoding, None if palette is None else parse_palette(palette))
+    mask_format = (mask_encoding, optional_palette(palette))
     detector = (TipDetector.pretrained(threads, runtime=runtime, device=device) if checkpoint is None
                 else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device))
     if min_confidence is not None:

@@ -144,7 +144,7 @@ def test_the_command_counts_or_drops_the_tips_that_track_put_back(tmp_path):
         # the filled tips lie where the hidden jaw was, so the opening stays the true one (the collapse gave 0)
         assert metrics["opening_mean"] == pytest.approx(motion_metrics(np.arange(91), tips).opening_mean, abs=0.05)
         assert cv2.imread(str(tmp_path / "m.png")) is not None
-    # a source that does not say which tips were put back (triangulate's CSV) reports no share
+    # a source that does not say which tips were put back (a CSV without the column) reports no share
     assert np.isnan(motion_metrics(np.arange(91), tips).inferred_share)
 
 

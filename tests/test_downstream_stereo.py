@@ -260,3 +260,37 @@ def test_transposed_rotation_option(tmp_path):
     left, right = project(calib, pts, "left"), project(calib, pts, "right")
     wrong = read_stereo_calibration(tmp_path / "c.ini", transpose_rotation=True)
     assert np.nanmedian(triangulate_points(wrong, left, right).reprojection_error) > 1.0
+
+
+def test_cli_triangulate_fill_hidden_puts_back_a_jaw_hidden_in_one_view(tmp_path):
+    import csv
+
+    calib = _rig(distortion=False)
+    write_stereo_calibration(tmp_path / "StereoCalibrationDVRK.ini", calib)
+    t = np.arange(30, dtype=float)
+    middle = np.stack([2.0 + 0.2 * t, 1.0 + 0.1 * t, 80.0 + 0.1 * t], axis=1)
+    half = np.stack([4.0 * np.cos(0.02 * t), 4.0 * np.sin(0.02 * t), np.zeros_like(t)], axis=1)
+    tips = np.stack([middle - half, middle + half], axis=1)  # (30, 2, 3) mm, jaws 8 mm apart
+    lines = ["frame," + ",".join(STEREO_TIP_COLUMNS)]
+    for f, tip in enumerate(tips):
+        lp, rp = project(calib, tip, "left"), project(calib, tip, "right")
+        if 10 <= f < 16:
+            lp = np.stack([lp[0], lp[0]])  # the left view sees jaw 1 only, and answers it twice
+        lines.append(f"left_{f:04d}," + ",".join(f"{v:.6f}" for v in [*lp.ravel(), *rp.ravel()]))
+    (tmp_path / "tips.csv").write_text("\n".join(lines) + "\n")
+    errors = {}
+    for extra in ([], ["--fill-hidden"]):
+        out = tmp_path / f"tips3d{len(extra)}.csv"
+        r = CliRunner().invoke(app, ["triangulate", str(tmp_path / "StereoCalibrationDVRK.ini"), "--tips",
+                                     str(tmp_path / "tips.csv"), "--out", str(out), *extra])
+        assert r.exit_code == 0, r.output
+        rows = list(csv.DictReader(out.open()))
+        got = np.array([[float(row[c] or "nan") for c in ("x_mm", "y_mm", "z_mm")] for row in rows]).reshape(30, 2, 3)
+        direct = np.linalg.norm(got - tips, axis=-1).mean(axis=1)
+        swapped = np.linalg.norm(got[:, ::-1] - tips, axis=-1).mean(axis=1)
+        errors[bool(extra)] = np.nan_to_num(np.fmin(direct, swapped), nan=np.inf)
+        flagged = sorted({int(row["frame"][5:]) for row in rows if row["inferred"] == "1"})
+        assert flagged == (list(range(10, 16)) if extra else [])
+    assert errors[False][10:16].min() > 2.0  # a left tip on the wrong jaw breaks (or loses) that tip's 3D point
+    assert errors[True][10:16].max() < 0.5 and np.allclose(errors[True][:10], errors[False][:10])
+    assert "a hidden tip put back in 6 frames" in " ".join(r.output.split())  # rich wraps the line

@@ -99,6 +99,9 @@ def triangulate_cmd(
     image_size: Optional[str] = typer.Option(None, help="WxH of the images the --tips were measured on, when they "
                                                         "differ from the calibration's size."),
     out: Path = typer.Option(Path("tips_3d.csv"), "--out", "-o", help="Output CSV (frame, tip, x/y/z mm, errors)."),
+    fill_hidden: bool = typer.Option(False, "--fill-hidden", help="The frames are a video: where a view's tips lie "
+                                     "on one jaw while the frames around show both, put the hidden tip back in that "
+                                     "view first (as track --fill-hidden); flagged in the CSV's inferred column."),
     device: str = device_option("ToolTipNet's network on --left/--right masks"),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
@@ -149,16 +152,28 @@ def triangulate_cmd(
             lt.append(as_predictions(detector(lm))[0].tips)
             rt.append(as_predictions(detector(rm))[0].tips)
         left_tips, right_tips = np.array(lt).reshape(-1, 2, 2), np.array(rt).reshape(-1, 2, 2)
+    inferred = None
+    if fill_hidden:
+        from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
+
+        numbers = frame_numbers(frames)
+        left_fill, right_fill = fill_hidden_tips(numbers, left_tips), fill_hidden_tips(numbers, right_tips)
+        left_tips, right_tips = left_fill.tips, right_fill.tips
     rect = rectification(calib) if rectified else None
     results = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(left_tips, right_tips)]
-    rows = triangulation_rows(frames, results)
+    if fill_hidden:
+        from tooltipnet.downstream.stereo import inferred_3d
+
+        inferred = inferred_3d(results, left_fill.inferred, right_fill.inferred)
+    rows = triangulation_rows(frames, results, inferred)
     _write_csv(out, TRIANGULATION_COLUMNS, rows)
     console = Console()
     pts = np.array([r.points for r in results]).reshape(-1, 3)
     err = np.array([r.reprojection_error for r in results]).ravel()
     found = np.isfinite(pts).all(axis=1)
     console.print(f"{len(frames)} frame(s), {int(found.sum())} of {len(found)} tips triangulated; baseline "
-                  f"{calib.baseline:.3f} mm")
+                  f"{calib.baseline:.3f} mm"
+                  + (f"; a hidden tip put back in {int(inferred.any(axis=1).sum())} frames" if fill_hidden else ""))
     if found.any():
         console.print(f"reprojection error: median {np.median(err[found]):.3f} px, max {np.max(err[found]):.3f} px; "
                       f"depth z {np.min(pts[found, 2]):.1f} .. {np.max(pts[found, 2]):.1f} mm")

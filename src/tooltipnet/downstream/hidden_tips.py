@@ -71,6 +71,17 @@ def collapsed(tips: np.ndarray, collapse_px: float = COLLAPSE_PX) -> np.ndarray:
     return answered & (np.nan_to_num(opening, nan=np.inf) < collapse_px)
 
 
+def frame_numbers(names: Sequence[str]) -> np.ndarray:
+    """Frame numbers for frames named by file (``left_0012`` -> 12): the last number in each name where every name
+    has one and they increase, else the positions 0, 1, 2, ... (the frames taken as consecutive)."""
+    from tooltipnet.io.keypoints import frame_number
+
+    numbers = [frame_number(str(n)) for n in names]
+    if all(n is not None for n in numbers) and (len(numbers) < 2 or bool(np.all(np.diff(numbers) > 0))):
+        return np.asarray(numbers, np.int64)
+    return np.arange(len(names))
+
+
 def _on_a_tip(tips_anchor: np.ndarray, point: np.ndarray, near_share: float) -> bool:
     """Whether ``point`` lies within ``near_share`` of the opening from one of an anchor frame's tips (2, 2)."""
     opening = float(np.linalg.norm(tips_anchor[0] - tips_anchor[1]))

@@ -270,21 +270,32 @@ def read_stereo_tips_csv(path) -> tuple[list[str], np.ndarray, np.ndarray]:
 
 
 TRIANGULATION_COLUMNS = ("frame", "tip", "x_mm", "y_mm", "z_mm", "reprojection_left_px", "reprojection_right_px",
-                         "right_swapped")
+                         "right_swapped", "inferred")
 
 
-def triangulation_rows(frames: list[str], results: list[TipsTriangulation]) -> list[dict]:
-    """One row per frame and tip, in :data:`TRIANGULATION_COLUMNS` (empty cells for NaN)."""
+def inferred_3d(results: list[TipsTriangulation], left_inferred: np.ndarray, right_inferred: np.ndarray
+                ) -> np.ndarray:
+    """(F, 2) bool: the 3D tips built from a 2D tip that was put back (``fill_hidden_tips``) in either view; the
+    right view's flags follow each frame's pairing (``right_swapped``)."""
+    right = np.array([r[::-1] if res.right_swapped else r for res, r in zip(results, right_inferred)], bool)
+    return np.asarray(left_inferred, bool) | right.reshape(-1, 2)
+
+
+def triangulation_rows(frames: list[str], results: list[TipsTriangulation], inferred: np.ndarray | None = None
+                       ) -> list[dict]:
+    """One row per frame and tip, in :data:`TRIANGULATION_COLUMNS` (empty cells for NaN); ``inferred`` (F, 2):
+    the tips that rest on a 2D tip put back from the neighbouring frames (:func:`inferred_3d`)."""
 
     def cell(v: float) -> str:
         return "" if not np.isfinite(v) else f"{v:.4f}"
 
     rows = []
-    for frame, res in zip(frames, results):
+    for f, (frame, res) in enumerate(zip(frames, results)):
         for k in range(2):
             x, y, z = res.points[k]
             rows.append({"frame": frame, "tip": k + 1, "x_mm": cell(x), "y_mm": cell(y), "z_mm": cell(z),
                          "reprojection_left_px": cell(res.reprojection_left[k]),
                          "reprojection_right_px": cell(res.reprojection_right[k]),
-                         "right_swapped": int(res.right_swapped)})
+                         "right_swapped": int(res.right_swapped),
+                         "inferred": int(inferred[f, k]) if inferred is not None else 0})
     return rows

@@ -461,7 +461,8 @@ def motion_cmd(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the grasp point's speed and the jaw opening "
                                         "against time into this PNG."),
     drop_inferred: bool = typer.Option(False, "--drop-inferred", help="Treat the frames with a tip put back by "
-                                       "track --fill-hidden as gaps (default: use them, and report their share)."),
+                                       "--fill-hidden (track, triangulate) as gaps (default: use them, and report "
+                                       "their share)."),
 ) -> None:
     """Motion metrics of each instrument for skill assessment: path length, speed, idle share, smoothness (log
     dimensionless jerk, SPARC), jaw opening and workspace of the grasp point (the midpoint of the two tips).

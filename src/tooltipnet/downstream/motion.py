@@ -66,7 +66,8 @@ class MotionMetrics:
     opening_p5: float
     opening_p95: float
     workspace: float  # convex hull area (2-D, unit^2) or volume (3-D, unit^3) of the grasp point's positions
-    #: Share of the frames with tips where a tip was put back from the frames around (``track --fill-hidden``);
+    #: Share of the frames with tips where a tip was put back from the frames around (``--fill-hidden`` of
+    #: ``track`` or ``triangulate``);
     #: NaN where the source does not say.
     inferred_share: float = float("nan")
 
@@ -199,7 +200,8 @@ def motion_metrics(frames: Sequence[int], tips: np.ndarray, fps: float | None = 
 @dataclass
 class TipTrack:
     """Tips of one instrument as read from a CSV: ``frames`` (F,), ``tips`` (F, 2, D); ``inferred`` (F,) bool,
-    frames with a tip put back by ``track --fill-hidden``, where the CSV has the column (else None)."""
+    frames with a tip put back by ``track`` or ``triangulate --fill-hidden``, where the CSV has the column
+    (else None)."""
 
     instrument: int
     frames: np.ndarray

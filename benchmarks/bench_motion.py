@@ -7,7 +7,8 @@ sinusoids, 30 fps). Its true tips give the reference metrics (:func:`tooltipnet.
 The same metrics are then computed from:
 
 * ToolTipNet (the bundled model unless ``--checkpoint``), tracked as ``tooltipnet track`` tracks, with offline
-  smoothing and without (``--smoothing none``);
+  smoothing, without (``--smoothing none``), and with ``--fill-hidden --gate`` (a jaw hidden for some frames put
+  back from the frames around them);
 * an oracle: the true tips plus Gaussian noise of 2 px per coordinate, with and without smoothing, which shows
   what detection noise alone does to each metric.
 
@@ -26,7 +27,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from tooltipnet.downstream.motion import motion_metrics
-from tooltipnet.downstream.tracking import track_detections, track_masks
+from tooltipnet.downstream.tracking import DEFAULT_GATE, run_detector, track_detections
 from tooltipnet.models.detector import TipDetector
 from tooltipnet.sim.sequences import SequenceConfig, default_camera, render_sequence
 
@@ -53,8 +54,13 @@ def main() -> None:
         seq = render_sequence(rng, config, camera=camera)
         frames = np.arange(len(seq))
         found.setdefault("truth", []).append(motion_metrics(frames, seq.tips, seq.fps))
-        for mode, name in (("offline", "ToolTipNet, offline smoothing"), ("none", "ToolTipNet, no smoothing")):
-            (trajectory,), _ = track_masks(seq.frames(), detector, mode)
+        (detections,) = run_detector(seq.frames(), detector)[1].values()  # once, for every way of tracking them
+        tips, confidence = np.array(detections["tips"]), np.array(detections["confidence"])
+        for name, mode, extra in (("ToolTipNet, offline smoothing", "offline", {}),
+                                  ("ToolTipNet, no smoothing", "none", {}),
+                                  ("ToolTipNet, offline, --fill-hidden --gate", "offline",
+                                   {"fill_hidden": True, "gate": DEFAULT_GATE})):
+            trajectory = track_detections(frames, tips, confidence, mode, **extra)
             found.setdefault(name, []).append(motion_metrics(trajectory.frames, trajectory.tips, seq.fps))
         noisy = seq.tips + rng.normal(0.0, args.sigma, seq.tips.shape)
         for mode, name in (("offline", f"oracle sigma={args.sigma:g}, offline smoothing"),

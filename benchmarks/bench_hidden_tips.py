@@ -34,7 +34,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from tooltipnet.downstream.hidden_tips import fill_hidden_tips
-from tooltipnet.downstream.motion import motion_metrics
+from tooltipnet.downstream.motion import jaw_opening, motion_metrics
 from tooltipnet.downstream.tracking import DEFAULT_GATE, track_detections
 from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse
 from tooltipnet.models.detector import TipDetector
@@ -174,15 +174,13 @@ def _plot_opening(path: Path, sequence: int, true: np.ndarray, detected: np.ndar
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def opening(tips):
-        return np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
-
     frames = np.arange(len(true))
     fig, ax = plt.subplots(figsize=(8, 3.2), dpi=120)
-    ax.plot(frames, opening(true), "k--", lw=1.2, label="true tips")
-    ax.plot(frames, opening(detected), color="tab:red", lw=1.2, label="ToolTipNet, frame by frame")
-    ax.plot(frames, opening(filled), color="tab:blue", lw=1.2, alpha=0.8, label="hidden tips filled")
-    ax.plot(frames[inferred], opening(filled)[inferred], "o", ms=3, color="tab:blue", label="a filled frame")
+    ax.plot(frames, jaw_opening(true), "k--", lw=1.2, label="true tips")
+    ax.plot(frames, jaw_opening(detected), color="tab:red", lw=1.2, label="ToolTipNet, frame by frame")
+    filled_opening = jaw_opening(filled)
+    ax.plot(frames, filled_opening, color="tab:blue", lw=1.2, alpha=0.8, label="hidden tips filled")
+    ax.plot(frames[inferred], filled_opening[inferred], "o", ms=3, color="tab:blue", label="a filled frame")
     ax.set_xlabel("frame (30 fps)")
     ax.set_ylabel("jaw opening (px)")
     ax.set_title(f"simulated sequence {sequence}: where a jaw hides, the detector gives both tips on the other")

@@ -95,7 +95,7 @@ def test_bad_shapes_and_frame_order_are_one_line_errors():
     frames, true = _moving_jaws(10)
     with pytest.raises(InputError, match="shape"):
         fill_hidden_tips(frames, true[:, 0])
-    with pytest.raises(InputError, match="increase"):
+    with pytest.raises(InputError, match="frames out of order"):
         fill_hidden_tips(frames[::-1], true)
 
 

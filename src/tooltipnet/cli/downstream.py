@@ -112,7 +112,7 @@ def triangulate_cmd(
 
     from tooltipnet.downstream.calibration import read_stereo_calibration
     from tooltipnet.downstream.stereo import (
-        TRIANGULATION_COLUMNS, read_stereo_tips_csv, rectification, triangulate_tips, triangulation_rows,
+        TRIANGULATION_COLUMNS, inferred_3d, read_stereo_tips_csv, rectification, triangulate_tips, triangulation_rows,
     )
     from tooltipnet.errors import InputError
 
@@ -162,8 +162,6 @@ def triangulate_cmd(
     rect = rectification(calib) if rectified else None
     results = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(left_tips, right_tips)]
     if fill_hidden:
-        from tooltipnet.downstream.stereo import inferred_3d
-
         inferred = inferred_3d(results, left_fill.inferred, right_fill.inferred)
     rows = triangulation_rows(frames, results, inferred)
     _write_csv(out, TRIANGULATION_COLUMNS, rows)

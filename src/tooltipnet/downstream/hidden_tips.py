@@ -29,6 +29,8 @@ from typing import Sequence
 
 import numpy as np
 
+from tooltipnet.downstream.motion import jaw_opening
+from tooltipnet.downstream.tracking import check_frame_order
 from tooltipnet.errors import InputError
 
 #: A frame's two tips closer than this (px) are one answer given for both jaws.
@@ -64,11 +66,8 @@ class HiddenTipFill:
 
 
 def collapsed(tips: np.ndarray, collapse_px: float = COLLAPSE_PX) -> np.ndarray:
-    """(F,) bool: frames answered with both tips within ``collapse_px`` of each other."""
-    tips = np.asarray(tips, np.float64)
-    answered = np.isfinite(tips).all(axis=(1, 2))
-    opening = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
-    return answered & (np.nan_to_num(opening, nan=np.inf) < collapse_px)
+    """(F,) bool: frames answered with both tips within ``collapse_px`` of each other (NaN compares False)."""
+    return jaw_opening(np.asarray(tips, np.float64)) < collapse_px
 
 
 def frame_numbers(names: Sequence[str]) -> np.ndarray:
@@ -97,18 +96,16 @@ def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float
     answered frames between two answered frames that are not collapsed; frames without an answer inside it are
     skipped, not filled.
     """
-    frames = np.asarray(frames, np.int64)
+    frames = check_frame_order(frames)
     tips = np.asarray(tips, np.float64)
     if tips.shape != (len(frames), 2, 2):
         raise InputError(f"tips must have shape ({len(frames)}, 2, 2) for {len(frames)} frames, got {tips.shape}")
-    if len(frames) > 1 and not (np.diff(frames) > 0).all():
-        raise InputError("frame numbers must increase strictly")
     out = tips.copy()
     inferred = np.zeros(tips.shape[:2], bool)
     anchor_distance = np.full(len(tips), np.nan)
     answered = np.flatnonzero(np.isfinite(tips).all(axis=(1, 2)))
-    is_collapsed = collapsed(tips, collapse_px)
-    opening = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=1)
+    opening = jaw_opening(tips)
+    is_collapsed = opening < collapse_px
 
     i = 0
     while i < len(answered):

@@ -290,10 +290,11 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
         step = np.linalg.norm(np.diff(grasp, axis=0), axis=1) * (fps or 1.0)
         speed[1:][consecutive] = step[consecutive]
         ax_speed.plot(t, speed, label=f"instrument {track.instrument}")
-        line, = ax_open.plot(t, jaw_opening(track.tips))
+        opening = jaw_opening(track.tips)
+        line, = ax_open.plot(t, opening)
         if track.inferred is not None and track.inferred.any():
             put_back = track.inferred
-            ax_open.plot(t[put_back], jaw_opening(track.tips)[put_back], "o", ms=3, mfc="none",
+            ax_open.plot(t[put_back], opening[put_back], "o", ms=3, mfc="none",
                          color=line.get_color(), label=f"instrument {track.instrument}: a tip put back")
     unit = tracks[0].length_unit if tracks else "px"
     ax_speed.set_ylabel(f"grasp point speed ({unit}/{time_unit})")

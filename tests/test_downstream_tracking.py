@@ -272,6 +272,42 @@ def test_cli_track_follows_the_instruments_of_instance_maps(tmp_path):
     assert not (tmp_path / "out2").exists()
 
 
+def test_cli_track_follows_the_instruments_a_palette_names_as_their_instance_maps_would(tmp_path):
+    """SAM 2 masks of two instruments, six object ids in each frame: a palette naming each instrument's ids tracks
+    them as the instance maps of those ids do, reading every frame once."""
+    from tooltipnet.labels import Part
+    from tooltipnet.sim.multi import drawn_instrument
+
+    for folder in ("sam2", "ids"):
+        (tmp_path / folder).mkdir()
+    for k in range(8):
+        under = drawn_instrument((320, 256), pivot=(150 + 2 * k, 128 + k), shaft_angle=0.0, shaft_width=30,
+                                 opening=0.5)
+        over = drawn_instrument((320, 256), pivot=(185 + 2 * k, 120 + k), shaft_angle=-2.2, shaft_width=30,
+                                opening=0.6)
+        ids = np.zeros((256, 320), np.uint8)
+        for first, drawn in ((4, under), (1, over)):
+            for part, offset in ((Part.GRIPPER, 0), (Part.WRIST, 1), (Part.SHAFT, 2)):
+                ids[drawn.labels == part] = first + offset
+        cv2.imwrite(str(tmp_path / "sam2" / f"frame_{k:04d}.png"), ids)
+        cv2.imwrite(str(tmp_path / "ids" / f"frame_{k:04d}.png"), np.where(ids == 0, 0, np.where(ids <= 3, 1, 2))
+                    .astype(np.uint8))
+    palette = "psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=4;psm3.wrist=5;psm3.shaft=6"
+    base = ["track", str(tmp_path / "sam2"), "--method", "svd", "--overlay", "none"]
+    r = CliRunner().invoke(app, [*base, "--out-dir", str(tmp_path / "named"), "--palette", palette])
+    assert r.exit_code == 0, r.output
+    assert "instrument 1 (psm1): 8 frames" in r.output and "instrument 2 (psm3): 8 frames" in r.output
+    parts_only = "gripper=1|4;wrist=2|5;shaft=3|6"
+    r = CliRunner().invoke(app, [*base, "--out-dir", str(tmp_path / "maps"), "--palette", parts_only,
+                                 "--instances", str(tmp_path / "ids")])
+    assert r.exit_code == 0, r.output
+    named = (tmp_path / "named" / "trajectory.csv").read_text()
+    assert named == (tmp_path / "maps" / "trajectory.csv").read_text()
+    assert {row["instrument"] for row in csv.DictReader(named.splitlines())} == {"1", "2"}
+    r = CliRunner().invoke(app, [*base, "--out-dir", str(tmp_path / "both"), "--palette", palette, "--split"])
+    assert r.exit_code == 2 and "--split and a --palette that names instruments (psm1, psm3)" in r.output
+
+
 def test_instrument_association_keeps_ids_when_the_splitters_order_swaps():
     from tooltipnet.downstream.tracking import InstrumentAssociation
 

@@ -257,3 +257,52 @@ def test_commands_that_run_the_model_refuse_a_device_the_machine_lacks_in_one_li
     assert result.exit_code == 2 and "the SVD baseline is calibrated, and it runs on the CPU" in result.output
     assert not (tmp_path / "track").exists() and not (tmp_path / "eval").exists()
     assert not (tmp_path / "calib.json").exists() and not (tmp_path / "tips3d.csv").exists()
+
+
+def test_a_palette_that_names_instruments_tells_them_apart_in_one_sam2_mask(tmp_path):
+    """SAM 2 prompted once per part of each instrument writes six object ids into one mask. A palette that names
+    each instrument's ids gives instruments, and convert-masks, the instance map the splitter cannot guess."""
+    from PIL import Image
+
+    from tooltipnet.labels import Part
+
+    under = drawn_instrument(SIZE, pivot=(150, 128), shaft_angle=0.0, shaft_width=30, opening=0.5)
+    over = drawn_instrument(SIZE, pivot=(185, 120), shaft_angle=-2.2, shaft_width=30, opening=0.6)
+    ids = np.zeros(SIZE[::-1], np.uint8)
+    for first, drawn in ((4, under), (1, over)):  # the one over the other last
+        for part, offset in ((Part.GRIPPER, 0), (Part.WRIST, 1), (Part.SHAFT, 2)):
+            ids[drawn.labels == part] = first + offset
+    (tmp_path / "sam2").mkdir()
+    Image.fromarray(ids).save(tmp_path / "sam2" / "000001.png")
+    palette = "psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=4;psm3.wrist=5;psm3.shaft=6"
+    out = tmp_path / "answers.json"
+    r = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "sam2"), "--palette", palette, "--json",
+                            str(out)])
+    assert r.exit_code == 0, r.output
+    assert "instrument 1 (psm1)" in r.output and "instrument 2 (psm3)" in r.output
+    data = json.loads(out.read_text())["instruments"]
+    assert [(d["instance_id"], d["instrument"], d["instances"], d["status"]) for d in data] == [
+        (1, "psm1", "palette", "ok"), (2, "psm3", "palette", "ok")]
+    for record, truth in zip(data, (over, under)):
+        tips = np.array(record["tips"])
+        assert min(np.linalg.norm(t - truth.tips, axis=1).max() for t in (tips, tips[::-1])) < 10.0
+    # convert-masks writes the part labels and the instance map, which --instances reads to the same answers.
+    r = runner.invoke(app, ["convert-masks", str(tmp_path / "sam2"), "--out", str(tmp_path / "masks"), "--palette",
+                            palette, "--no-progress"])
+    assert r.exit_code == 0 and "1 is psm1, 2 is psm3" in r.output, r.output
+    written = np.asarray(Image.open(tmp_path / "masks" / "instances" / "000001.png"))
+    np.testing.assert_array_equal(written, np.where(ids == 0, 0, np.where(ids <= 3, 1, 2)))
+    np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "masks" / "000001.png")),
+                                  compose_instruments([under.labels, over.labels]))
+    again = tmp_path / "again.json"
+    r = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "masks" / "000001.png"), "--instances",
+                            str(tmp_path / "masks" / "instances"), "--json", str(again)])
+    assert r.exit_code == 0, r.output
+    assert [d["tips"] for d in json.loads(again.read_text())["instruments"]] == [d["tips"] for d in data]
+    # One way to tell the instruments apart; and predict, which answers for one, says where to go.
+    r = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "sam2"), "--palette", palette,
+                            "--instances", str(tmp_path / "masks" / "instances")])
+    assert r.exit_code == 2 and "--instances and a --palette that names instruments (psm1, psm3)" in r.output
+    r = runner.invoke(app, ["predict", str(tmp_path / "sam2"), "--out", str(tmp_path / "pred"), "--palette", palette])
+    assert r.exit_code == 2 and "predict answers for one instrument per mask: run 'tooltipnet instruments'" in r.output
+    assert not (tmp_path / "pred").exists()

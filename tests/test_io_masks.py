@@ -376,3 +376,44 @@ def test_the_swapped_parts_rule_fires_on_swapped_masks_and_not_on_masks_as_they_
     with caplog.at_level("WARNING", logger="tooltipnet.train"):
         load_samples(tmp_path / "real")
     assert "look as if their shaft and gripper labels were swapped" in caplog.text
+
+
+def test_a_palette_that_names_instruments_reads_parts_and_whose_they_are(tmp_path, labels):
+    """SAM 2 prompted once per part of each instrument gives six object ids for two instruments: the palette names
+    each instrument's parts, and the mask reads into part labels and an instance map in one pass."""
+    from tooltipnet.io.masks import read_mask_instances
+
+    other = np.fliplr(labels)
+    ids = np.zeros((24, 64), np.uint8)
+    for offset, lab, cols in ((0, labels, slice(0, 32)), (3, other, slice(32, 64))):
+        for part, i in ((Part.GRIPPER, 1), (Part.WRIST, 2), (Part.SHAFT, 3)):
+            ids[:, cols][lab == part] = i + offset
+    Image.fromarray(ids).save(tmp_path / "sam2.png")
+    text = "psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=4;psm3.wrist=5;psm3.shaft=6"
+    (tmp_path / "palette.yaml").write_text("psm1: {gripper: 1, wrist: 2, shaft: 3}\n"
+                                           "psm3: {gripper: 4, wrist: 5, shaft: 6}\nbackground: 0\n")
+    for spec in (text, tmp_path / "palette.yaml"):
+        palette = parse_palette(spec)
+        assert palette.instruments == ("psm1", "psm3")
+        parts, instances = read_mask_instances(tmp_path / "sam2.png", palette=palette)
+        np.testing.assert_array_equal(parts, np.hstack([labels, other]))
+        expected = np.hstack([np.where(labels > 0, 1, 0), np.where(other > 0, 2, 0)])
+        np.testing.assert_array_equal(instances, expected)
+        np.testing.assert_array_equal(read_mask(tmp_path / "sam2.png", palette=palette), parts)
+    # A palette of parts alone gives no instance map.
+    assert read_mask_instances(tmp_path / "sam2.png", palette="gripper=1|4;wrist=2|5;shaft=3|6")[1] is None
+    for bad, message in (
+            ("psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;gripper=4", "'gripper' must belong to an instrument"),
+            ("psm1.gripper=1;psm1.wrist=2", "psm1: no value for shaft"),
+            ("psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=3;psm3.wrist=5;psm3.shaft=6",
+             "value 3 is given for both psm1 and psm3"),
+            (".gripper=1", "name the instrument before the dot"),
+            ("gripper.shaft=1", "'gripper' is a part, not an instrument"),
+            ("psm1.background=0;psm1.gripper=1;psm1.wrist=2;psm1.shaft=3", "background belongs to no instrument")):
+        with pytest.raises(InputError, match=message):
+            parse_palette(bad)
+    from tooltipnet.io.masks import optional_palette
+
+    with pytest.raises(InputError, match="names 2 instruments .psm1, psm3.; predict answers for one instrument"):
+        optional_palette(text, "predict")
+    assert optional_palette("one.gripper=1;one.wrist=2;one.shaft=3", "predict").instruments == ("one",)

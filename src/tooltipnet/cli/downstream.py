@@ -133,7 +133,7 @@ def triangulate_cmd(
         from tooltipnet.downstream.tracking import as_predictions, load_detector
         from tooltipnet.io.masks import optional_palette, read_mask
 
-        chosen = optional_palette(palette)
+        chosen = optional_palette(palette, "triangulate")
         left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
@@ -221,7 +221,7 @@ def track_cmd(
 
     from tooltipnet.downstream.tracking import (
         DEFAULT_GATE, TRAJECTORY_COLUMNS, SMOOTHING_MODES, VIDEO_SUFFIXES, iter_mask_frames, list_mask_frames,
-        load_detector, plot_trajectories, track_masks, trajectory_rows, video_fps, write_overlay,
+        load_detector, plot_trajectories, track_masks, trajectory_rows, unzip_instance_maps, video_fps, write_overlay,
     )
     from tooltipnet.errors import InputError
 
@@ -239,6 +239,10 @@ def track_cmd(
     # A folder is listed once: the frames detected, their instance maps and the overlay's frames are one list.
     frames = folder_files if folder_files is not None else source
     instance_maps = None
+    named = chosen.instruments if chosen is not None else ()  # the palette says whose part each value is
+    if (split or instances is not None) and named:
+        raise InputError(f"{'--split' if split else '--instances'} and a --palette that names instruments "
+                         f"({', '.join(named)}): give one way to tell the instruments apart")
     if split and instances is not None:
         raise InputError("--split and --instances: give one way to tell the instruments apart")
     if instances is not None:
@@ -257,9 +261,13 @@ def track_cmd(
     detector = load_detector(method, checkpoint, device=device, runtime=runtime)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
+    frames_read = iter_mask_frames(frames, mask_encoding, chosen)
+    if named:
+        frames_read, instance_maps = unzip_instance_maps(iter_mask_frames(frames, mask_encoding, chosen,
+                                                                          with_instances=True))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
-        trajectories, first = track_masks(iter_mask_frames(frames, mask_encoding, chosen), detector, smoothing,
+        trajectories, first = track_masks(frames_read, detector, smoothing,
                                           measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
                                           total=total, instance_maps=instance_maps, split=split,
                                           fill_hidden=fill_hidden)
@@ -274,8 +282,9 @@ def track_cmd(
     for tr in trajectories:
         seen = np.isfinite(tr.tips).all(axis=-1)
         speed = tr.speed[seen]
+        called = f" ({named[tr.instance_id - 1]})" if named else ""
         console.print(
-            f"instrument {tr.instance_id}: {len(tr.frames)} frames, tips seen {int(seen[:, 0].sum())} / "
+            f"instrument {tr.instance_id}{called}: {len(tr.frames)} frames, tips seen {int(seen[:, 0].sum())} / "
             f"{int(seen[:, 1].sum())}, gaps {int((~seen).any(axis=1).sum())} frames, detector order swapped "
             f"in {int(tr.reordered.sum())}; noise {tr.measurement_std:.2f} px, accel {tr.accel_std:.2f} px/frame^2; "
             f"median speed {np.median(speed) if speed.size else float('nan'):.2f} px/frame"

@@ -97,7 +97,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Evaluate tip detectors against ground truth: Table-1 Markdown, JSON, PCK plot, worst-frame overlays."""
         from tooltipnet.eval.report import evaluate as run_evaluation
+        from tooltipnet.io.masks import optional_palette
 
+        palette = optional_palette(palette, "evaluate")
         truths = _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity,
                                limit, tips_inside)
         for name, t in truths.items():
@@ -131,7 +133,9 @@ def register(app: typer.Typer) -> None:
         import numpy as np
 
         from tooltipnet.baseline.run import run_baseline_on_paths
+        from tooltipnet.io.masks import optional_palette
 
+        palette = optional_palette(palette, "baseline")
         kps, problems, snapped = run_baseline_on_paths(inputs, split, mask_encoding, palette, strict, progress)
         for problem in problems:
             typer.echo(f"skipped {problem}", err=True)

@@ -86,10 +86,15 @@ def instruments(
     from tooltipnet.io.atomic import write_text_atomic
     from tooltipnet.io.keypoints import frame_matcher, read_instrument_tips
     from tooltipnet.io.masks import (
-        SwappedPartsCheck, collect_mask_files, instance_map_path, optional_palette, read_instance_map, read_mask,
+        SwappedPartsCheck, collect_mask_files, instance_map_path, optional_palette, read_instance_map,
+        read_mask_instances,
     )
 
     palette = optional_palette(palette)
+    named = palette.instruments if palette is not None else ()  # the palette says whose part each value is
+    if named and instances is not None:
+        raise InputError(f"--instances and a --palette that names instruments ({', '.join(named)}): give one way "
+                         f"to tell the instruments apart")
     if method not in ("model", "svd"):
         raise InputError(f"--method {method!r}: choose model or svd")
     if method == "svd" and checkpoint is not None:
@@ -121,11 +126,11 @@ def instruments(
     records = []
     swapped = SwappedPartsCheck()
     for path in masks:
-        labels = read_mask(path, mask_encoding, palette)
+        labels, palette_map = read_mask_instances(path, mask_encoding, palette)
         swapped.add(path.name, labels)
-        instance_map = read_instance_map(maps[path]) if path in maps else None
+        instance_map = read_instance_map(maps[path]) if path in maps else palette_map
         split, results = detect_instances(labels, detector, instance_map=instance_map)
-        if instance_map is not None and split.dropped_px:
+        if path in maps and split.dropped_px:
             typer.echo(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
         if not results:
             typer.echo(f"{path}: no instrument ({split.case})")
@@ -146,9 +151,13 @@ def instruments(
                 else "no tip"
             conf = " ".join(f"{c:.2f}" for c in r.prediction.confidence) if r.prediction.answered else ""
             note = f"  [{r.note}]" if r.note else ""
-            typer.echo(f"{path}: instrument {r.instance_id} case={r.case} status={r.status} {tips} {conf}{note}")
-            records.append({"mask": str(path), "instances": str(maps[path]) if path in maps else "splitter",
+            called = f" ({named[r.instance_id - 1]})" if named else ""
+            typer.echo(f"{path}: instrument {r.instance_id}{called} case={r.case} status={r.status} {tips} "
+                       f"{conf}{note}")
+            records.append({"mask": str(path),
+                            "instances": str(maps[path]) if path in maps else "palette" if named else "splitter",
                             "frame_case": split.case, "instance_id": r.instance_id,
+                            **({"instrument": named[r.instance_id - 1]} if named else {}),
                             "case": r.case, "status": r.status,
                             "tips": np.where(np.isfinite(r.prediction.tips), r.prediction.tips, None).tolist(),
                             "confidence": [None if not np.isfinite(c) else float(c) for c in r.prediction.confidence],
@@ -325,12 +334,15 @@ def convert_masks(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Rewrite masks in another encoding, e.g. SAM 2 object ids (--palette 'gripper=1;wrist=2;shaft=3') as the
-    project's indexed labels, so that training folders and every tool read them without options. The masks are
-    never overwritten: --out must be another folder."""
+    project's indexed labels, so that training folders and every tool read them without options. A palette that
+    names instruments ('psm1.gripper=1;...;psm3.gripper=4;...') also writes their instance maps to OUT/instances.
+    The masks are never overwritten: --out must be another folder."""
     from tqdm import tqdm
 
     from tooltipnet.errors import InputError
-    from tooltipnet.io.masks import check_output_folder, collect_mask_files, optional_palette, read_mask, write_mask
+    from tooltipnet.io.masks import (
+        check_output_folder, collect_mask_files, optional_palette, read_mask_instances, write_instance_map, write_mask,
+    )
 
     _check_written_encoding(to, "--to")
     files = collect_mask_files(masks)
@@ -342,9 +354,16 @@ def convert_masks(
     chosen = optional_palette(palette)
     out = check_output_folder(out, files, "is where the masks are; write the converted ones to another folder")
     out.mkdir(parents=True, exist_ok=True)
+    named = chosen.instruments if chosen is not None else ()
     for f in tqdm(files, desc="convert", unit="mask", disable=not progress):
-        write_mask(out / f"{f.stem}.png", read_mask(f, mask_encoding, chosen), to)
+        labels, instance_map = read_mask_instances(f, mask_encoding, chosen)
+        write_mask(out / f"{f.stem}.png", labels, to)
+        if instance_map is not None:
+            write_instance_map(out / "instances" / f"{f.stem}.png", instance_map)
     typer.echo(f"wrote {len(files)} {to} masks to {out}")
+    if named:
+        typer.echo(f"wrote their instance maps to {out / 'instances'}: "
+                   + ", ".join(f"{k} is {name}" for k, name in enumerate(named, start=1)))
     if sheet is not None:
         _mask_sheet([out / f"{f.stem}.png" for f in files], sheet, f"convert-masks -> {out}")
 

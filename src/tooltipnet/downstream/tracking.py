@@ -26,6 +26,7 @@ strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with i
 from __future__ import annotations
 
 import warnings
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -149,16 +150,21 @@ def check_file_order(files: Sequence[str | Path]) -> list[int]:
     return numbers
 
 
-def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = "auto", palette=None
-                     ) -> Iterable[tuple[int, np.ndarray]]:
+def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = "auto", palette=None,
+                     with_instances: bool = False) -> Iterable[tuple]:
     """Yield ``(frame number, part labels (H, W))`` from a folder of masks, a list of mask files (in frame order,
     checked), or a video of colour-coded masks; ``encoding`` and ``palette`` as :func:`tooltipnet.io.masks.read_mask`
-    takes them.
+    takes them. ``with_instances``: ``(frame number, labels, instance map or None)``, the map of a palette that
+    names instruments (:func:`tooltipnet.io.masks.read_mask_instances`); :func:`unzip_instance_maps` parts them.
 
     Video frames are decoded with OpenCV, turned RGB and snapped to the colour palette (video codecs blend the
     colours at every edge).
     """
-    from tooltipnet.io.masks import read_mask, read_mask_detailed
+    from tooltipnet.io.masks import read_mask_detailed, read_mask_instances
+
+    def read(path: Path) -> tuple:
+        labels, instances = read_mask_instances(path, encoding, palette)
+        return (labels, instances) if with_instances else (labels,)
 
     if isinstance(source, (list, tuple)):
         if len(source) == 1 and (Path(source[0]).is_dir() or Path(source[0]).suffix.lower() in VIDEO_SUFFIXES):
@@ -168,13 +174,13 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
             for path, number in zip(source, numbers):
                 if not Path(path).is_file():
                     raise InputError(f"{path}: no such mask file")
-                yield number, read_mask(Path(path), encoding, palette)
+                yield number, *read(Path(path))
             return
     source = Path(source)
     if source.is_dir():
         files = list_mask_frames(source)
         for i, path in enumerate(files):
-            yield frame_number(path, i), read_mask(path, encoding, palette)
+            yield frame_number(path, i), *read(path)
         return
     if source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
         import cv2
@@ -193,11 +199,10 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
                 colours = enc == "colour" or palette is not None
                 try:
                     # every frame of a video has smeared edges: snap them without a warning per frame
-                    labels = read_mask_detailed(rgb, enc, palette, VIDEO_COLOUR_TOLERANCE if colours else None,
-                                                ).labels
+                    decoded = read_mask_detailed(rgb, enc, palette, VIDEO_COLOUR_TOLERANCE if colours else None)
                 except InputError as exc:
                     raise InputError(f"{source}: frame {index}: {exc}") from None
-                yield index, labels
+                yield (index, decoded.labels, decoded.instances) if with_instances else (index, decoded.labels)
                 index += 1
         finally:
             cap.release()
@@ -207,6 +212,39 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
     if source.is_file():
         raise InputError(f"{source}: not a folder of masks nor a video ({', '.join(VIDEO_SUFFIXES)})")
     raise InputError(f"{source}: no such folder or video")
+
+
+def unzip_instance_maps(frames: Iterable[tuple[int, np.ndarray, np.ndarray | None]]
+                        ) -> tuple[Iterable[tuple[int, np.ndarray]], Iterable[np.ndarray]]:
+    """``(frame number, labels, instance map)`` -> the ``(frame number, labels)`` and the instance maps that
+    :func:`track_masks` takes, read once: each map is handed on as its frame is. For masks whose palette names
+    instruments (:func:`iter_mask_frames` with ``with_instances``)."""
+    maps = _Handoff()
+
+    def labelled() -> Iterable[tuple[int, np.ndarray]]:
+        for number, labels, instance_map in frames:
+            if instance_map is None:
+                raise InputError(f"frame {number}: no instance map (the palette names no instruments)")
+            maps.pending.append(instance_map)
+            yield number, labels
+
+    return labelled(), maps
+
+
+class _Handoff:
+    """The maps of :func:`unzip_instance_maps`: each one as soon as its frame has been read, and no further. Unlike
+    a generator it is not finished by coming up empty once, since the next frame brings the next map."""
+
+    def __init__(self) -> None:
+        self.pending: deque = deque()
+
+    def __iter__(self) -> "_Handoff":
+        return self
+
+    def __next__(self) -> np.ndarray:
+        if not self.pending:
+            raise StopIteration
+        return self.pending.popleft()
 
 
 def video_fps(source: str | Path) -> float | None:

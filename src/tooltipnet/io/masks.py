@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -57,10 +57,17 @@ _HOW_TO_DECLARE = (
 @dataclass(frozen=True)
 class Palette:
     """Which pixel values mean which part: ``entries[part]`` is a tuple of values, each an ``int`` (grey or index)
-    or an ``(r, g, b)`` tuple. All values of one palette have the same number of channels (1 or 3)."""
+    or an ``(r, g, b)`` tuple. All values of one palette have the same number of channels (1 or 3).
+
+    A palette may also say whose part each value is, for masks of several instruments in which every part of every
+    instrument has its own value (SAM 2 prompted once per part and instrument): ``instruments`` names them, and
+    ``owners`` maps a value to its instrument's id, 1 for the first name. Such a mask is read into part labels
+    and an instance map (:func:`read_mask_instances`)."""
 
     entries: Mapping[Part, tuple]
     name: str = "palette"
+    instruments: tuple[str, ...] = ()
+    owners: Mapping = field(default_factory=dict)
 
     @property
     def channels(self) -> int:
@@ -77,6 +84,10 @@ class Palette:
                 values.append(v if isinstance(v, tuple) else (v,))
                 parts.append(int(part))
         return np.asarray(values, dtype=np.float64), np.asarray(parts, dtype=np.uint8)
+
+    def owner_table(self) -> np.ndarray:
+        """The instrument id of each value of :meth:`table` ``(M,)`` int32, 0 where no instrument owns it."""
+        return np.asarray([self.owners.get(v, 0) for vs in self.entries.values() for v in vs], dtype=np.int32)
 
 
 INDEXED = Palette({p: (int(p),) for p in Part}, "indexed")
@@ -95,12 +106,15 @@ _PART_NAMES = {
 @dataclass
 class MaskRead:
     """A decoded mask: ``labels`` (H, W) uint8 Part values, the encoding used, and how many pixels had to be
-    snapped to the nearest palette value (non-zero only for lossy files or when a tolerance was given)."""
+    snapped to the nearest palette value (non-zero only for lossy files or when a tolerance was given).
+    ``instances`` (H, W) int32: whose part each pixel is, 0 for none, where the palette names instruments
+    (:class:`Palette`); None otherwise."""
 
     labels: np.ndarray
     encoding: str
     snapped_pixels: int = 0
     source: str = "<array>"
+    instances: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------------------------- palettes
@@ -118,14 +132,8 @@ def _parse_value(raw, where: str):
     raise InputError(f"{where}: {raw!r} is neither a value nor an [r, g, b] colour")
 
 
-def palette_from_mapping(mapping: Mapping, where: str = "palette") -> Palette:
-    """``{part name: value | [r, g, b] | list of those}`` -> :class:`Palette`. Background defaults to 0 / black.
-
-    A flat list of exactly three numbers is one colour; several values of a part are written as a list of values
-    or of colours (``shaft: [[0, 0, 255], [0, 0, 200]]``).
-    """
-    if not isinstance(mapping, Mapping) or not mapping:
-        raise InputError(f"{where}: a palette is a mapping {{shaft: ..., wrist: ..., gripper: ...}}")
+def _part_values(mapping: Mapping, where: str) -> dict[Part, tuple]:
+    """``{part name: value | [r, g, b] | list of those}`` -> the values of each part named."""
     entries: dict[Part, tuple] = {}
     for key, raw in mapping.items():
         part = _PART_NAMES.get(str(key).strip().lower())
@@ -138,9 +146,55 @@ def palette_from_mapping(mapping: Mapping, where: str = "palette") -> Palette:
                 raise
             values = tuple(_parse_value(v, f"{where}: {key}") for v in raw)
         entries[part] = entries.get(part, ()) + values
+    return entries
+
+
+def _missing_parts(entries: Mapping[Part, tuple], where: str) -> None:
     missing = [p.name.lower() for p in (Part.SHAFT, Part.WRIST, Part.GRIPPER) if p not in entries]
     if missing:
         raise InputError(f"{where}: no value for {', '.join(missing)}")
+
+
+def palette_from_mapping(mapping: Mapping, where: str = "palette") -> Palette:
+    """``{part name: value | [r, g, b] | list of those}`` -> :class:`Palette`. Background defaults to 0 / black.
+
+    A flat list of exactly three numbers is one colour; several values of a part are written as a list of values
+    or of colours (``shaft: [[0, 0, 255], [0, 0, 200]]``). Masks of several instruments, each part of each with its
+    own value, nest one such mapping per instrument under its name (``{psm1: {gripper: 1, wrist: 2, shaft: 3},
+    psm3: {gripper: 4, wrist: 5, shaft: 6}}``; background stays at the top); the instruments' ids follow the
+    order they are written in.
+    """
+    if not isinstance(mapping, Mapping) or not mapping:
+        raise InputError(f"{where}: a palette is a mapping {{shaft: ..., wrist: ..., gripper: ...}}")
+    nested = {str(k): v for k, v in mapping.items() if isinstance(v, Mapping)}
+    instruments: tuple[str, ...] = ()
+    owners: dict = {}
+    if nested:
+        flat = {k: v for k, v in mapping.items() if not isinstance(v, Mapping)}
+        stray = [str(k) for k in flat if _PART_NAMES.get(str(k).strip().lower()) != Part.BACKGROUND]
+        if stray:
+            raise InputError(f"{where}: {', '.join(map(repr, stray))} must belong to an instrument, as the "
+                             f"other parts do ({', '.join(nested)}), or be background")
+        entries = _part_values(flat, where)
+        for number, (name, parts) in enumerate(nested.items(), start=1):
+            if name.strip().lower() in _PART_NAMES:
+                raise InputError(f"{where}: {name!r} is a part, not an instrument; give each instrument a name of "
+                                 f"its own (psm1, psm3)")
+            own = _part_values(parts, f"{where}: {name}")
+            if Part.BACKGROUND in own:
+                raise InputError(f"{where}: {name}: background belongs to no instrument; give it at the top")
+            _missing_parts(own, f"{where}: {name}")
+            for part, values in own.items():
+                for v in values:
+                    if v in owners:
+                        raise InputError(f"{where}: value {v} is given for both {instruments[owners[v] - 1]} and "
+                                         f"{name}")
+                    owners[v] = number
+                entries[part] = entries.get(part, ()) + values
+            instruments += (name,)
+    else:
+        entries = _part_values(mapping, where)
+        _missing_parts(entries, where)
     kinds = {isinstance(v, tuple) for vs in entries.values() for v in vs}
     if len(kinds) > 1:
         raise InputError(f"{where}: mixes grey values and [r, g, b] colours")
@@ -152,12 +206,20 @@ def palette_from_mapping(mapping: Mapping, where: str = "palette") -> Palette:
             if v in seen and seen[v] != part:
                 raise InputError(f"{where}: value {v} is given for both {seen[v].name.lower()} and {part.name.lower()}")
             seen[v] = part
-    return Palette(entries, "palette")
+    return Palette(entries, "palette", instruments, owners)
 
 
-def optional_palette(spec: str | Path | Mapping | Palette | None) -> Palette | None:
-    """:func:`parse_palette` of a ``--palette`` option that may be left out (None: the encoding decides)."""
-    return None if spec is None else parse_palette(spec)
+def optional_palette(spec: str | Path | Mapping | Palette | None, one_instrument: str | None = None
+                     ) -> Palette | None:
+    """:func:`parse_palette` of a ``--palette`` option that may be left out (None: the encoding decides).
+    ``one_instrument``: the command that reads it, which answers for one instrument per mask; a palette naming
+    several instruments is an error there."""
+    palette = None if spec is None else parse_palette(spec)
+    if one_instrument and palette is not None and len(palette.instruments) > 1:
+        raise InputError(f"--palette names {len(palette.instruments)} instruments ({', '.join(palette.instruments)});"
+                         f" {one_instrument} answers for one instrument per mask: run 'tooltipnet instruments' or "
+                         f"'tooltipnet track' on these masks, or give one instrument's values")
+    return palette
 
 
 def parse_palette(spec: str | Path | Mapping | Palette) -> Palette:
@@ -165,7 +227,9 @@ def parse_palette(spec: str | Path | Mapping | Palette) -> Palette:
 
     Command-line form: ``"shaft=0,0,255;wrist=0,255,0;gripper=255,0,0"`` (colours) or ``"shaft=10;wrist=20;
     gripper=30"`` (grey values); several values of one part are separated by ``|`` (``shaft=0,0,255|0,0,200``).
-    A built-in name (``indexed``, ``endovis``, ``colour``) is accepted too.
+    Several instruments: each part named with its instrument, ``"psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;
+    psm3.gripper=4;psm3.wrist=5;psm3.shaft=6"``. A built-in name (``indexed``, ``endovis``, ``colour``) is
+    accepted too.
     """
     if isinstance(spec, Palette):
         return spec
@@ -183,11 +247,16 @@ def parse_palette(spec: str | Path | Mapping | Palette) -> Palette:
         except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
             raise InputError(f"{path}: not a readable YAML palette ({str(exc).splitlines()[0]})") from None
         return palette_from_mapping(doc, str(path))
-    mapping: dict[str, list] = {}
+    mapping: dict[str, object] = {}
     for item in filter(None, (s.strip() for s in re.split(r"[;\s]+", text))):
         if "=" not in item:
             raise InputError(f"--palette: {item!r} is not PART=VALUE (e.g. gripper=255,0,0)")
         name, values = item.split("=", 1)
+        owner = None
+        if "." in name:  # INSTRUMENT.PART=VALUE
+            owner, name = name.rsplit(".", 1)
+            if not owner:
+                raise InputError(f"--palette: {item!r}: name the instrument before the dot (psm1.gripper=1)")
         parsed = []
         for value in values.split("|"):
             try:
@@ -197,7 +266,14 @@ def parse_palette(spec: str | Path | Mapping | Palette) -> Palette:
             if len(numbers) not in (1, 3):
                 raise InputError(f"--palette: {item!r}: give one value or r,g,b")
             parsed.append(numbers[0] if len(numbers) == 1 else numbers)
-        mapping[name] = parsed if len(parsed) > 1 else parsed[0]
+        value = parsed if len(parsed) > 1 else parsed[0]
+        if owner is None:
+            mapping[name] = value
+        else:
+            parts = mapping.setdefault(owner, {})
+            if not isinstance(parts, dict):
+                raise InputError(f"--palette: {owner!r} is both a part and an instrument")
+            parts[name] = value
     return palette_from_mapping(mapping, "--palette")
 
 
@@ -249,7 +325,8 @@ def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source
                          f"{_describe(shown, counts[unexpected])}; {_HOW_TO_DECLARE}")
     snapped = int(counts[best > 0].sum())
     labels = parts[nearest][inverse].reshape(h, w)
-    return MaskRead(labels.astype(np.uint8), palette.name, snapped, source)
+    instances = palette.owner_table()[nearest][inverse].reshape(h, w) if palette.instruments else None
+    return MaskRead(labels.astype(np.uint8), palette.name, snapped, source, instances)
 
 
 def _is_grey_colour(image: np.ndarray) -> bool:
@@ -400,11 +477,22 @@ def read_mask(
     Snapped pixels (lossy files) are reported as a warning on this module's logger; use
     :func:`read_mask_detailed` to get the count.
     """
+    return read_mask_instances(path_or_array, encoding, palette, tolerance)[0]
+
+
+def read_mask_instances(
+    path_or_array: str | Path | np.ndarray,
+    encoding: str = "auto",
+    palette: str | Path | Mapping | Palette | None = None,
+    tolerance: float | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`read_mask`, and the instance map ``(H, W) int32`` (0 for none) of a palette that names instruments
+    (:class:`Palette`), else None."""
     result = read_mask_detailed(path_or_array, encoding, palette, tolerance)
     if result.snapped_pixels:
         logger.warning("%s: snapped %d pixels to the nearest %s colour", result.source, result.snapped_pixels,
                        result.encoding)
-    return result.labels
+    return result.labels, result.instances
 
 
 # ---------------------------------------------------------------------------------------------------- writing

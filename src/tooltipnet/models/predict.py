@@ -84,7 +84,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
 
     files = collect_mask_files(inputs)
     # A bad palette is an error before the model loads.
-    mask_format = (mask_encoding, optional_palette(palette))
+    mask_format = (mask_encoding, optional_palette(palette, "predict"))
     detector = (TipDetector.pretrained(threads, runtime=runtime, device=device) if checkpoint is None
                 else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device))
     if min_confidence is not None:

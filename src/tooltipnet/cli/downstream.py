@@ -368,9 +368,11 @@ def simulate_sequence_cmd(
     flaw_strength: float = typer.Option(1.0, "--flaw-strength", help="Scale of the flaws with --realistic."),
     flicker: bool = typer.Option(False, "--flicker", help="With --realistic: place the flaws afresh in each "
                                  "frame (a harsher test than a video segmenter gives)."),
+    touches: int = typer.Option(0, "--touches", help="Stop and hold this many times (0.6-1.2 s each), as a tip "
+                                "pressed on tissue does, for tooltipnet touches; their frames go to sequence.json."),
 ) -> None:
     """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
-    try `tooltipnet track` on."""
+    try `tooltipnet track` (and, with --touches, `tooltipnet touches`) on."""
     import numpy as np
 
     from tooltipnet.errors import InputError
@@ -388,11 +390,14 @@ def simulate_sequence_cmd(
         raise InputError(f"--flaw-strength {flaw_strength}: must be 0 or more")
     if flicker and not realistic:
         raise InputError("--flicker places the flaws of --realistic; give --realistic too")
+    if touches and instruments != 1:
+        raise InputError("--touches: sequences with touches hold one instrument")
     w, h = _size(size, "--size")
     render, write = (render_sequence, write_sequence) if instruments == 1 else (render_pair_sequence,
                                                                              write_pair_sequence)
     rng = np.random.default_rng(seed)
-    seq = render(rng, SequenceConfig(n_frames=frames, fps=fps), camera=default_camera(w, h, focal), progress=True)
+    seq = render(rng, SequenceConfig(n_frames=frames, fps=fps, touches=touches), camera=default_camera(w, h, focal),
+                 progress=True)
     if realistic:
         from tooltipnet.sim.flaws import flaw_sequence
 
@@ -515,11 +520,69 @@ def motion_cmd(
         typer.echo(f"wrote {plot}")
 
 
+def touches_cmd(
+    tracks: Path = typer.Argument(..., help="The CSV of tooltipnet triangulate (millimetres) or trajectory.csv of "
+                                  "tooltipnet track (pixels)."),
+    out: Path = typer.Option(Path("touches.csv"), "--out", "-o", help="Where the touches go: for millimetres, the "
+                             "point pairs tooltipnet register reads (source = each touch)."),
+    targets: Optional[Path] = typer.Option(None, "--targets", help="The other image's points (e.g. the "
+                                           "ultrasound's), one per touch in touch order: CSV with x, y, z. Without "
+                                           "it the target columns are left empty to fill in."),
+    radius: Optional[float] = typer.Option(None, "--radius", help="How far the held grasp point may wander, in the "
+                                           "CSV's unit (default: 1.5 times the trajectory's own frame-to-frame "
+                                           "noise, at least 1 mm or 2 px)."),
+    min_frames: int = typer.Option(15, "--min-frames", help="Shortest hold in frames (0.5 s at 30 fps)."),
+    max_missing: int = typer.Option(2, "--max-missing", help="Frames without tips in a row that do not end a hold."),
+    drop_inferred: bool = typer.Option(False, "--drop-inferred", help="Treat frames with a tip put back by "
+                                       "--fill-hidden as frames without tips."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the grasp point's speed with the holds shaded, "
+                                        "and its path with each touch numbered, into this PNG."),
+) -> None:
+    """Find the touches in a tip trajectory: the holds through which the grasp point (the midpoint of the tips)
+    stays within --radius for --min-frames or more, as when the tip is pressed on tissue to register an ultrasound.
+    Writes each touch's median position, frames and spread; for 3D trajectories in the pairs format of
+    tooltipnet register."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from tooltipnet.downstream.motion import read_tip_tracks
+    from tooltipnet.downstream.touches import (
+        auto_radius, find_touches, plot_touches, read_target_points, touch_rows, touches_csv,
+    )
+    from tooltipnet.io.atomic import write_text_atomic
+
+    target_points = read_target_points(targets) if targets is not None else None  # before the search
+    found = read_tip_tracks(tracks)
+    if drop_inferred:
+        found = [t.without_inferred() for t in found]
+    unit = found[0].length_unit
+    radii = {t.instrument: auto_radius(t.tips, unit) if radius is None else radius for t in found}
+    by_instrument = {t.instrument: find_touches(t.frames, t.tips, radii[t.instrument], min_frames, max_missing,
+                                                t.inferred) for t in found}
+    columns, rows = touch_rows(by_instrument, unit, target_points)
+    write_text_atomic(out, touches_csv(columns, rows))
+    within = ", ".join(f"{r:.2f}" for r in dict.fromkeys(radii.values()))
+    table = Table(title=f"touches in {tracks} (within {within} {unit} for {min_frames}+ frames)")
+    for heading in ("id", "instrument", "frames", "held", "position", f"spread ({unit})", "tips put back"):
+        table.add_column(heading, justify="right")
+    for row, (instrument, touch) in zip(rows, [(i, t) for i in sorted(by_instrument) for t in by_instrument[i]]):
+        table.add_row(row["id"], str(instrument), f"{touch.first}-{touch.last}", str(touch.frames),
+                      "(" + ", ".join(f"{v:.1f}" for v in touch.position) + ")", f"{touch.spread:.2f}",
+                      str(touch.inferred))
+    Console(width=140).print(table)
+    typer.echo(f"{len(rows)} touches; wrote {out}" + ("" if unit != "mm" or targets is not None else
+                                                    ": fill in the target columns, then tooltipnet register " + str(out)))
+    if plot is not None:
+        plot_touches(plot, found, by_instrument, radii)
+        typer.echo(f"wrote {plot}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``tooltipnet`` app."""
     app.command("register")(register_cmd)
     app.command("triangulate")(triangulate_cmd)
     app.command("track")(track_cmd)
     app.command("motion")(motion_cmd)
+    app.command("touches")(touches_cmd)
     app.command("simulate-sequence")(simulate_sequence_cmd)
     app.command("simulate-stereo")(simulate_stereo_cmd)

@@ -270,6 +270,16 @@ def read_tip_tracks(path: str | Path) -> list[TipTrack]:
     return tracks
 
 
+def step_speeds(frames: np.ndarray, points: np.ndarray, fps: float | None = None) -> np.ndarray:
+    """(F,): the distance ``points`` (F, D) moved since the frame before, per second with ``fps`` else per frame;
+    NaN where the frame before is not the previous frame number or has no point (the plots' speed line)."""
+    speed = np.full(len(frames), np.nan)
+    consecutive = np.diff(frames) == 1
+    step = np.linalg.norm(np.diff(points, axis=0), axis=1) * (fps or 1.0)
+    speed[1:][consecutive] = step[consecutive]
+    return speed
+
+
 def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None = None) -> None:
     """Speed of the grasp point and jaw opening against time, one line per instrument; rings on the opening mark
     the frames whose tip ``track --fill-hidden`` put back."""
@@ -284,11 +294,7 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
     time_unit = "s" if fps else "frame"
     for track in tracks:
         t = track.frames / fps if fps else track.frames.astype(float)
-        grasp = grasp_point(track.tips)
-        speed = np.full(len(t), np.nan)
-        consecutive = np.diff(track.frames) == 1
-        step = np.linalg.norm(np.diff(grasp, axis=0), axis=1) * (fps or 1.0)
-        speed[1:][consecutive] = step[consecutive]
+        speed = step_speeds(track.frames, grasp_point(track.tips), fps)
         ax_speed.plot(t, speed, label=f"instrument {track.instrument}")
         opening = jaw_opening(track.tips)
         line, = ax_open.plot(t, opening)
@@ -312,4 +318,4 @@ def plot_motion(path: str | Path, tracks: Sequence[TipTrack], fps: float | None 
 
 __all__ = ("MIN_RUN_FRAMES", "IDLE_FRACTION", "MotionMetrics", "unbroken_runs", "grasp_point", "jaw_opening",
            "speed_profile", "log_dimensionless_jerk", "spectral_arc_length", "motion_metrics", "TipTrack",
-           "read_tip_tracks", "plot_motion")
+           "read_tip_tracks", "step_speeds", "plot_motion")

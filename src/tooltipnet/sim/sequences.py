@@ -7,6 +7,9 @@ articulation trajectories SurgPose drove its robot with). The pose wanders about
 the tips' midpoint (so the tips stay in view) and a translation. Joints are clipped to the instrument's limits, the
 jaw opening to ``[opening_min, opening_max]``.
 
+With ``touches`` the motion also stops now and then and holds, as a tip pressed on tissue does
+(:func:`touch_schedule`), for ``tooltipnet touches`` to find.
+
 Shapes: F frames; ``tips`` (F, 2, 2) px (jaw 1, jaw 2), ``tips_3d`` (F, 2, 3) metres in the camera frame,
 ``labels``/``jaws`` (F, H, W) uint8.
 """
@@ -44,6 +47,15 @@ class SequenceConfig:
     harmonics: int = 3
     #: Start pose: drawn by the scene sampler with these tip distances (m).
     tip_distance: tuple[float, float] = (0.05, 0.10)
+    #: Touches, as when the tip is pressed on tissue to register an ultrasound: the motion slows to a stop, holds
+    #: for a duration drawn from ``touch_seconds`` (only a tremor of ``touch_tremor`` metres moves the
+    #: instrument) and sets off again, easing in and out over ``touch_ramp_seconds``. The touches are spread over
+    #: the sequence with at least ``touch_gap_seconds`` of motion between them.
+    touches: int = 0
+    touch_seconds: tuple[float, float] = (0.6, 1.2)
+    touch_gap_seconds: float = 0.8
+    touch_ramp_seconds: float = 0.2
+    touch_tremor: float = 0.00005
 
     def __post_init__(self) -> None:
         if self.n_frames < 1 or not self.fps > 0:
@@ -52,6 +64,14 @@ class SequenceConfig:
             raise InputError(f"sequence: period range {self.period} must be positive and increasing")
         if not 0 <= self.opening_min <= self.opening_max:
             raise InputError(f"sequence: opening range [{self.opening_min}, {self.opening_max}] is empty")
+        if self.touches < 0 or not 0 < self.touch_seconds[0] <= self.touch_seconds[1]:
+            raise InputError(f"sequence: touches must be >= 0 and touch_seconds a positive range, got "
+                             f"{self.touches}, {self.touch_seconds}")
+        needed = self.touches * self.touch_seconds[1] + (self.touches + 1) * self.touch_gap_seconds
+        if self.touches and self.n_frames < needed * self.fps:
+            raise InputError(f"sequence: {self.touches} touches of up to {self.touch_seconds[1]:g} s with "
+                             f"{self.touch_gap_seconds:g} s of motion around each need {int(np.ceil(needed * self.fps))}"
+                             f" frames at {self.fps:g} fps, not {self.n_frames}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -73,15 +93,42 @@ def smooth_signal(rng: np.random.Generator, times: np.ndarray, period: tuple[flo
     return signal / weights.sum()
 
 
+def touch_schedule(rng: np.random.Generator, config: SequenceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The motion's own time at each frame ``(F,)`` seconds, which stands still through a touch, and the touches'
+    frame spans ``(T, 2)`` int, ``[first, last]`` inclusive (:class:`SequenceConfig`)."""
+    n, fps = config.n_frames, config.fps
+    if config.touches == 0:
+        return np.arange(n) / fps, np.zeros((0, 2), int)
+    lengths = np.maximum(np.round(rng.uniform(*config.touch_seconds, config.touches) * fps).astype(int), 1)
+    gap = int(np.ceil(config.touch_gap_seconds * fps))
+    spare = n - lengths.sum() - (config.touches + 1) * gap
+    gaps = gap + np.floor(rng.dirichlet(np.ones(config.touches + 1)) * spare).astype(int)
+    starts = gaps[:-1].cumsum() + np.concatenate([[0], lengths[:-1].cumsum()])
+    spans = np.stack([starts, starts + lengths - 1], axis=1)
+    pace = np.ones(n)  # the motion's speed, a share of its own
+    ramp = max(int(round(config.touch_ramp_seconds * fps)), 1)
+    eased = 0.5 - 0.5 * np.cos(np.pi * np.arange(1, ramp + 1) / (ramp + 1))  # from nearly 0 up to nearly 1
+    for first, last in spans:
+        pace[first:last + 1] = 0.0
+        before = np.arange(first - ramp, first)
+        after = np.arange(last + 1, last + 1 + ramp)
+        pace[before[before >= 0]] = np.minimum(pace[before[before >= 0]], eased[::-1][before >= 0])
+        pace[after[after < n]] = np.minimum(pace[after[after < n]], eased[after < n])
+    times = np.concatenate([[0.0], np.cumsum(pace[1:])]) / fps
+    return times, spans
+
+
 @dataclass
 class SequencePlan:
-    """The motion, before rendering: joints (F, 4) and poses ``cam_T_instrument`` (F, 4, 4) metres."""
+    """The motion, before rendering: joints (F, 4) and poses ``cam_T_instrument`` (F, 4, 4) metres; ``touches``
+    (T, 2) the frame spans ``[first, last]`` through which the instrument holds still (:func:`touch_schedule`)."""
 
     camera: PinholeCamera
     instrument: Instrument
     joints: np.ndarray
     poses: np.ndarray
     fps: float
+    touches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), int))
 
     def placed(self, k: int, instance_id: int = 1) -> PlacedInstrument:
         return PlacedInstrument(self.instrument, self.joints[k], self.poses[k], instance_id)
@@ -100,7 +147,8 @@ def plan_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceCon
     scene_config = SceneConfig(tip_distance=config.tip_distance, border_rate=0.0, along_shaft_rate=0.0,
                                inner_margin=0.25)
     start = sample_placement(rng, camera, scene_config, instrument)
-    times = np.arange(config.n_frames) / config.fps
+    times, touches = touch_schedule(rng, config) if config.touches else (np.arange(config.n_frames) / config.fps,
+                                                                         np.zeros((0, 2), int))
     sig = lambda: smooth_signal(rng, times, config.period, config.harmonics)  # noqa: E731
     limits = instrument.limits
     joints = np.empty((config.n_frames, 4))
@@ -112,12 +160,21 @@ def plan_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceCon
     pivot = start.tips_in_camera().mean(axis=0)
     rot = np.stack([config.rotation_amplitude * sig() for _ in range(3)], axis=1)
     trans = np.stack([config.translation_amplitude * sig() for _ in range(3)], axis=1)
+    if len(touches):
+        # A hand on the master console does not hold a tool perfectly still: a small tremor at about 9 Hz.
+        still = np.zeros(config.n_frames, bool)
+        for first, last in touches:
+            still[first:last + 1] = True
+        direction = rng.normal(size=3)
+        wobble = np.sin(2 * np.pi * 9.0 * np.arange(config.n_frames) / config.fps + rng.uniform(0, 2 * np.pi))
+        trans = trans + np.where(still, wobble, 0.0)[:, None] * (config.touch_tremor * direction
+                                                                 / np.linalg.norm(direction))
     poses = np.empty((config.n_frames, 4, 4))
     for k in range(config.n_frames):
         r = _rotation_vector(rot[k])
         about_pivot = kin.transform(r, pivot - r @ pivot + trans[k])
         poses[k] = about_pivot @ start.cam_T_instrument
-    return SequencePlan(camera, instrument, joints, poses, config.fps)
+    return SequencePlan(camera, instrument, joints, poses, config.fps, touches)
 
 
 @dataclass
@@ -135,6 +192,7 @@ class SimSequence:
     joints: np.ndarray
     poses: np.ndarray
     meta: dict = field(default_factory=dict)
+    touches: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), int))
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -159,7 +217,8 @@ def render_plan(plan: SequencePlan, renderer: Renderer | None = None, progress: 
         tips[k], tips_3d[k] = res.tips[0], res.tips_3d[0]
         inside[k], occluded[k] = res.tips_inside[0], res.tips_occluded[0]
     return SimSequence(plan.camera, plan.fps, labels, jaws, tips, tips_3d, inside, occluded, plan.joints,
-                       plan.poses, {"camera": plan.camera.to_dict(), "instrument": plan.instrument.name})
+                       plan.poses, {"camera": plan.camera.to_dict(), "instrument": plan.instrument.name},
+                       plan.touches)
 
 
 def render_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceConfig(),
@@ -256,6 +315,8 @@ def write_sequence(out_dir: str | Path, seq: SimSequence) -> Path:
     write_text_atomic(out / "ground_truth.csv", buf.getvalue())
     meta = dict(seq.meta, fps=seq.fps, joints=np.round(seq.joints, 9).tolist(),
                 cam_T_instrument=np.round(seq.poses, 9).tolist())
+    if len(seq.touches):
+        meta["touches"] = np.asarray(seq.touches).tolist()  # [first, last] frame of each
     write_text_atomic(out / "sequence.json", json.dumps(meta, indent=1) + "\n")
     return out
 

@@ -135,6 +135,8 @@ def test_cli_touches_pair_with_the_targets_in_order_and_register_reads_them(tmp_
                             "--targets", str(tmp_path / "us5.csv")])
     assert r.exit_code == 2 and "5 target points for 6 touches found" in r.output
     assert not (tmp_path / "bad.csv").exists()
+    r = runner.invoke(app, ["touches", str(tmp_path / "tips_3d.csv"), "--instrument", "2"])
+    assert r.exit_code == 2 and "--instrument 2: " in r.output and "holds instrument(s) 1" in r.output
     (tmp_path / "us_bad.csv").write_text("a,b\n1,2\n")
     r = runner.invoke(app, ["touches", str(tmp_path / "tips_3d.csv"), "--targets", str(tmp_path / "us_bad.csv")])
     assert r.exit_code == 2 and "needs the columns x, y, z" in r.output

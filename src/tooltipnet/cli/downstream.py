@@ -533,6 +533,8 @@ def touches_cmd(
                                            "noise, at least 1 mm or 2 px)."),
     min_frames: int = typer.Option(15, "--min-frames", help="Shortest hold in frames (0.5 s at 30 fps)."),
     max_missing: int = typer.Option(2, "--max-missing", help="Frames without tips in a row that do not end a hold."),
+    instrument: Optional[int] = typer.Option(None, "--instrument", help="Only this instrument's touches (the "
+                                             "CSV's instrument column; default: every instrument's, each in turn)."),
     drop_inferred: bool = typer.Option(False, "--drop-inferred", help="Treat frames with a tip put back by "
                                        "--fill-hidden as frames without tips."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the grasp point's speed with the holds shaded, "
@@ -553,6 +555,13 @@ def touches_cmd(
 
     target_points = read_target_points(targets) if targets is not None else None  # before the search
     found = read_tip_tracks(tracks)
+    if instrument is not None:
+        ids = [t.instrument for t in found]
+        found = [t for t in found if t.instrument == instrument]
+        if not found:
+            from tooltipnet.errors import InputError
+
+            raise InputError(f"--instrument {instrument}: {tracks} holds instrument(s) {', '.join(map(str, ids))}")
     if drop_inferred:
         found = [t.without_inferred() for t in found]
     unit = found[0].length_unit

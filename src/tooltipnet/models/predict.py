@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from warnings import catch_warnings, simplefilter
 from typing import Sequence
@@ -97,17 +98,23 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
         detector.precision = precision
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    from tooltipnet.io.atomic import atomic_path
+
     predictions: list[TipPrediction] = []
     sizes: list[tuple[int, int]] = []
-    warnings: list[str] = []
-    several: list[str] = []  # masks that seem to hold several instruments: one warning line for all
-    swapped = SwappedPartsCheck()
+    notes = _Notes()
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
     try:
-        _run_batches(files, batch_size, mask_format, strict, detector, out, overlay, predictions, sizes, warnings,
-                     several, swapped, bar)
+        for f, labels, pred in _predicted(files, batch_size, mask_format, strict, detector, notes):
+            predictions.append(pred)
+            sizes.append((labels.shape[1], labels.shape[0]))
+            if overlay:
+                with atomic_path(out / "overlays" / f"{f.stem}.png") as tmp:
+                    cv2.imwrite(str(tmp), cv2.cvtColor(draw_overlay(labels, pred), cv2.COLOR_RGB2BGR))
+            bar.update(1)
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
+    warnings, several = notes.warnings, notes.several
     frames = [str(f) for f in files]
     kps = keypoints_from_predictions(frames, predictions, sizes=sizes)
     write_keypoints(out / "predictions.csv", kps)
@@ -116,7 +123,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
         names = ", ".join(several[:3]) + (", ..." if len(several) > 3 else "")
         warnings.append(f"{len(several)} of {len(files)} masks look as if they hold several instruments ({names}); "
                         f"predict answers for one instrument per mask: run 'tooltipnet instruments' on them")
-    swap = swapped.warning()
+    swap = notes.swapped.warning()
     if swap:
         warnings.insert(0, swap)
     for w in warnings:
@@ -127,10 +134,20 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                                              else ""))
 
 
-def _run_batches(files, batch_size, mask_format, strict, detector, out, overlay, predictions, sizes, warnings,
-                 several, swapped, bar):
+@dataclass
+class _Notes:
+    """What a prediction run has to say once it is done: a warning per mask without an answer, the masks that seem
+    to hold several instruments (one line for all), and the swapped-parts check."""
+
+    warnings: list[str] = field(default_factory=list)
+    several: list[str] = field(default_factory=list)
+    swapped: SwappedPartsCheck = field(default_factory=SwappedPartsCheck)
+
+
+def _predicted(files, batch_size: int, mask_format: tuple, strict: bool, detector, notes: _Notes):
+    """``(file, labels, prediction)`` for each of ``files``, read and answered ``batch_size`` at a time; what the
+    masks show goes to ``notes``."""
     from tooltipnet.instances import looks_like_several_instruments
-    from tooltipnet.io.atomic import atomic_path
     from tooltipnet.io.masks import read_mask
     from tooltipnet.models.detector import check_labels, no_answer_status
 
@@ -140,20 +157,12 @@ def _run_batches(files, batch_size, mask_format, strict, detector, out, overlay,
         for f in chunk:
             labels = check_labels(read_mask(f, *mask_format), str(f))
             if looks_like_several_instruments(labels):
-                several.append(f.name)
-            swapped.add(f.name, labels)
+                notes.several.append(f.name)
+            notes.swapped.add(f.name, labels)
             status = no_answer_status(labels)
             if status is not None:
                 if strict:
                     raise InputError(f"{f}: no gripper in the mask ({status}); nothing to find tips on")
-                warnings.append(f"{f}: no answer ({status})")
+                notes.warnings.append(f"{f}: no answer ({status})")
             masks.append(labels)
-        preds = detector.predict_batch(masks, batch_size, wheres=[str(f) for f in chunk])
-        for f, labels, pred in zip(chunk, masks, preds):
-            predictions.append(pred)
-            sizes.append((labels.shape[1], labels.shape[0]))
-            if overlay:
-                path = out / "overlays" / f"{f.stem}.png"
-                with atomic_path(path) as tmp:
-                    cv2.imwrite(str(tmp), cv2.cvtColor(draw_overlay(labels, pred), cv2.COLOR_RGB2BGR))
-        bar.update(len(chunk))
+        yield from zip(chunk, masks, detector.predict_batch(masks, batch_size, wheres=[str(f) for f in chunk]))

@@ -146,6 +146,43 @@ def test_real_folder_and_mixture(tmp_path):
     assert item["labels"].shape == (128, 128)
 
 
+def test_a_real_folder_reads_sam2_object_ids_through_its_palette_yaml(tmp_path, caplog):
+    """SAM 2 prompted gripper, wrist, shaft writes ids 1, 2, 3, which read as the project's labels swap gripper and
+    shaft. A palette.yaml in the folder says which is which, and training reads the parts as they are."""
+    from tooltipnet.training.synthetic import synthetic_instrument
+
+    real = tmp_path / "real"
+    (real / "masks").mkdir(parents=True)
+    rng = np.random.default_rng(8)
+    tips, originals = {}, {}
+    sam2_ids = {Part.GRIPPER: 1, Part.WRIST: 2, Part.SHAFT: 3}
+    for i in range(4):
+        labels, t = synthetic_instrument(rng, (200, 160))
+        ids = np.zeros_like(labels)
+        for part, value in sam2_ids.items():
+            ids[labels == part] = value
+        cv2.imwrite(str(real / "masks" / f"{i:04d}.png"), ids)
+        tips[f"{i:04d}.png"], originals[f"{i:04d}.png"] = t, labels
+    write_keypoints(real / "keypoints.csv", keypoints_from_mapping(tips))
+    with caplog.at_level("WARNING", logger="tooltipnet.train"):
+        as_labels = load_samples(real)
+    assert "palette.yaml" in caplog.text  # read as labels, they look swapped, and the warning says what to do
+    from tooltipnet.training.data import read_labels
+
+    first = as_labels[0]
+    np.testing.assert_array_equal(read_labels(first.path) == Part.GRIPPER, originals[first.path.name] == Part.SHAFT)
+    (real / "palette.yaml").write_text("gripper: 1\nwrist: 2\nshaft: 3\n")
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="tooltipnet.train"):
+        samples = load_samples(real)
+    assert "swapped" not in caplog.text and len(samples) == 4  # palette.yaml is not taken for a keypoint file
+    for s in samples:
+        np.testing.assert_array_equal(read_labels(s.path, s.palette), originals[s.path.name])
+    (real / "palette.yaml").write_text("a: {gripper: 1, wrist: 2, shaft: 3}\nb: {gripper: 4, wrist: 5, shaft: 6}\n")
+    with pytest.raises(InputError, match="training answers for one instrument per mask"):
+        load_samples(real)
+
+
 def test_a_real_folder_keeps_the_frames_of_one_instrument_read_from_one_keypoint_file(tmp_path, caplog):
     """SurgPose labels PSM1 and PSM3 in one view: a frame with both arms shows both in its mask and is left out;
     a frame with either arm alone is one instrument, whichever arm it is; one with a tip not labelled is not used."""

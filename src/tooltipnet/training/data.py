@@ -3,7 +3,9 @@
 A **simulated folder** has ``annotations.json`` (COCO, :func:`tooltipnet.io.coco.read_coco`), ``split.json`` and
 ``masks/*.png`` (``docs/architecture.md``). A **real folder** has mask files (in ``masks/`` or at its top) and one
 keypoint file (``keypoints.{json,csv,yaml}`` or the only such file there) read by
-:func:`tooltipnet.io.keypoints.read_keypoints`; without ``split.json`` all its frames are for training.
+:func:`tooltipnet.io.keypoints.read_keypoints`; without ``split.json`` all its frames are for training. Masks in
+another encoding than the project's labels (SAM 2's object ids) are read through the folder's ``palette.yaml``
+(:func:`tooltipnet.io.masks.parse_palette`'s YAML, e.g. ``{gripper: 1, wrist: 2, shaft: 3}``).
 
 Every mask is brought to the model's frame size (nearest-neighbour for labels, :func:`tooltipnet.coords.
 resize_points` for the tips), or warped into its gripper frame (``model.frame: gripper``), then augmented:
@@ -52,6 +54,7 @@ class Sample:
     size: tuple[int, int] | None
     source: str  # "sim" or "real"
     jaws: Path | None = None
+    palette: object | None = None  # tooltipnet.io.masks.Palette of a real folder's palette.yaml
 
 
 def _read_split(folder: Path) -> dict[str, list[int]] | None:
@@ -98,10 +101,23 @@ def _sim_samples(folder: Path, split: str) -> list[Sample]:
     return out
 
 
+#: A real folder's masks in another encoding (SAM 2 object ids) say which value is which part in this file.
+PALETTE_FILES = ("palette.yaml", "palette.yml")
+
+
+def _folder_palette(folder: Path):
+    from tooltipnet.io.masks import optional_palette
+
+    found = [folder / name for name in PALETTE_FILES if (folder / name).is_file()]
+    return optional_palette(found[0], "training") if found else None
+
+
 def _real_samples(folder: Path, split: str) -> list[Sample]:
     from tooltipnet.io.keypoints import frame_key, frame_matcher, read_labelled
 
-    candidates = [p for p in folder.iterdir() if p.suffix.lower() in KEYPOINT_SUFFIXES and p.name != "split.json"]
+    palette = _folder_palette(folder)  # before the keypoints: a bad palette is the first thing to hear of
+    candidates = [p for p in folder.iterdir() if p.suffix.lower() in KEYPOINT_SUFFIXES
+                  and p.name not in ("split.json", *PALETTE_FILES)]
     named = [p for p in candidates if p.stem in ("keypoints", "tips", "annotations")]
     if len(named) == 1:
         kp_path = named[0]
@@ -130,7 +146,7 @@ def _real_samples(folder: Path, split: str) -> list[Sample]:
             continue
         if ids is not None and split in ids and key.isdigit() and int(key) not in set(ids[split]):
             continue
-        out.append(Sample(masks[key], shown[0].tips.copy(), size_of[key], "real"))
+        out.append(Sample(masks[key], shown[0].tips.copy(), size_of[key], "real", palette=palette))
     if several:
         logging.getLogger("tooltipnet.train").warning(
             "%s: %d images hold several instruments and are left out (training takes one instrument per mask)",
@@ -150,11 +166,12 @@ def _warn_if_parts_look_swapped(folder: Path, samples: list[Sample], looked_at: 
 
     check = SwappedPartsCheck()
     for s in samples[::max(len(samples) // looked_at, 1)][:looked_at]:
-        check.add(s.path.name, read_labels(s.path))
+        check.add(s.path.name, read_labels(s.path, s.palette))
     warning = check.warning()
     if warning:
         logging.getLogger("tooltipnet.train").warning(
-            "%s: %s (convert them once with 'tooltipnet convert-masks')", folder, warning)
+            "%s: %s (say which value is which part in %s/palette.yaml, or convert them once with "
+            "'tooltipnet convert-masks')", folder, warning, folder)
 
 
 def load_samples(folder: str | Path, split: str = "train") -> list[Sample]:
@@ -168,9 +185,14 @@ def load_samples(folder: str | Path, split: str = "train") -> list[Sample]:
     return _real_samples(folder, split)
 
 
-def read_labels(path: Path) -> np.ndarray:
+def read_labels(path: Path, palette=None) -> np.ndarray:
     """A mask file -> part labels ``(H, W) uint8``. Plain indexed PNGs (the simulator's) take the fast OpenCV path;
-    anything else goes through :func:`tooltipnet.io.masks.read_mask`, which knows every encoding."""
+    anything else, and any mask with a ``palette``, goes through :func:`tooltipnet.io.masks.read_mask`, which knows
+    every encoding."""
+    if palette is not None:
+        from tooltipnet.io.masks import read_mask
+
+        return read_mask(path, palette=palette)
     if path.suffix.lower() == ".png":
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if img is not None and img.ndim == 2 and img.dtype == np.uint8 and int(img.max()) < NUM_LABELS:
@@ -289,7 +311,7 @@ class TipDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         s = self.samples[index]
-        labels = read_labels(s.path)
+        labels = read_labels(s.path, s.palette)
         if s.size is not None and (labels.shape[1], labels.shape[0]) != tuple(s.size):
             raise InputError(f"{s.path}: mask is {labels.shape[1]}x{labels.shape[0]}, annotations say "
                              f"{s.size[0]}x{s.size[1]}")
@@ -386,7 +408,7 @@ def hard_tip_weights(samples: Sequence[Sample], weight: float, min_depth: float)
     for i, sample in enumerate(tqdm(samples, desc="tip depth of the training masks", unit="mask", leave=False,
                                     disable=None)):
         # NaN (a tip past the border) compares False: such masks keep weight 1.
-        if abs(frame_depth(tip_depths(read_labels(sample.path), sample.tips))) >= min_depth:
+        if abs(frame_depth(tip_depths(read_labels(sample.path, sample.palette), sample.tips))) >= min_depth:
             weights[i] = weight
             hard += 1
     logging.getLogger("tooltipnet.train").info("hard tips: %d of %d training masks sampled at weight %g", hard,

@@ -39,7 +39,7 @@ from tooltipnet.sim.sequences import SequenceConfig, default_camera, plan_sequen
 from tooltipnet.sim.stereo import endoscope_rig, render_stereo
 
 US_SIGMA_MM = 0.5
-DETECTORS = ("true tips + 1 px", "ToolTipNet", "ToolTipNet, hidden tips filled")
+DETECTORS = ("true tips + 1 px", "ToolTipNet", "ToolTipNet, hidden tips filled", "ToolTipNet, filled at the frames' pace")
 
 
 def simulate(args) -> dict:
@@ -72,6 +72,7 @@ def simulate(args) -> dict:
             DETECTORS[0]: {side: np.array(t) + rng.normal(0, 1.0, np.shape(t)) for side, t in true2d.items()},
             DETECTORS[1]: detected,
             DETECTORS[2]: {side: fill_hidden_tips(frames, t).tips for side, t in detected.items()},
+            DETECTORS[3]: {side: fill_hidden_tips(frames, t, pace="frames").tips for side, t in detected.items()},
         }
         for name, sides in tips2d.items():
             out[name].append(np.array([triangulate_tips(calib, lt, rt).points

@@ -52,6 +52,26 @@ def test_a_hidden_jaw_is_put_back_where_it_is():
     assert fill.anchor_distance[20] == 1 and fill.anchor_distance[27] == 7 and np.isnan(fill.anchor_distance[5])
 
 
+def test_a_hidden_jaw_holds_still_while_the_instrument_does():
+    """Between two anchors the opening changes at the pace the visible jaw moves: through a hold (a tip pressed on
+    tissue) the put-back tip stays where it was, where interpolating by frame number would drift it."""
+    frames = np.arange(60)
+    pace = np.clip(np.arange(60) - 20, 0, 10) + np.clip(np.arange(60) - 40, 0, 10)  # still from 30 to 40
+    middle = np.stack([200 + 3.0 * pace, 250 + 1.5 * pace], axis=1)
+    angle = 0.4 + 0.03 * pace  # the jaws turn only as the instrument moves
+    half = 20.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    true = np.stack([middle - half, middle + half], axis=1)
+    det = _collapse(true, {k: 0 for k in range(22, 48)})
+    by_path = fill_hidden_tips(frames, det)
+    by_frames = fill_hidden_tips(frames, det, pace="frames")
+    still = list(range(30, 41))
+    assert np.ptp(by_path.tips[still, 1], axis=0).max() < 0.5  # the hidden tip holds still with the instrument
+    assert np.ptp(by_frames.tips[still, 1], axis=0).max() > 3.0
+    assert frame_rmse(by_path.tips, true)[22:48].max() < frame_rmse(by_frames.tips, true)[22:48].max()
+    with pytest.raises(InputError, match="pace 'time': choose path or frames"):
+        fill_hidden_tips(frames, det, pace="time")
+
+
 def test_one_sided_runs_hold_the_opening_and_causal_uses_the_past_only():
     frames, true = _moving_jaws()
     det = _collapse(true, {k: 0 for k in range(0, 6)} | {k: 1 for k in range(54, 60)})

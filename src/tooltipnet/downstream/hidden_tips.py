@@ -4,7 +4,9 @@ Where one jaw hides behind the other or behind the wrist, a single-frame detecto
 twice: both tips on the visible one ("collapsed"; ToolTipNet does this on most of its misses, docs/bench-model.md,
 "Session 9"). In a video the frames before and after still show both jaws. The hidden jaw's tip is then placed
 at the visible tip plus the opening vector (hidden tip minus visible tip) of those frames: held from the one
-frame next to the run, or interpolated linearly between the frames on both sides.
+frame next to the run, or interpolated between the frames on both sides. The interpolation goes at the pace of the
+visible jaw's path (``pace="path"``): a hidden jaw does not drift while the instrument holds still, as when its tip
+is pressed on tissue (``benchmarks/bench_touches.py``); ``pace="frames"`` interpolates by frame number.
 
 A collapse is told from jaws that really shut by two tests, each with a parameter:
 
@@ -25,7 +27,7 @@ frame without an answer, and every filled tip is flagged, so a user can keep or 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -47,6 +49,9 @@ NEAR_SHARE = 0.35
 WALK_SHARE = 1.0
 #: At most this many frame numbers between the collapse and the frame whose opening is carried over.
 MAX_GAP = 3
+#: Between two anchors the opening changes at the pace the visible jaw moves; where it moves less than this (px)
+#: from one anchor to the other, at the pace of the frames.
+PATH_MIN_PX = 1.0
 
 
 @dataclass
@@ -89,13 +94,15 @@ def _on_a_tip(tips_anchor: np.ndarray, point: np.ndarray, near_share: float) -> 
 
 def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float = COLLAPSE_PX,
                      jump_px: float = JUMP_PX, near_share: float = NEAR_SHARE, max_gap: int = MAX_GAP,
-                     causal: bool = False) -> HiddenTipFill:
+                     causal: bool = False, pace: str = "path") -> HiddenTipFill:
     """Put back the second tip of collapsed frames from the frames around them (module docstring).
 
     ``frames`` (F,) strictly increasing frame numbers; ``tips`` (F, 2, 2). A run of collapsed frames is the
     answered frames between two answered frames that are not collapsed; frames without an answer inside it are
-    skipped, not filled.
+    skipped, not filled. ``pace``: ``path`` or ``frames`` (module docstring).
     """
+    if pace not in ("path", "frames"):
+        raise InputError(f"pace {pace!r}: choose path or frames")
     frames = check_frame_order(frames)
     tips = np.asarray(tips, np.float64)
     if tips.shape != (len(frames), 2, 2):
@@ -129,23 +136,52 @@ def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float
         openings = [tips[a, 1] - tips[a, 0] for a in anchors]
         if len(anchors) == 2 and openings[0] @ openings[1] < 0:
             openings[1] = -openings[1]
-        # Walk away from the first anchor, carrying both jaws: the collapsed point is whichever jaw it lies on
-        # (a detector may put it on one jaw, then on the other), the other jaw sits the opening away.
-        jaws = tips[anchors[0]].copy()
         order = run if anchors[0] == before else run[::-1]
-        for k in order:
-            if len(anchors) == 2:
-                w = (frames[k] - frames[anchors[0]]) / (frames[anchors[1]] - frames[anchors[0]])
-                offset = (1.0 - w) * openings[0] + w * openings[1]
-            else:
-                offset = openings[0]
-            point = tips[k].mean(axis=0)
-            dist = np.linalg.norm(jaws - point, axis=1)
-            if dist.min() > WALK_SHARE * float(np.linalg.norm(offset)):
-                continue  # on neither jaw: left as the detector gave it
-            jaws = np.stack([point, point + offset]) if dist[0] <= dist[1] else np.stack([point - offset, point])
-            visible = int(np.argmin(dist))
-            out[k, 0], out[k, 1] = jaws[visible], jaws[1 - visible]
+        if len(anchors) == 1:
+            placed = _walk(tips, order, tips[anchors[0]], lambda k: openings[0])
+        else:
+            span = frames[anchors[1]] - frames[anchors[0]]
+            by_frames = {k: (frames[k] - frames[anchors[0]]) / span for k in order}
+            placed = _walk(tips, order, tips[anchors[0]], _blend(openings, by_frames))
+            moved = np.cumsum([placed[k][2] if k in placed else 0.0 for k in order])
+            total = moved[-1] + _last_step(tips, placed, anchors[1])
+            # Paced by the visible jaw's own path: where the instrument holds still, so does the hidden jaw.
+            if pace == "path" and total > PATH_MIN_PX:
+                placed = _walk(tips, order, tips[anchors[0]], _blend(openings, dict(zip(order, moved / total))))
+        for k, (visible, hidden, _) in placed.items():
+            out[k, 0], out[k, 1] = visible, hidden
             inferred[k, 1] = True
             anchor_distance[k] = min(abs(frames[k] - frames[a]) for a in anchors)
     return HiddenTipFill(out, inferred, anchor_distance)
+
+
+def _blend(openings: list[np.ndarray], share: dict) -> "Callable[[int], np.ndarray]":
+    """The opening at frame index k, ``share[k]`` of the way from the first anchor's opening to the second's."""
+    return lambda k: (1.0 - share[k]) * openings[0] + share[k] * openings[1]
+
+
+def _walk(tips: np.ndarray, order: np.ndarray, start: np.ndarray, opening_at) -> dict:
+    """Walk a run's frames ``order`` away from an anchor whose tips are ``start`` (2, 2), carrying both jaws: the
+    collapsed point is whichever jaw it lies on (a detector may put it on one jaw, then on the other), the other
+    jaw sits the opening away. -> {frame index: (visible tip, hidden tip, how far the visible jaw moved since the
+    frame before)}; a point on neither jaw is left out (left as the detector gave it)."""
+    jaws = start.copy()
+    placed = {}
+    for k in order:
+        offset = opening_at(k)
+        point = tips[k].mean(axis=0)
+        dist = np.linalg.norm(jaws - point, axis=1)
+        if dist.min() > WALK_SHARE * float(np.linalg.norm(offset)):
+            continue
+        jaws = np.stack([point, point + offset]) if dist[0] <= dist[1] else np.stack([point - offset, point])
+        visible = int(np.argmin(dist))
+        placed[k] = (jaws[visible], jaws[1 - visible], float(dist.min()))
+    return placed
+
+
+def _last_step(tips: np.ndarray, placed: dict, anchor: int) -> float:
+    """How far the visible jaw moves from the run's last placed frame to the far anchor's nearer tip."""
+    if not placed:
+        return 0.0
+    last = placed[list(placed)[-1]][0]
+    return float(np.linalg.norm(tips[anchor] - last, axis=1).min())

@@ -115,7 +115,7 @@ def find_touches(frames: Sequence[int], tips: np.ndarray, radius: float, min_fra
     points = grasp_point(tips)
     smooth = _running_median(points, SMOOTHING_FRAMES)
     present = np.isfinite(smooth).all(axis=1)
-    spans: list[list[int]] = []  # [first, last] indices of each run long enough
+    spans: list[list[int]] = []  # [first, last] indices of each piece of MIN_PIECE_FRAMES or more
     i = 0
     while i < len(frames):
         if not present[i]:

@@ -147,8 +147,7 @@ def plan_sequence(rng: np.random.Generator, config: SequenceConfig = SequenceCon
     scene_config = SceneConfig(tip_distance=config.tip_distance, border_rate=0.0, along_shaft_rate=0.0,
                                inner_margin=0.25)
     start = sample_placement(rng, camera, scene_config, instrument)
-    times, touches = touch_schedule(rng, config) if config.touches else (np.arange(config.n_frames) / config.fps,
-                                                                         np.zeros((0, 2), int))
+    times, touches = touch_schedule(rng, config)  # draws nothing without touches: the sequences of before
     sig = lambda: smooth_signal(rng, times, config.period, config.harmonics)  # noqa: E731
     limits = instrument.limits
     joints = np.empty((config.n_frames, 4))

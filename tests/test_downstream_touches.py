@@ -177,3 +177,35 @@ def test_simulated_touches_hold_still_and_track_then_touches_finds_them(tmp_path
     assert len(rows) == 3 and "x_px" in rows[0]
     for row, (first, last) in zip(rows, spans):
         assert int(row["first_frame"]) <= first + 3 and int(row["last_frame"]) >= last - 3
+
+
+def test_simulated_stereo_touches_go_through_triangulate_touches_and_register(tmp_path):
+    """The whole chain on files, as a user runs it: a stereo video that holds three times, its true 2D tips
+    triangulated, the holds found, paired with 'ultrasound' points in order, and registered."""
+    runner = CliRunner()
+    r = runner.invoke(app, ["simulate-stereo", str(tmp_path / "st"), "--pairs", "240", "--touches", "3",
+                            "--seed", "2"])
+    assert r.exit_code == 0 and "sequence.json" in r.output, r.output
+    spans = json.loads((tmp_path / "st" / "sequence.json").read_text())["touches"]
+    r = runner.invoke(app, ["triangulate", str(tmp_path / "st" / "StereoCalibrationDVRK.ini"), "--tips",
+                            str(tmp_path / "st" / "tips.csv"), "-o", str(tmp_path / "tips_3d.csv")])
+    assert r.exit_code == 0, r.output
+    true = {}
+    for row in csv.DictReader((tmp_path / "st" / "tips_3d.csv").open()):
+        true.setdefault(int(row["frame"]), []).append([float(row[c]) for c in ("x_mm", "y_mm", "z_mm")])
+    grasp = np.array([np.mean(true[k], axis=0) for k in sorted(true)])
+    held = np.array([np.median(grasp[a:b + 1], axis=0) for a, b in spans])
+    rotation = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    ultrasound = held @ rotation.T + np.array([5.0, 6.0, -7.0])
+    (tmp_path / "us.csv").write_text("x,y,z\n" + "".join(f"{x:.4f},{y:.4f},{z:.4f}\n" for x, y, z in ultrasound))
+    r = runner.invoke(app, ["touches", str(tmp_path / "tips_3d.csv"), "--targets", str(tmp_path / "us.csv"),
+                            "--out", str(tmp_path / "pairs.csv")])
+    assert r.exit_code == 0 and "3 touches" in r.output, r.output
+    rows = list(csv.DictReader((tmp_path / "pairs.csv").open()))
+    for row, (first, last) in zip(rows, spans):  # a hold may take in the 6 frames (0.2 s) of easing round it
+        assert abs(int(row["first_frame"]) - first) <= 7 and abs(int(row["last_frame"]) - last) <= 7
+    r = runner.invoke(app, ["register", str(tmp_path / "pairs.csv"), "--out", str(tmp_path / "reg.json")])
+    assert r.exit_code == 0, r.output
+    result = json.loads((tmp_path / "reg.json").read_text())
+    assert result["fre_rms"] < 0.1
+    np.testing.assert_allclose(np.array(result["rotation"]), rotation, atol=0.01)

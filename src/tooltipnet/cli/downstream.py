@@ -430,9 +430,13 @@ def simulate_stereo_cmd(
     size: str = typer.Option("640x512", help="Image size WxH."),
     focal: float = typer.Option(800.0, help="Focal length (px), both cameras."),
     seed: int = typer.Option(0, help="Seed of the poses."),
+    touches: int = typer.Option(0, "--touches", help="Make the pairs a stereo video of simulate-sequence's motion "
+                                "(30 fps) that stops and holds this many times, as a tip pressed on tissue does: "
+                                "triangulate, then tooltipnet touches, then register. The holds' frames go to "
+                                "sequence.json."),
 ) -> None:
     """Render stereo pairs of the instrument with a known calibration and known 3D tips, to try
-    `tooltipnet triangulate` on."""
+    `tooltipnet triangulate` on (and, with --touches, `tooltipnet touches`)."""
     import numpy as np
     from tqdm import tqdm
 
@@ -448,20 +452,41 @@ def simulate_stereo_cmd(
     w, h = _size(size, "--size")
     rig = endoscope_rig(baseline_mm / 1000.0, toe_in_deg, default_camera(w, h, focal))
     rng = np.random.default_rng(seed)
+    plan = None
+    if touches:
+        from tooltipnet.sim.sequences import SequenceConfig, plan_sequence
+        from tooltipnet.sim.stereo import render_stereo
+
+        plan = plan_sequence(rng, SequenceConfig(n_frames=pairs, touches=touches), rig.left)
     tips2d, tips3d = [], []
     for k in tqdm(range(pairs), desc="render", unit="pair"):
-        sample = sample_stereo(rng, rig)
-        write_mask(out / "left" / f"{k:06d}.png", sample.left_labels)
-        write_mask(out / "right" / f"{k:06d}.png", sample.right_labels)
+        if plan is None:
+            sample = sample_stereo(rng, rig)
+            views, left_tips, right_tips, tips_mm = ((sample.left_labels, sample.right_labels), sample.left_tips,
+                                                     sample.right_tips, sample.tips_3d_mm)
+        else:
+            left, right = render_stereo(rig, plan.placed(k))
+            views, left_tips, right_tips, tips_mm = ((left.labels, right.labels), left.tips[0], right.tips[0],
+                                                     left.tips_3d[0] * 1000.0)
+        write_mask(out / "left" / f"{k:06d}.png", views[0])
+        write_mask(out / "right" / f"{k:06d}.png", views[1])
         tips2d.append({"frame": f"{k:06d}", **dict(zip(STEREO_TIP_COLUMNS, (
-            f"{v:.4f}" for v in np.concatenate([sample.left_tips.ravel(), sample.right_tips.ravel()]))))})
+            f"{v:.4f}" for v in np.concatenate([left_tips.ravel(), right_tips.ravel()]))))})
         for t in range(2):
             tips3d.append({"frame": f"{k:06d}", "tip": t + 1,
-                           **{c: f"{v:.4f}" for c, v in zip(("x_mm", "y_mm", "z_mm"), sample.tips_3d_mm[t])}})
+                           **{c: f"{v:.4f}" for c, v in zip(("x_mm", "y_mm", "z_mm"), tips_mm[t])}})
     write_stereo_calibration(out / "StereoCalibrationDVRK.ini", rig.calibration())
     _write_csv(out / "tips.csv", ("frame", *STEREO_TIP_COLUMNS), tips2d)
     _write_csv(out / "tips_3d.csv", ("frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
-    typer.echo(f"wrote {pairs} pairs to {out} (left/, right/, StereoCalibrationDVRK.ini, tips.csv, tips_3d.csv)")
+    if plan is not None:
+        import json
+
+        from tooltipnet.io.atomic import write_text_atomic
+
+        write_text_atomic(out / "sequence.json", json.dumps({"fps": plan.fps, "touches": plan.touches.tolist()},
+                                                            indent=1) + "\n")
+    typer.echo(f"wrote {pairs} pairs to {out} (left/, right/, StereoCalibrationDVRK.ini, tips.csv, tips_3d.csv"
+               + (", sequence.json)" if plan is not None else ")"))
 
 
 def motion_cmd(

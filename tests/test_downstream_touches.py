@@ -55,6 +55,23 @@ def test_holds_are_found_where_the_grasp_point_stops_and_not_where_it_moves():
     assert sum(1 for t in parts if 108 <= t.first <= 142) == 2
 
 
+def test_a_slow_pass_within_the_radius_is_not_a_hold():
+    """Slow motion stays within the radius of its median for as many frames as a hold, but it drifts across it."""
+    from tooltipnet.downstream import touches as module
+
+    rng = np.random.default_rng(4)
+    grasp = np.zeros((120, 3)) + np.array([0.0, 0.0, 80.0])
+    grasp[:, 0] += np.cumsum(np.full(120, 0.12))  # 0.12 mm a frame: 25 frames span 3 mm, twice the radius
+    grasp += rng.normal(0, 0.02, grasp.shape)
+    tips = np.stack([grasp - [3.0, 0, 0], grasp + [3.0, 0, 0]], axis=1)
+    assert find_touches(np.arange(120), tips, radius=1.5) == []
+    drift, module.DRIFT_SHARE = module.DRIFT_SHARE, np.inf
+    try:
+        assert len(find_touches(np.arange(120), tips, radius=1.5)) >= 3  # without the drift test: false holds
+    finally:
+        module.DRIFT_SHARE = drift
+
+
 def test_a_grasp_point_that_steps_once_in_mid_hold_is_one_touch():
     """Where --fill-hidden puts a hidden tip back in mid-hold, the grasp point steps by half the tip's move."""
     rng = np.random.default_rng(1)

@@ -7,18 +7,19 @@ in that trajectory, so that nobody has to pick the frames by hand.
 
 A touch is a run of frames through which the grasp point (:func:`tooltipnet.downstream.motion.grasp_point`: the
 midpoint of the two tips, which the jaws opening and closing do not move) stays within ``radius`` of the run's
-median position, for at least ``min_frames`` frames. Where no radius is given it follows the trajectory's own
-noise (:func:`auto_radius`): a tremor moves a held tip by a fraction of a millimetre, but stereo depth noise grows
-with the tips' distance. A few frames without tips (``max_missing`` in a row) do not end a
-run. The runs are decided on a running median of ``SMOOTHING_FRAMES`` frames, so that one frame whose tips went
-astray does not cut a touch in two, and two runs that meet with their medians within ``radius`` are one touch (the
-grasp point steps once in mid-hold where a hidden tip is put back or lost). The touch's position is the median of
-its frames' own points, and its spread the median distance of those points from it. The motion slows down before it stops, so a run may begin a few frames
-before the instrument comes to rest; the median keeps the position where it rested.
+median position for at least ``min_frames`` frames, and goes nowhere (:data:`DRIFT_SHARE`: a slow pass stays
+within the radius too, but drifts across it). Where no radius is given it follows the trajectory's own noise
+(:func:`auto_radius`): a tremor moves a held tip by a fraction of a millimetre, but stereo depth noise grows with
+the tips' distance. A few frames without tips (``max_missing`` in a row) do not end a run. The runs are decided on
+a running median of ``SMOOTHING_FRAMES`` frames, so that one frame whose tips went astray does not cut a touch in
+two, and pieces of a run that meet with their medians within ``radius`` are one touch (the grasp point steps in
+mid-hold where a hidden tip is put back or lost). The touch's position is the median of its frames' own points,
+and its spread the median distance of those points from it. The motion slows down before it stops, so a run may
+begin a few frames before the instrument comes to rest; the median keeps the position where it rested.
 
-``write_touches`` writes them as the point pairs ``tooltipnet register`` reads: the source columns hold each touch,
-the target columns the other image's points, taken in the order of the touches from a file of them, or left empty for
-the user to fill in.
+:func:`touch_rows` lays them out as the point pairs ``tooltipnet register`` reads: the source columns hold each
+touch, the target columns the other image's points, taken in the order of the touches from a file of them
+(:func:`read_target_points`), or left empty for the user to fill in.
 """
 
 from __future__ import annotations
@@ -44,6 +45,10 @@ NOISE_RADII = 1.5
 #: The shortest hold: 0.5 s at 30 fps.
 DEFAULT_MIN_FRAMES = 15
 DEFAULT_MAX_MISSING = 2
+#: A hold goes nowhere: the median of its last third lies within this share of the radius of its first third's.
+#: A slow pass that stays within the radius drifts across it (seed 5 of ``benchmarks/bench_touches.py``: with 1 px
+#: of noise per view, 0.58 -> 0.08 other touches per sequence; the bundled model's holds all kept).
+DRIFT_SHARE = 1.0
 #: Runs this short are kept as pieces of a hold, which may be joined into one (:func:`find_touches`).
 MIN_PIECE_FRAMES = 3
 
@@ -154,6 +159,9 @@ def find_touches(frames: Sequence[int], tips: np.ndarray, radius: float, min_fra
             continue
         own = points[first:last + 1]
         own = own[np.isfinite(own).all(axis=1)]
+        third = max(len(own) // 3, 1)
+        if np.linalg.norm(np.median(own[-third:], axis=0) - np.median(own[:third], axis=0)) > DRIFT_SHARE * radius:
+            continue  # a slow pass, not a hold
         position = np.median(own, axis=0)
         flagged = int(np.asarray(inferred)[first:last + 1].sum()) if inferred is not None else 0
         touches.append(Touch(int(frames[first]), int(frames[last]), position,

@@ -244,7 +244,8 @@ def touches_csv(columns: list[str], rows: list[dict]) -> str:
 
 def plot_touches(path: str | Path, tracks: Sequence, touches_by_instrument: dict[int, list[Touch]],
                  radii: dict[int, float]) -> None:
-    """Two panels: the grasp point's speed against the frame with each touch shaded and numbered, and its path
+    """Two panels: the grasp point's speed against the frame (of its running median, which decides the holds, and
+    faint, of the raw points) with each touch shaded and numbered, and its path
     (the first two axes) with each touch's position numbered and circled at its instrument's radius. ``tracks``:
     :class:`tooltipnet.downstream.motion.TipTrack` list."""
     import matplotlib
@@ -260,8 +261,9 @@ def plot_touches(path: str | Path, tracks: Sequence, touches_by_instrument: dict
     number = 0
     for track in tracks:
         grasp = grasp_point(track.tips)
-        line, = ax_speed.plot(track.frames, step_speeds(track.frames, grasp), lw=1,
-                              label=f"instrument {track.instrument}")
+        raw = ax_speed.plot(track.frames, step_speeds(track.frames, grasp), lw=0.6, alpha=0.35)[0]
+        line, = ax_speed.plot(track.frames, step_speeds(track.frames, _running_median(grasp, SMOOTHING_FRAMES)),
+                              lw=1.2, color=raw.get_color(), label=f"instrument {track.instrument}")
         ax_path.plot(grasp[:, 0], grasp[:, 1], lw=0.8, color=line.get_color())
         for touch in touches_by_instrument.get(track.instrument, []):
             number += 1
@@ -273,8 +275,10 @@ def plot_touches(path: str | Path, tracks: Sequence, touches_by_instrument: dict
             ax_path.annotate(str(number), touch.position[:2], ha="center", va="center", fontsize=8)
     ax_speed.set_xlabel("frame")
     ax_speed.set_ylabel(f"grasp point speed ({unit}/frame)")
-    ax_speed.set_title(f"{number} touches (shaded)")
-    ax_speed.legend(loc="upper right", fontsize=8)
+    ax_speed.set_title(f"{number} touches (shaded); speed of the {SMOOTHING_FRAMES}-frame running median, faint: raw",
+                       fontsize=10)
+    if len(tracks) > 1:
+        ax_speed.legend(loc="upper left", fontsize=8)
     ax_path.set_xlabel(f"x ({unit})")
     ax_path.set_ylabel(f"y ({unit})")
     ax_path.set_aspect("equal", adjustable="datalim")

@@ -574,7 +574,7 @@ def touches_cmd(
 
     from tooltipnet.downstream.motion import read_tip_tracks
     from tooltipnet.downstream.touches import (
-        auto_radius, find_touches, plot_touches, read_target_points, touch_rows, touches_csv,
+        auto_radius, find_touches, plot_touches, read_target_points, touch_order, touch_rows, touches_csv,
     )
     from tooltipnet.io.atomic import write_text_atomic
 
@@ -599,7 +599,7 @@ def touches_cmd(
     table = Table(title=f"touches in {tracks} (within {within} {unit} for {min_frames}+ frames)")
     for heading in ("id", "instrument", "frames", "held", "position", f"spread ({unit})", "tips put back"):
         table.add_column(heading, justify="right")
-    for row, (instrument, touch) in zip(rows, [(i, t) for i in sorted(by_instrument) for t in by_instrument[i]]):
+    for row, (instrument, touch) in zip(rows, touch_order(by_instrument)):
         table.add_row(row["id"], str(instrument), f"{touch.first}-{touch.last}", str(touch.frames),
                       "(" + ", ".join(f"{v:.1f}" for v in touch.position) + ")", f"{touch.spread:.2f}",
                       str(touch.inferred))

@@ -203,12 +203,18 @@ def read_target_points(path: str | Path) -> np.ndarray:
     return np.asarray(points)
 
 
+def touch_order(touches_by_instrument: dict[int, list[Touch]]) -> list[tuple[int, Touch]]:
+    """``(instrument, touch)`` in the order the touches are numbered and paired with targets: by instrument, then
+    in time."""
+    return [(instrument, t) for instrument in sorted(touches_by_instrument) for t in touches_by_instrument[instrument]]
+
+
 def touch_rows(touches_by_instrument: dict[int, list[Touch]], unit: str, targets: np.ndarray | None = None
                ) -> tuple[list[str], list[dict]]:
-    """Columns and rows of ``touches.csv``. For 3D touches the position columns are ``tooltipnet register``'s
-    ``source_x..z`` and the ``target_x..z`` columns hold ``targets`` (N, 3) in touch order, or are left empty."""
-    touches = [(instrument, t) for instrument in sorted(touches_by_instrument)
-               for t in touches_by_instrument[instrument]]
+    """Columns and rows of ``touches.csv``, in :func:`touch_order`. For 3D touches the position columns are
+    ``tooltipnet register``'s ``source_x..z`` and the ``target_x..z`` columns hold ``targets`` (N, 3) in touch
+    order, or are left empty."""
+    touches = touch_order(touches_by_instrument)
     if targets is not None and len(targets) != len(touches):
         raise InputError(f"{len(targets)} target points for {len(touches)} touches found; they pair up in order, so "
                          f"the counts must match (see the touches listed, and --radius / --min-frames)")

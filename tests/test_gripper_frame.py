@@ -10,7 +10,7 @@ import torch
 
 from tooltipnet.errors import InputError
 from tooltipnet.labels import Part
-from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame
+from tooltipnet.models.gripper_frame import AHEAD, gripper_frame, image_fit_frame, shaft_width
 from tooltipnet.models.network import ModelConfig
 from tooltipnet.training.config import load_config
 from tooltipnet.training.data import TipDataset, load_samples, read_labels
@@ -76,6 +76,49 @@ def test_a_point_behind_the_wrist_lies_outside_the_frame_by_its_distance_past_th
     back = frame.to_image(np.array([63.5, 137.0]))
     assert back[0] < edge[0]  # behind the gripper, towards the wrist
     assert frame.outside_px(np.stack([np.array([200.0, 150.0]), back])) == pytest.approx(10.0, abs=1e-9)
+
+
+def _small_gripper_on_a_shaft() -> np.ndarray:
+    """A shaft 40 px wide entering from the left border, a short wrist, and a gripper of radius 6: a jaw turned
+    to the camera leaves this little of the gripper, while the instrument's width shows its scale."""
+    labels = np.zeros((300, 400), np.uint8)
+    labels[130:170, 0:150] = int(Part.SHAFT)
+    labels[136:164, 150:180] = int(Part.WRIST)
+    cv2.circle(labels, (186, 150), 6, int(Part.GRIPPER), -1)
+    return labels
+
+
+def test_the_shaft_width_is_its_silhouette_width_and_the_image_border_does_not_cut_it():
+    labels = _small_gripper_on_a_shaft()
+    assert shaft_width(labels) == pytest.approx(40.0)
+    # Moved to the top border, cut lengthwise by it: the silhouette goes on past the border, so the width holds.
+    top = np.zeros_like(labels)
+    top[0:20, 0:150] = int(Part.SHAFT)
+    top[0:14, 150:180] = int(Part.WRIST)
+    top[0:6, 180:192] = int(Part.GRIPPER)
+    assert shaft_width(top) == pytest.approx(40.0)
+    no_shaft = labels.copy()
+    no_shaft[no_shaft == int(Part.SHAFT)] = 0
+    assert shaft_width(no_shaft) is None
+
+
+def test_the_shaft_floor_widens_a_small_gripper_s_frame_only_and_never_below_the_image_s_resolution():
+    labels = _small_gripper_on_a_shaft()
+    tip_behind = np.array([[170.0, 157.0]])  # a hidden jaw's tip on the wrist, 16 px behind the gripper's centre
+    plain = gripper_frame(labels, 128, margin=1.4)
+    floored = gripper_frame(labels, 128, margin=1.4, shaft_floor=0.5)
+    assert plain.outside_px(tip_behind) > 0 and floored.outside_px(tip_behind) == 0.0
+    assert floored.scale == pytest.approx(128 / (2 * 1.4 * 0.5 * 40.0))  # the radius is half the shaft's width
+    # A gripper wider than the floor keeps its own frame.
+    big = _pointing_right(radius=40)
+    big[135:165, 0:120] = int(Part.SHAFT)
+    assert np.allclose(gripper_frame(big, 128, shaft_floor=0.5).affine, gripper_frame(big, 128).affine)
+    # However wide the shaft, the floor stops at one frame pixel per image pixel.
+    assert gripper_frame(labels, 128, margin=1.4, shaft_floor=20.0).scale == pytest.approx(1.0)
+    # A mask without a shaft is sized by its gripper.
+    no_shaft = labels.copy()
+    no_shaft[no_shaft == int(Part.SHAFT)] = 0
+    assert np.allclose(gripper_frame(no_shaft, 128, shaft_floor=0.5).affine, gripper_frame(no_shaft, 128).affine)
 
 
 def frame_centroid(labels: np.ndarray, ahead: float) -> np.ndarray:

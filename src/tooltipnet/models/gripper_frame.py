@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from tooltipnet.coords import distance_to_zero
 from tooltipnet.labels import Part
 
 #: Fewer wrist pixels than this do not define the axis (the shaft's centroid is used instead).
@@ -123,19 +124,51 @@ def _border_contact(labels: np.ndarray) -> np.ndarray | None:
     return np.array([xs.mean(), ys.mean()]) if len(xs) >= MIN_BORDER_PIXELS else None
 
 
+def shaft_width(labels: np.ndarray) -> float | None:
+    """The shaft's apparent width in pixels: twice the largest distance from a shaft pixel to the background,
+    through the whole instrument's silhouette (the image border is no boundary). None without a shaft.
+
+    A cylinder's silhouette is as wide from every side, so this measures the instrument's scale at its depth
+    where the gripper's own extent does not: a jaw turned to the camera or hidden behind the wrist leaves a
+    small gripper, while its tip still lies up to a jaw's length (about 1.3 shaft widths) from the yaw pin."""
+    shaft = labels == int(Part.SHAFT)
+    if not shaft.any():
+        return None
+    instrument = (labels != int(Part.BACKGROUND)).view(np.uint8)
+    # Within the instrument's bounding box, padded with background, except along the image's border: a fifth of
+    # the time of the whole image (5 ms a mask there).
+    x, y, w, h = cv2.boundingRect(instrument)
+    rows, cols = labels.shape
+    box = np.pad(instrument[y:y + h, x:x + w], 1)
+    box[0, :] |= y == 0
+    box[-1, :] |= y + h == rows
+    box[:, 0] |= x == 0
+    box[:, -1] |= x + w == cols
+    inside = distance_to_zero(box)[1:-1, 1:-1]
+    return 2.0 * float(inside[shaft[y:y + h, x:x + w]].max())
+
+
 def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: float = AHEAD,
-                  min_extent_px: float = 12.0, lone_axis: str = "image") -> GripperFrame | None:
+                  min_extent_px: float = 12.0, lone_axis: str = "image",
+                  shaft_floor: float = 0.0) -> GripperFrame | None:
     """The gripper frame of a label map ``(H, W)``, or None where it has no gripper.
 
     Centre: ``ahead`` gripper radii ahead of the gripper's centroid. Size: the frame spans ``2 * margin`` times the
     gripper's radius (:func:`gripper_extent`), so the jaws' tips, which lie on the gripper's outline, stay inside.
-    Up: from the wrist's centroid (else the shaft's) to the gripper's; a gripper alone keeps the image's
-    orientation, or with ``lone_axis="border"`` points away from where it touches the image's border.
+    With ``shaft_floor > 0`` the radius is at least that many shaft widths (:func:`shaft_width`), but the floor
+    never shrinks the frame below one frame pixel per image pixel: the gripper's extent misses a jaw hidden behind
+    the wrist, whose tip then falls outside the crop. Up: from the wrist's centroid (else the shaft's) to the
+    gripper's; a gripper alone keeps the image's orientation, or with ``lone_axis="border"`` points away from where
+    it touches the image's border.
     """
     extent = gripper_extent(labels, min_extent_px)
     if extent is None:
         return None
     centre, radius = extent
+    if shaft_floor > 0:
+        width = shaft_width(labels)
+        if width is not None:
+            radius = max(radius, min(shaft_floor * width, side / (2.0 * margin)))
     base = _centroid(labels, Part.WRIST)
     if base is None:
         base = _centroid(labels, Part.SHAFT)

@@ -55,6 +55,9 @@ class ModelConfig:
     # "gripper", a mask with no wrist or shaft: "image" keeps the image's orientation, "border" turns the frame
     # away from where the gripper touches the image border (gripper_frame.LONE_AXES)
     lone_gripper_axis: str = "image"
+    # "gripper": the frame's radius is at least this many shaft widths (gripper_frame.shaft_width), down to one frame
+    # pixel per image pixel; 0 sizes it by the gripper alone (every model until session 25)
+    shaft_floor: float = 0.0
     coarse_downsample: int = 4  # frame -> backbone input by area averaging
     neck_channels: int = 64
     head_channels: int = 64
@@ -100,7 +103,7 @@ class ModelConfig:
     def gripper_frame(self, labels: np.ndarray) -> GripperFrame | None:
         """This model's gripper frame of a label map (:func:`tooltipnet.models.gripper_frame.gripper_frame`)."""
         return gripper_frame(labels, self.frame_size[0], self.gripper_margin, self.gripper_ahead,
-                             lone_axis=self.lone_gripper_axis)
+                             lone_axis=self.lone_gripper_axis, shaft_floor=self.shaft_floor)
 
     @property
     def input_size(self) -> tuple[int, int]:

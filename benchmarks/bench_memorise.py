@@ -7,9 +7,10 @@ of them with a tip deep inside the silhouette, without augmentation, and scores 
 A model that fits its training split no better than its test split (the bundled one: 0.906 against 0.903) either
 cannot represent the answer or has not learnt it. Trained on a few hundred frames for many epochs it should fit
 whatever it can represent; the frames it still misses show what it cannot. The table splits them by depth class
-(:mod:`tooltipnet.eval.depth`), by whether a true tip lies outside the model's crop (which its heatmaps cannot
-reach, :mod:`tooltipnet.models.gripper_frame`), and by whether its two answers fall on one point. ``--set`` passes
-model or training overrides to both the fine-tune and the crop it is scored with (``model.shaft_floor=0.5``).
+(:mod:`tooltipnet.eval.depth`), by whether a true tip lies outside the crop of the starting model (which its
+heatmaps cannot reach, :mod:`tooltipnet.models.gripper_frame`; both rows count the same frames), and by whether
+its two answers fall on one point. ``--set`` passes model or training overrides to the fine-tune, such as
+``model.shaft_floor=0.5``; the fitted model is scored in its own crop.
 """
 
 from __future__ import annotations
@@ -64,14 +65,16 @@ def write_subset(source: Path, out: Path, n_deep: int, n_other: int, seed: int) 
     return out
 
 
-def score(detector: TipDetector, folder: Path) -> dict[str, np.ndarray]:
+def score(detector: TipDetector, folder: Path, crop: TipDetector) -> dict[str, np.ndarray]:
+    """Per frame of ``folder``'s test split: RMSE, deep or not, a tip outside ``crop``'s frame, answers on one
+    point. Both rows are split by the starting model's crop, so that they count the same frames."""
     truth = load_dataset_dir(folder, split="test", tips_inside=True)
     labels = [truth.read_labels(f)[0] for f in truth.frames]
     true = np.stack([f.tips for f in truth.frames])
     preds = np.stack([p.tips for p in detector.predict_batch(labels, batch_size=32)])
     outside = []
     for lab, tips in zip(labels, true):
-        frame = detector.config.gripper_frame(lab)
+        frame = crop.config.gripper_frame(lab)
         outside.append(frame is not None and frame.outside_px(tips) > 0)
     classes = np.array([depth_class(frame_depth(tip_depths(lab, t))) for lab, t in zip(labels, true)])
     return {"rmse": frame_rmse(preds, true), "deep": np.char.startswith(classes, DEEP),
@@ -129,7 +132,7 @@ def main() -> None:
     fitted = TipDetector.from_checkpoint(checkpoint, args.threads)
     print(f"## {args.deep} deep and {args.other} other training frames of {args.dataset}, fitted for "
           f"{args.minutes:g} minutes\n")
-    print_table({f"start ({args.init})": score(start, subset), "fitted": score(fitted, subset)})
+    print_table({f"start ({args.init})": score(start, subset, start), "fitted": score(fitted, subset, start)})
 
 
 if __name__ == "__main__":

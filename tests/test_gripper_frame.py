@@ -115,6 +115,8 @@ def test_the_shaft_floor_widens_a_small_gripper_s_frame_only_and_never_below_the
     assert np.allclose(gripper_frame(big, 128, shaft_floor=0.5).affine, gripper_frame(big, 128).affine)
     # However wide the shaft, the floor stops at one frame pixel per image pixel.
     assert gripper_frame(labels, 128, margin=1.4, shaft_floor=20.0).scale == pytest.approx(1.0)
+    with pytest.raises(InputError, match="shaft_floor"):
+        ModelConfig(frame="gripper", frame_size=(128, 128), shaft_floor=-0.5)
     # A mask without a shaft is sized by its gripper.
     no_shaft = labels.copy()
     no_shaft[no_shaft == int(Part.SHAFT)] = 0

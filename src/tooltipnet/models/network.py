@@ -85,6 +85,8 @@ class ModelConfig:
         self.frame_size = tuple(int(v) for v in self.frame_size)
         if self.frame not in FRAMES:
             raise InputError(f"model.frame {self.frame!r}: choose one of {', '.join(FRAMES)}")
+        if self.shaft_floor < 0:
+            raise InputError(f"model.shaft_floor {self.shaft_floor}: must be 0 (no floor) or more shaft widths")
         if self.lone_gripper_axis not in LONE_AXES:
             raise InputError(f"model.lone_gripper_axis {self.lone_gripper_axis!r}: choose one of "
                              f"{', '.join(LONE_AXES)}")

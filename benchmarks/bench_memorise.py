@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from tooltipnet.eval.depth import depth_class, frame_depth, tip_depths
+from tooltipnet.downstream.hidden_tips import collapsed
+from tooltipnet.eval.depth import DEPTH_CLASSES, depth_class, frame_depth, tip_depths
 from tooltipnet.eval.metrics import DEFAULT_THRESHOLD_PX, frame_rmse, summarize
 from tooltipnet.eval.truth import load_dataset_dir
 from tooltipnet.models.detector import TipDetector
 
-DEEP = "deep inside"
-#: Answers closer than this are one point: the network put both tips on one jaw.
-COLLAPSED_PX = 3.0
+#: The deepest depth class: a tip deep inside the silhouette.
+DEEP = DEPTH_CLASSES[-1][0]
 
 
 def write_subset(source: Path, out: Path, n_deep: int, n_other: int, seed: int) -> Path:
@@ -45,7 +45,7 @@ def write_subset(source: Path, out: Path, n_deep: int, n_other: int, seed: int) 
                 break
             frame = truth.frames[i]
             labels = truth.read_labels(frame)[0]
-            is_deep = depth_class(frame_depth(tip_depths(labels, frame.tips))).startswith(DEEP)
+            is_deep = depth_class(frame_depth(tip_depths(labels, frame.tips))) == DEEP
             pile, wanted = (deep, n_deep) if is_deep else (other, n_other)
             if len(pile) < wanted:
                 pile.append(frame.name)
@@ -77,8 +77,8 @@ def score(detector: TipDetector, folder: Path, crop: TipDetector) -> dict[str, n
         frame = crop.config.gripper_frame(lab)
         outside.append(frame is not None and frame.outside_px(tips) > 0)
     classes = np.array([depth_class(frame_depth(tip_depths(lab, t))) for lab, t in zip(labels, true)])
-    return {"rmse": frame_rmse(preds, true), "deep": np.char.startswith(classes, DEEP),
-            "outside": np.array(outside), "collapsed": np.linalg.norm(preds[:, 0] - preds[:, 1], axis=-1) < COLLAPSED_PX}
+    return {"rmse": frame_rmse(preds, true), "deep": classes == DEEP,
+            "outside": np.array(outside), "collapsed": collapsed(preds)}
 
 
 def print_table(rows: dict[str, dict[str, np.ndarray]]) -> None:

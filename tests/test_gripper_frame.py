@@ -109,6 +109,9 @@ def test_the_shaft_floor_widens_a_small_gripper_s_frame_only_and_never_below_the
     floored = gripper_frame(labels, 128, margin=1.4, shaft_floor=0.5)
     assert plain.outside_px(tip_behind) > 0 and floored.outside_px(tip_behind) == 0.0
     assert floored.scale == pytest.approx(128 / (2 * 1.4 * 0.5 * 40.0))  # the radius is half the shaft's width
+    # The floor widens the crop round the centre the gripper gives; it does not move it.
+    middle = np.array([[63.5, 63.5]])
+    assert np.allclose(floored.to_image(middle), plain.to_image(middle))
     # A gripper wider than the floor keeps its own frame.
     big = _pointing_right(radius=40)
     big[135:165, 0:120] = int(Part.SHAFT)

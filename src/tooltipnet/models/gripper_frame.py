@@ -157,14 +157,15 @@ def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: flo
     gripper's radius (:func:`gripper_extent`), so the jaws' tips, which lie on the gripper's outline, stay inside.
     With ``shaft_floor > 0`` the radius is at least that many shaft widths (:func:`shaft_width`), but the floor
     never shrinks the frame below one frame pixel per image pixel: the gripper's extent misses a jaw hidden behind
-    the wrist, whose tip then falls outside the crop. Up: from the wrist's centroid (else the shaft's) to the
+    the wrist, whose tip then falls outside the crop. The floor widens the crop round the same centre. Up: from the wrist's centroid (else the shaft's) to the
     gripper's; a gripper alone keeps the image's orientation, or with ``lone_axis="border"`` points away from where
     it touches the image's border.
     """
     extent = gripper_extent(labels, min_extent_px)
     if extent is None:
         return None
-    centre, radius = extent
+    centre, gripper_radius = extent
+    radius = gripper_radius
     if shaft_floor > 0:
         width = shaft_width(labels)
         if width is not None:
@@ -179,7 +180,9 @@ def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: flo
     ux, uy = axis / norm if norm > 1.0 else (0.0, -1.0)
     # A rotation (det +1, so left and right stay as they are) that takes the axis to (0, -1), up on screen.
     rotation = np.array([[-uy, ux], [-ux, -uy]])
-    centre = centre + ahead * radius * np.array([ux, uy])
+    # Ahead by the gripper's own radius, not the floored one: the floor widens the crop round where the gripper
+    # puts the tips, and a floored radius would push the centre away from a tip hidden behind the wrist.
+    centre = centre + ahead * gripper_radius * np.array([ux, uy])
     scale = side / (2.0 * margin * radius)
     middle = (side - 1) / 2.0
     linear = scale * rotation

@@ -32,13 +32,6 @@ NO_DEPTH = "a tip past the border"
 DEPTH_LABELS: tuple[str, ...] = tuple(label for label, _, _ in DEPTH_CLASSES) + (NO_DEPTH,)
 
 
-def _distance_to_zero(binary: np.ndarray) -> np.ndarray:
-    """Euclidean distance from each pixel centre to the nearest zero pixel's centre, the border padded with ones
-    (so it is no boundary)."""
-    padded = np.pad(binary.astype(np.uint8), 1, constant_values=1)
-    return distance_to_zero(padded)[1:-1, 1:-1]
-
-
 def tip_depths(labels: np.ndarray, tips: np.ndarray) -> np.ndarray:
     """Signed depth ``(K,)`` of each tip ``(K, 2)`` inside the instrument's silhouette of ``labels (H, W)``, in
     gripper radii (module docstring). NaN for a tip past the image's border, or every tip where the mask has no
@@ -55,8 +48,9 @@ def tip_depths(labels: np.ndarray, tips: np.ndarray) -> np.ndarray:
     if not on_image.any():
         return depths
     instrument = labels != int(Part.BACKGROUND)
-    inside = _distance_to_zero(instrument)  # to the nearest background pixel
-    outside = _distance_to_zero(~instrument)  # to the nearest instrument pixel
+    # The image's edge is no boundary (distance_to_zero): a tip near it is as deep as the silhouette makes it.
+    inside = distance_to_zero(instrument)  # to the nearest background pixel
+    outside = distance_to_zero(~instrument)  # to the nearest instrument pixel
     c, r = cols[on_image], rows[on_image]
     # Half a pixel from centre to edge: a pixel on the outline is 0.5 px inside, its neighbour out 0.5 px outside.
     signed = np.where(instrument[r, c], inside[r, c] - 0.5, -(outside[r, c] - 0.5))

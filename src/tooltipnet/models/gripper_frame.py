@@ -135,16 +135,13 @@ def shaft_width(labels: np.ndarray) -> float | None:
     if not shaft.any():
         return None
     instrument = (labels != int(Part.BACKGROUND)).view(np.uint8)
-    # Within the instrument's bounding box, padded with background, except along the image's border: a fifth of
-    # the time of the whole image (5 ms a mask there).
+    # Within the instrument's bounding box, a fifth of the time of the whole image (5 ms a mask there). A row or
+    # column of background goes round the box where the image goes on; where the box meets the image's border it
+    # gets none, since the image's edge is no boundary to distance_to_zero.
     x, y, w, h = cv2.boundingRect(instrument)
     rows, cols = labels.shape
-    box = np.pad(instrument[y:y + h, x:x + w], 1)
-    box[0, :] |= y == 0
-    box[-1, :] |= y + h == rows
-    box[:, 0] |= x == 0
-    box[:, -1] |= x + w == cols
-    inside = distance_to_zero(box)[1:-1, 1:-1]
+    (top, bottom), (left, right) = pads = ((int(y > 0), int(y + h < rows)), (int(x > 0), int(x + w < cols)))
+    inside = distance_to_zero(np.pad(instrument[y:y + h, x:x + w], pads))[top:top + h, left:left + w]
     return 2.0 * float(inside[shaft[y:y + h, x:x + w]].max())
 
 

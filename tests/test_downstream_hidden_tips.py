@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from tooltipnet.cli import app
 from tooltipnet.downstream import tracking
-from tooltipnet.downstream.hidden_tips import collapsed, fill_hidden_tips
+from tooltipnet.downstream.hidden_tips import collapsed, fill_confidence, fill_hidden_tips
 from tooltipnet.downstream.tracking import track_detections
 from tooltipnet.errors import InputError
 from tooltipnet.eval.metrics import frame_rmse
@@ -119,7 +119,30 @@ def test_bad_shapes_and_frame_order_are_one_line_errors():
         fill_hidden_tips(frames[::-1], true)
 
 
-def test_tracking_flags_the_filled_tips_and_gives_them_no_confidence():
+def test_the_fill_measures_how_far_the_visible_jaw_moved_and_stops_at_the_limit():
+    frames, true = _moving_jaws()
+    det = _collapse(true, {k: 0 for k in range(20, 30)})
+    fill = fill_hidden_tips(frames, det, max_anchor_distance=None)
+    step = np.linalg.norm(np.diff(true[:, 0], axis=0), axis=1)  # jaw 0's path, frame to frame
+    from_before, from_after = np.cumsum(step[19:29]), np.cumsum(step[20:30][::-1])[::-1]
+    np.testing.assert_allclose(fill.anchor_path[20:30], np.minimum(from_before, from_after), atol=1e-6)
+    assert np.isnan(fill.anchor_path[:20]).all() and np.isnan(fill.anchor_path[30:]).all()
+    capped = fill_hidden_tips(frames, det, max_anchor_distance=3)
+    np.testing.assert_array_equal(np.flatnonzero(capped.inferred.any(axis=1)), [20, 21, 22, 27, 28, 29])
+    np.testing.assert_array_equal(capped.tips[23:27], det[23:27])  # beyond the limit: as the detector gave them
+    np.testing.assert_array_equal(capped.tips[[20, 21, 22, 27, 28, 29]], fill.tips[[20, 21, 22, 27, 28, 29]])
+    with pytest.raises(InputError, match="max_anchor_distance must be at least 1 frame, not 0"):
+        fill_hidden_tips(frames, det, max_anchor_distance=0)
+
+
+def test_a_filled_tip_is_trusted_less_the_farther_its_jaw_moved_from_the_anchor():
+    path = np.linspace(0.0, 400.0, 401)
+    conf = fill_confidence(np.ones_like(path), path)
+    assert ((conf > 0) & (conf < 1)).all() and (np.diff(conf) <= 0).all() and conf[0] - conf[-1] > 0.3
+    assert np.isnan(fill_confidence(np.array([np.nan]), np.array([np.nan]))).all()
+
+
+def test_tracking_flags_the_filled_tips_and_gives_them_the_fills_confidence():
     frames, true = _moving_jaws()
     hidden = {k: 0 for k in range(20, 30)}
     det = _collapse(true, hidden)
@@ -129,8 +152,10 @@ def test_tracking_flags_the_filled_tips_and_gives_them_no_confidence():
     filled = track_detections(frames, det, conf, mode="offline", fill_hidden=True)
     assert not plain.inferred.any()
     assert filled.inferred.any(axis=1)[list(hidden)].all() and filled.inferred.sum() == len(hidden)
-    assert np.isnan(filled.confidence[filled.inferred]).all()
-    assert np.isfinite(filled.confidence[~filled.inferred]).all()
+    fill = fill_hidden_tips(frames, det)
+    np.testing.assert_allclose(np.sort(filled.confidence[filled.inferred]), np.sort(fill.confidence[20:30]))
+    assert (filled.confidence[filled.inferred] < 0.9).all()  # below the detector's own 0.9 on what it saw
+    np.testing.assert_array_equal(filled.confidence[~filled.inferred], 0.9)
     np.testing.assert_array_equal(filled.raw, np.where(np.isfinite(det), det, np.nan))
     assert np.mean(frame_rmse(filled.tips, true)[list(hidden)]) < 2.0
     assert np.mean(frame_rmse(plain.tips, true)[list(hidden)]) > 15.0
@@ -161,19 +186,22 @@ def test_cli_track_fill_hidden_writes_the_inferred_column(tmp_path, monkeypatch)
     masks.mkdir()
     for k in frames:
         cv2.imwrite(str(masks / f"frame_{k:03d}.png"), _frame_mask())
-    for extra, expect in (([], 0), (["--fill-hidden"], 6)):
+    for extra, expect in (([], 0), (["--fill-hidden"], 6), (["--fill-hidden", "--fill-within", "2"], 4)):
         out = tmp_path / f"out{len(extra)}"
         r = CliRunner().invoke(app, ["track", str(masks), "--out-dir", str(out), "--overlay", "none", *extra])
         assert r.exit_code == 0, r.output
         rows = list(csv.DictReader((out / "trajectory.csv").open()))
         inferred = [row for row in rows if row["inferred"] == "1"]
         assert len(inferred) == expect and {row["inferred"] for row in rows} <= {"0", "1"}
-        assert all(row["confidence"] == "" for row in inferred)
-        assert sorted(int(row["inferred_gap"]) for row in inferred) == ([1, 1, 2, 2, 3, 3] if expect else [])
+        by_gap = {int(row["inferred_gap"]): float(row["confidence"]) for row in inferred}
+        assert all(0.0 < c < 1.0 for c in by_gap.values())
+        assert all(by_gap[g] > by_gap[g + 1] for g in by_gap if g + 1 in by_gap)  # the farther, the less sure
+        assert sorted(int(row["inferred_gap"]) for row in inferred) == [1, 1, 2, 2, 3, 3][:expect]
         assert all(row["inferred_gap"] == "" for row in rows if row["inferred"] == "0")
-        assert sorted({int(row["frame"]) for row in inferred}) == (list(range(8, 14)) if expect else [])
+        filled_frames = {0: [], 4: [8, 9, 12, 13], 6: list(range(8, 14))}[expect]  # gaps 1, 2, 3, 3, 2, 1
+        assert sorted({int(row["frame"]) for row in inferred}) == filled_frames
         if expect:
-            assert "a hidden tip put back in 6 frames" in r.output
+            assert f"a hidden tip put back in {expect} frames" in r.output
             for row in inferred:
                 k = int(row["frame"])
                 error = np.linalg.norm(true[k] - [float(row["x"]), float(row["y"])], axis=1).min()

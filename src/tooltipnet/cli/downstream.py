@@ -211,6 +211,10 @@ def track_cmd(
                                      "(the other hidden) while the frames around show them apart, put the hidden "
                                      "tip back from those frames; flagged in the CSV's inferred column, with the "
                                      "frames to the nearest one showing both jaws in inferred_gap."),
+    fill_within: Optional[int] = typer.Option(None, "--fill-within", min=1, help="With --fill-hidden: put back no "
+                                              "tip farther than this many frames from one showing both jaws "
+                                              "(default: no limit; each filled tip's confidence says how far it "
+                                              "can be trusted)."),
     device: str = device_option(),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
@@ -270,7 +274,8 @@ def track_cmd(
         trajectories, first = track_masks(frames_read, detector, smoothing,
                                           measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
                                           total=total, instance_maps=instance_maps, split=split,
-                                          fill_hidden=fill_hidden)
+                                          fill_hidden=fill_hidden,
+                                          fill_options={"max_anchor_distance": fill_within} if fill_within else None)
     for w in caught:  # one line each, as the other commands print theirs
         typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)
     out_dir.mkdir(parents=True, exist_ok=True)

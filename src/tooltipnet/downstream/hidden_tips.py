@@ -20,6 +20,10 @@ Inside a run the two jaws are carried from frame to frame: a detector may put th
 then on the other, and the point is taken for whichever jaw it lies nearer. ``causal=True`` (online tracking) uses
 the frames before a run only.
 
+Every filled tip is flagged and carries a confidence of its own, the chance that it lies within 10 px of the true
+tip, which falls as the visible jaw moves away from the frame the opening was carried from
+(:func:`fill_confidence`). ``max_anchor_distance`` leaves frames too far from such a frame as the detector gave them.
+
 Shapes: F frames, 2 tips, 2 pixel coordinates (project convention); NaN = no answer. Nothing is filled for a
 frame without an answer, and every filled tip is flagged, so a user can keep or drop it.
 """
@@ -34,6 +38,7 @@ import numpy as np
 from tooltipnet.downstream.motion import jaw_opening
 from tooltipnet.downstream.tracking import check_frame_order
 from tooltipnet.errors import InputError
+from tooltipnet.eval.calibration import logistic
 
 #: A frame's two tips closer than this (px) are one answer given for both jaws.
 COLLAPSE_PX = 3.0
@@ -52,22 +57,46 @@ MAX_GAP = 3
 #: Between two anchors the opening changes at the pace the visible jaw moves; where it moves less than this (px)
 #: from one anchor to the other, at the pace of the frames.
 PATH_MIN_PX = 1.0
+#: A frame farther than this many frame numbers from every anchor is not filled (None: no limit). No limit by
+#: default: on 60 simulated sequences (seeds 5-7) the filled frames were hits more often than the same frames
+#: unfilled at every distance (10-19 frames away: 0.19 against 0.06), though not in every seed (seed 6: 0.00
+#: against 0.35; docs/bench-downstream.md, "How far a filled tip can be trusted").
+MAX_ANCHOR_DISTANCE: int | None = None
+#: A filled tip's chance of lying within 10 px of the true tip: ``1 / (1 + exp(-(a path + b)))``, with ``path`` the
+#: pixels the visible jaw moved from the frame whose opening was carried over. Fitted by ``python
+#: benchmarks/bench_hidden_tips.py --seed 5 6 7 --fit-out FILE`` on the bundled model's 547 filled tips at 30 fps;
+#: fitted on two seeds and scored on the third, the path beat the frame count (mean Brier 0.179 against 0.193; a
+#: constant, 0.243).
+FILL_CONFIDENCE_LOGISTIC = (-0.0406, 1.3101)
 
 
 @dataclass
 class HiddenTipFill:
     """``tips`` (F, 2, 2): the detections with each collapsed frame's second tip put back (tip 0 the visible one,
     tip 1 the filled one there; elsewhere as given); ``inferred`` (F, 2) bool: True for a filled tip;
-    ``anchor_distance`` (F,): frame numbers to the nearest frame whose opening was carried over (NaN where
-    nothing was filled)."""
+    ``anchor_distance`` (F,): frame numbers to the nearest frame whose opening was carried over, and
+    ``anchor_path`` (F,): how far (px) the visible jaw moved from there, the nearer anchor by that path (both NaN
+    where nothing was filled); ``confidence`` (F,): the filled tip's chance of lying within 10 px of the true one
+    (:func:`fill_confidence`; NaN where nothing was filled)."""
 
     tips: np.ndarray
     inferred: np.ndarray
     anchor_distance: np.ndarray
+    anchor_path: np.ndarray
+    confidence: np.ndarray
 
     @property
     def filled_frames(self) -> int:
         return int(self.inferred.any(axis=1).sum())
+
+
+def fill_confidence(anchor_distance: np.ndarray, anchor_path: np.ndarray) -> np.ndarray:
+    """(F,) the chance that each filled tip lies within 10 px of the true one (:data:`FILL_CONFIDENCE_LOGISTIC`),
+    from :class:`HiddenTipFill`'s ``anchor_distance`` (frames) and ``anchor_path`` (px); NaN where either is NaN."""
+    distance, path = np.asarray(anchor_distance, float), np.asarray(anchor_path, float)
+    a, b = FILL_CONFIDENCE_LOGISTIC
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(distance) & np.isfinite(path), logistic(a * path + b), np.nan)
 
 
 def collapsed(tips: np.ndarray, collapse_px: float = COLLAPSE_PX) -> np.ndarray:
@@ -94,12 +123,14 @@ def _on_a_tip(tips_anchor: np.ndarray, point: np.ndarray, near_share: float) -> 
 
 def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float = COLLAPSE_PX,
                      jump_px: float = JUMP_PX, near_share: float = NEAR_SHARE, max_gap: int = MAX_GAP,
-                     causal: bool = False, pace: str = "path") -> HiddenTipFill:
+                     causal: bool = False, pace: str = "path",
+                     max_anchor_distance: int | None = MAX_ANCHOR_DISTANCE) -> HiddenTipFill:
     """Put back the second tip of collapsed frames from the frames around them (module docstring).
 
     ``frames`` (F,) strictly increasing frame numbers; ``tips`` (F, 2, 2). A run of collapsed frames is the
     answered frames between two answered frames that are not collapsed; frames without an answer inside it are
-    skipped, not filled. ``pace``: ``path`` or ``frames`` (module docstring).
+    skipped, not filled. ``pace``: ``path`` or ``frames`` (module docstring). ``max_anchor_distance``: a frame
+    farther than this many frame numbers from every anchor is left as the detector gave it (None: no limit).
     """
     if pace not in ("path", "frames"):
         raise InputError(f"pace {pace!r}: choose path or frames")
@@ -107,9 +138,12 @@ def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float
     tips = np.asarray(tips, np.float64)
     if tips.shape != (len(frames), 2, 2):
         raise InputError(f"tips must have shape ({len(frames)}, 2, 2) for {len(frames)} frames, got {tips.shape}")
+    if max_anchor_distance is not None and max_anchor_distance < 1:
+        raise InputError(f"max_anchor_distance must be at least 1 frame, not {max_anchor_distance}")
     out = tips.copy()
     inferred = np.zeros(tips.shape[:2], bool)
     anchor_distance = np.full(len(tips), np.nan)
+    anchor_path = np.full(len(tips), np.nan)
     answered = np.flatnonzero(np.isfinite(tips).all(axis=(1, 2)))
     opening = jaw_opening(tips)
     is_collapsed = opening < collapse_px
@@ -148,11 +182,18 @@ def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float
             # Paced by the visible jaw's own path: where the instrument holds still, so does the hidden jaw.
             if pace == "path" and total > PATH_MIN_PX:
                 placed = _walk(tips, order, tips[anchors[0]], _blend(openings, dict(zip(order, moved / total))))
-        for k, (visible, hidden, _) in placed.items():
+        path = np.cumsum([step for _, _, step in placed.values()])
+        if len(anchors) == 2 and placed:
+            path = np.minimum(path, path[-1] + _last_step(tips, placed, anchors[1]) - path)
+        for (k, (visible, hidden, _)), moved_from_anchor in zip(placed.items(), path):
+            gap = min(abs(frames[k] - frames[a]) for a in anchors)
+            if max_anchor_distance is not None and gap > max_anchor_distance:
+                continue
             out[k, 0], out[k, 1] = visible, hidden
             inferred[k, 1] = True
-            anchor_distance[k] = min(abs(frames[k] - frames[a]) for a in anchors)
-    return HiddenTipFill(out, inferred, anchor_distance)
+            anchor_distance[k] = gap
+            anchor_path[k] = moved_from_anchor
+    return HiddenTipFill(out, inferred, anchor_distance, anchor_path, fill_confidence(anchor_distance, anchor_path))
 
 
 def _blend(openings: list[np.ndarray], share: dict) -> "Callable[[int], np.ndarray]":

@@ -20,7 +20,8 @@ strictly increasing; a jump (e.g. 4 -> 7) is a stretch the filter bridges with i
    but no point is invented for it.
 5. **Hidden jaws** (``fill_hidden``, off by default): where the detector gave both tips on one point while the
    frames around show the jaws apart, the hidden jaw's tip is put back from them before association
-   (:mod:`tooltipnet.downstream.hidden_tips`) and flagged in ``Trajectory.inferred``.
+   (:mod:`tooltipnet.downstream.hidden_tips`), flagged in ``Trajectory.inferred``, and given the fill's own
+   confidence, which also weighs it in the filter.
 """
 
 from __future__ import annotations
@@ -523,10 +524,13 @@ def track_detections(
     frames: Sequence[int], tips: np.ndarray, confidence: np.ndarray | None = None, mode: str = "offline",
     measurement_std: float | None = None, accel_std: float | None = None, gate: float | None = None,
     associate: bool = True, status: Sequence[str] | None = None, instance_id: int = 0, fill_hidden: bool = False,
+    fill_options: dict | None = None,
 ) -> Trajectory:
     """Associate and smooth one instrument's detections: ``tips`` (F, 2, 2) (NaN = no tip), ``confidence`` (F, 2)
     (NaN = none given; it scales the measurement noise as 1 / confidence). ``fill_hidden``: put back the tip of
-    a jaw hidden for some frames (module docstring, step 5; causal in ``mode="online"``).
+    a jaw hidden for some frames (module docstring, step 5; causal in ``mode="online"``), with ``fill_options``
+    as keywords of :func:`~tooltipnet.downstream.hidden_tips.fill_hidden_tips`; a filled tip's confidence is the
+    fill's own (:func:`~tooltipnet.downstream.hidden_tips.fill_confidence`).
 
     ``measurement_std`` (px) and ``accel_std`` (px/frame^2): None estimates them from the data (see the module
     docstring).
@@ -546,9 +550,9 @@ def track_detections(
     if fill_hidden:
         from tooltipnet.downstream.hidden_tips import fill_hidden_tips
 
-        fill = fill_hidden_tips(frames, tips, causal=mode == "online")
+        fill = fill_hidden_tips(frames, tips, causal=mode == "online", **(fill_options or {}))
         tips, inferred, inferred_gap = fill.tips, fill.inferred, fill.anchor_distance
-        conf = np.where(inferred, np.nan, conf)
+        conf = np.where(inferred, fill.confidence[:, None], conf)
     weights = np.where(np.isfinite(conf), np.clip(conf, 0.0, 1.0), 1.0)
 
     # Pass 1 associates with rough noise settings so the noise estimate sees each jaw's own motion.
@@ -953,11 +957,11 @@ def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: De
                 measurement_std: float | None = None, accel_std: float | None = None,
                 gate: float | None = None, progress: bool = False, total: int | None = None,
                 instance_maps: Iterable[np.ndarray] | None = None, split: bool = False, fill_hidden: bool = False,
-                ) -> tuple[list[Trajectory], np.ndarray | None]:
+                fill_options: dict | None = None) -> tuple[list[Trajectory], np.ndarray | None]:
     """Run ``detector`` on every ``(frame number, labels)`` and track each instrument; also return the first mask.
     ``instance_maps``: which instrument each pixel is, one map per frame; ``split``: find the instruments with the
     splitter and link them across frames (:func:`run_detector`; offline, it also goes back through a start where
-    the instruments are merged); ``fill_hidden``: :func:`track_detections`'s."""
+    the instruments are merged); ``fill_hidden``, ``fill_options``: :func:`track_detections`'s."""
     frames, per_instance, first = run_detector(frames_and_masks, detector, progress, total, instance_maps, split,
                                                rewind=mode == "offline")
     trajectories = []
@@ -965,7 +969,8 @@ def track_masks(frames_and_masks: Iterable[tuple[int, np.ndarray]], detector: De
         e = per_instance[instance_id]
         trajectories.append(track_detections(frames, np.array(e["tips"]), np.array(e["confidence"]), mode,
                                              measurement_std, accel_std, gate, status=e["status"],
-                                             instance_id=instance_id, fill_hidden=fill_hidden))
+                                             instance_id=instance_id, fill_hidden=fill_hidden,
+                                             fill_options=fill_options))
     return trajectories, first
 
 

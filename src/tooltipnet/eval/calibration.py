@@ -98,7 +98,7 @@ class Calibrator:
             else:
                 out[ok] = self.base_rate
         elif self.method == "platt":
-            out[ok] = 1.0 / (1.0 + np.exp(-(self.a * _logit(raw[ok]) + self.b)))
+            out[ok] = logistic(self.a * _logit(raw[ok]) + self.b)
         else:
             raise InputError(f"calibration: unknown method {self.method!r}")
         return out
@@ -133,22 +133,36 @@ def fit_calibrator(raw: np.ndarray, hit: np.ndarray, method: str = "isotonic") -
         ys = np.clip(ys, margin, 1 - margin)
         return Calibrator("isotonic", xs.tolist(), ys.tolist(), n=int(raw.size), base_rate=base)
     if method == "platt":
-        from scipy.optimize import minimize
-
-        z = _logit(raw)
-        # Platt's targets: (hits + 1) / (n + 2) rather than 0/1, so a separable set does not run to infinity.
-        n_pos, n_neg = hit.sum(), (~hit).sum()
-        target = np.where(hit, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
-
-        def loss(params):
-            s = params[0] * z + params[1]
-            p = 1.0 / (1.0 + np.exp(-s))
-            p = np.clip(p, _EPS, 1 - _EPS)
-            return -np.mean(target * np.log(p) + (1 - target) * np.log(1 - p))
-
-        res = minimize(loss, x0=np.array([1.0, 0.0]), method="L-BFGS-B")
-        return Calibrator("platt", a=float(res.x[0]), b=float(res.x[1]), n=int(raw.size), base_rate=base)
+        a, b = logistic_fit(_logit(raw), hit)
+        return Calibrator("platt", a=a, b=b, n=int(raw.size), base_rate=base)
     raise InputError(f"calibration: method must be 'isotonic' or 'platt', not {method!r}")
+
+
+def logistic_fit(z: np.ndarray, hit: np.ndarray) -> tuple:
+    """``(a, b)`` of ``P(hit) = 1 / (1 + exp(-(a z + b)))`` by maximum likelihood on ``z`` (M,), ``hit`` (M,);
+    for ``z`` (M, K), ``a`` is a list of K weights of ``z @ a``."""
+    from scipy.optimize import minimize
+
+    z = np.asarray(z, float)
+    features = z.reshape(len(z), -1)
+    hit = np.asarray(hit, bool).ravel()
+    # Platt's targets: (hits + 1) / (n + 2) rather than 0/1, so a separable set does not run to infinity.
+    n_pos, n_neg = hit.sum(), (~hit).sum()
+    target = np.where(hit, (n_pos + 1) / (n_pos + 2), 1 / (n_neg + 2))
+
+    def loss(params):
+        p = np.clip(logistic(features @ params[:-1] + params[-1]), _EPS, 1 - _EPS)
+        return -np.mean(target * np.log(p) + (1 - target) * np.log(1 - p))
+
+    res = minimize(loss, x0=np.r_[np.ones(features.shape[1]), 0.0], method="L-BFGS-B")
+    a = float(res.x[0]) if z.ndim == 1 else [float(v) for v in res.x[:-1]]
+    return a, float(res.x[-1])
+
+
+def logistic(s: np.ndarray) -> np.ndarray:
+    from scipy.special import expit  # no overflow far out on either side
+
+    return expit(np.asarray(s, float))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -242,3 +242,50 @@ def test_cli_simulate_sequence_realistic_flaws_the_masks_not_the_truth(tmp_path)
     assert all(changed)
     bad = CliRunner().invoke(app, ["simulate-sequence", str(tmp_path / "pair"), "--instruments", "2", "--realistic"])
     assert bad.exit_code == 2 and "one instrument" in bad.output and not (tmp_path / "pair").exists()
+
+
+def test_cli_triangulate_two_instruments_by_name_and_by_the_splitter(tmp_path):
+    """Two rendered instruments in a stereo pair: a palette that names each one's parts pairs them across the views
+    by name; --split finds them in each view and pairs them by how well they triangulate, to the same points."""
+    import csv
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+    from tooltipnet.downstream.calibration import write_stereo_calibration
+    from tooltipnet.sim.stereo import sample_stereo_instruments
+
+    rig = endoscope_rig(camera=default_camera(320, 256, 400))
+    sample = sample_stereo_instruments(np.random.default_rng(3), rig)
+    for side, render in (("left", sample.left), ("right", sample.right)):
+        ids = np.zeros(render.labels.shape, np.uint8)  # SAM 2 object ids, three per instrument
+        for k in (1, 2):
+            for part, offset in ((Part.GRIPPER, 0), (Part.WRIST, 1), (Part.SHAFT, 2)):
+                ids[(render.instances == k) & (render.labels == part)] = 3 * (k - 1) + 1 + offset
+        (tmp_path / side).mkdir()
+        cv2.imwrite(str(tmp_path / side / "frame_0000.png"), ids)
+    write_stereo_calibration(tmp_path / "rig.ini", rig.calibration())
+    base = ["triangulate", str(tmp_path / "rig.ini"), "--left", str(tmp_path / "left"), "--right",
+            str(tmp_path / "right")]
+    names = "psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=4;psm3.wrist=5;psm3.shaft=6"
+    points = {}
+    for way, extra in (("named", ["--palette", names]),
+                       ("split", ["--palette", "gripper=1|4;wrist=2|5;shaft=3|6", "--split"])):
+        r = CliRunner().invoke(app, [*base, "--out", str(tmp_path / f"{way}.csv"), *extra])
+        assert r.exit_code == 0, r.output
+        assert "4 of 4 tips triangulated (2 instruments" + (": psm1, psm3)" if way == "named" else ")") in r.output
+        rows = list(csv.DictReader((tmp_path / f"{way}.csv").open()))
+        assert [(row["instrument"], row["tip"]) for row in rows] == [("1", "1"), ("1", "2"), ("2", "1"), ("2", "2")]
+        points[way] = np.array([[float(row[c]) for c in ("x_mm", "y_mm", "z_mm")] for row in rows]).reshape(2, 2, 3)
+    true_centre = sample.tips_3d_mm.mean(axis=1)  # (2, 3): each instrument's grasp point, mm
+    named_centre = points["named"].mean(axis=1)
+    assert (np.linalg.norm(named_centre - true_centre, axis=1) < 0.12 * true_centre[:, 2]).all()
+    assert np.linalg.norm(true_centre[0] - true_centre[1]) > 20.0  # far enough apart for a wrong pairing to show
+    # the splitter numbers the instruments its own way; the pairs are the named ones
+    split_sorted = sorted(points["split"].tolist(), key=lambda p: p[0][2])
+    np.testing.assert_allclose(split_sorted, sorted(points["named"].tolist(), key=lambda p: p[0][2]), atol=1e-3)
+    for extra, message in ((["--palette", names, "--split"], "--split and a --palette that names instruments"),
+                           (["--split", "--fill-hidden"], "name each instrument's parts with --palette instead")):
+        r = CliRunner().invoke(app, [*base, *extra])
+        assert r.exit_code == 2 and message in r.output, r.output

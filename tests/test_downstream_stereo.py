@@ -10,6 +10,7 @@ from tooltipnet.cli import app
 from tooltipnet.downstream.calibration import StereoCalibration, read_stereo_calibration, write_stereo_calibration
 from tooltipnet.downstream.stereo import (
     STEREO_TIP_COLUMNS,
+    pair_instruments,
     project,
     rectification,
     rectify_mask,
@@ -93,6 +94,30 @@ def test_tip_pairing_across_views():
     left, right = project(calib, tips, "left"), project(calib, tips, "right")
     res = triangulate_tips(calib, left, right[::-1])
     np.testing.assert_allclose(res.points, tips, atol=1e-4)
+
+
+def test_two_instruments_pair_across_views_by_their_tips_and_part_centres():
+    calib = _rig()
+    right_centre = -calib.R.T @ calib.T  # the right camera's centre in the left camera frame
+    a = np.array([[3.0, 2.0, 80.0], [5.0, 9.0, 82.0]])
+    b = 1.3 * a + 0.4 * right_centre  # on the epipolar planes of a's tips: the tips alone fit either pairing
+    centres = {"a": np.array([[10.0, 5.0, 90.0], [14.0, 7.0, 100.0]]),  # gripper, wrist
+               "b": np.array([[-20.0, -15.0, 95.0], [-25.0, -18.0, 105.0]])}
+    c = np.array([[0.0, 20.0, 80.0], [2.0, 22.0, 80.0]])  # seen in the left view only
+    d = np.array([[0.0, -20.0, 70.0], [2.0, -22.0, 70.0]])  # seen in the right view only
+    wrong = triangulate_tips(calib, project(calib, a, "left"), project(calib, b, "right"))
+    assert wrong.reprojection_error.max() < 0.05  # a's left tips with b's right ones triangulate as well
+    left_tips = [project(calib, a, "left"), project(calib, b, "left"), project(calib, c, "left")]
+    right_tips = [project(calib, b, "right"), project(calib, d, "right"), project(calib, a, "right")]
+    left_centres = [project(calib, centres["a"], "left"), project(calib, centres["b"], "left"), np.full((2, 2), np.nan)]
+    right_centres = [project(calib, centres["b"], "right"), np.full((2, 2), np.nan), project(calib, centres["a"], "right")]
+    pairs = pair_instruments(calib, left_tips, right_tips, left_centres, right_centres)
+    assert [(p.left_index, p.right_index) for p in pairs] == [(0, 2), (1, 0), (2, None), (None, 1)]
+    np.testing.assert_allclose(pairs[0].tips.points, a, atol=1e-3)
+    np.testing.assert_allclose(pairs[1].tips.points, b, atol=1e-3)
+    assert pairs[0].pairing_error_px < 0.05 and pairs[2].tips is None and np.isnan(pairs[3].pairing_error_px)
+    with pytest.raises(InputError, match="3 left instruments but 2 sets of left part centres"):
+        pair_instruments(calib, left_tips, right_tips, left_centres[:2], right_centres)
 
 
 def test_rectify_mask_moves_a_blob_onto_the_rectified_point():

@@ -98,29 +98,42 @@ def triangulate_cmd(
                                    help="Tips/masks are on rectified images (default: raw, with distortion)."),
     image_size: Optional[str] = typer.Option(None, help="WxH of the images the --tips were measured on, when they "
                                                         "differ from the calibration's size."),
-    out: Path = typer.Option(Path("tips_3d.csv"), "--out", "-o", help="Output CSV (frame, tip, x/y/z mm, errors)."),
+    out: Path = typer.Option(Path("tips_3d.csv"), "--out", "-o", help="Output CSV (instrument, frame, tip, x/y/z mm, "
+                                                                       "errors)."),
     fill_hidden: bool = typer.Option(False, "--fill-hidden", help="The frames are a video: where a view's tips lie "
                                      "on one jaw while the frames around show both, put the hidden tip back in that "
                                      "view first (as track --fill-hidden); flagged in the CSV's inferred column."),
+    split: bool = typer.Option(False, "--split", help="Several instruments in each view, their parts not named by "
+                               "--palette: split each mask into instruments (as track --split) and pair the left "
+                               "and right ones by how well their tips and part centres triangulate; the CSV's "
+                               "instrument column numbers each frame's pairs. A palette that names each "
+                               "instrument's parts pairs them by name instead, with no flag."),
     device: str = device_option("ToolTipNet's network on --left/--right masks"),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
-    reprojection error of each tip."""
+    reprojection error of each tip; one instrument, or several (--split, or a palette that names them)."""
     import numpy as np
     from rich.console import Console
     from tqdm import tqdm
 
     from tooltipnet.downstream.calibration import read_stereo_calibration
     from tooltipnet.downstream.stereo import (
-        TRIANGULATION_COLUMNS, inferred_3d, read_stereo_tips_csv, rectification, triangulate_tips, triangulation_rows,
+        TRIANGULATION_COLUMNS, inferred_3d, pair_instruments, part_centres, read_stereo_tips_csv, rectification,
+        triangulate_tips, triangulation_rows,
     )
     from tooltipnet.errors import InputError
 
     calib = read_stereo_calibration(calibration, transpose_rotation)
     if (tips is None) == (left is None and right is None):
         raise InputError("give either --tips CSV or both --left and --right masks")
+    # per frame and view: the instruments seen, as (id, tips (2, 2), part centres or None)
+    seen: list[tuple[list, list]] = []
+    named: tuple = ()
     if tips is not None:
+        if split:
+            raise InputError("--split splits masks into instruments: it goes with --left/--right, not --tips")
         frames, left_tips, right_tips = read_stereo_tips_csv(tips)
+        seen = [([(1, lt, None)], [(1, rt, None)]) for lt, rt in zip(left_tips, right_tips)]
         if image_size is not None:
             try:
                 w, h = (int(v) for v in image_size.lower().split("x"))
@@ -131,47 +144,79 @@ def triangulate_cmd(
         if left is None or right is None:
             raise InputError("--left and --right must both be given")
         from tooltipnet.downstream.tracking import as_predictions, load_detector
-        from tooltipnet.io.masks import optional_palette, read_mask
+        from tooltipnet.instances import detect_instances
+        from tooltipnet.io.masks import optional_palette, read_mask_instances
 
-        chosen = optional_palette(palette, "triangulate")
+        chosen = optional_palette(palette)
+        named = chosen.instruments if chosen is not None else ()
+        if split and named:
+            raise InputError(f"--split and a --palette that names instruments ({', '.join(named)}): give one way to "
+                             "tell the instruments apart")
+        if split and fill_hidden:
+            raise InputError("--fill-hidden follows each instrument from frame to frame, which the splitter's "
+                             "instruments are not: name each instrument's parts with --palette instead of --split")
         left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
                              "sorted order, so the counts must match")
         detector = load_detector(method, checkpoint, device=device, runtime=runtime)
-        frames, lt, rt = [], [], []
+        frames = []
         for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
-            lm, rm = read_mask(lf, mask_encoding, chosen), read_mask(rf, mask_encoding, chosen)
+            (lm, lmap), (rm, rmap) = (read_mask_instances(f, mask_encoding, chosen) for f in (lf, rf))
             if lm.shape != rm.shape:
                 raise InputError(f"{lf} is {lm.shape[1]}x{lm.shape[0]} but {rf} is {rm.shape[1]}x{rm.shape[0]}")
             size = (lm.shape[1], lm.shape[0])
             if calib.image_size is not None and calib.image_size != size:
                 calib = calib.resized(size)
             frames.append(lf.stem)
-            # a detector of several instruments answers a list: the first instrument is triangulated
-            lt.append(as_predictions(detector(lm))[0].tips)
-            rt.append(as_predictions(detector(rm))[0].tips)
-        left_tips, right_tips = np.array(lt).reshape(-1, 2, 2), np.array(rt).reshape(-1, 2, 2)
-    inferred = None
-    if fill_hidden:
-        from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
-
-        numbers = frame_numbers(frames)
-        left_fill, right_fill = fill_hidden_tips(numbers, left_tips), fill_hidden_tips(numbers, right_tips)
-        left_tips, right_tips = left_fill.tips, right_fill.tips
+            if split or named:
+                seen.append(tuple([(r.instance_id, r.prediction.tips, part_centres(r.instance.labels))
+                                   for r in detect_instances(labels, detector, instance_map=imap)[1]]
+                                  for labels, imap in ((lm, lmap), (rm, rmap))))
+            else:  # a detector of several instruments answers a list: the first instrument is triangulated
+                seen.append(([(1, as_predictions(detector(lm))[0].tips, None)],
+                             [(1, as_predictions(detector(rm))[0].tips, None)]))
     rect = rectification(calib) if rectified else None
-    results = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(left_tips, right_tips)]
-    if fill_hidden:
-        inferred = inferred_3d(results, left_fill.inferred, right_fill.inferred)
-    rows = triangulation_rows(frames, results, inferred)
+    rows, results, unpaired, filled = [], [], 0, 0
+    if split:
+        for frame, (left_seen, right_seen) in zip(frames, seen):
+            pairs = pair_instruments(calib, [t for _, t, _ in left_seen], [t for _, t, _ in right_seen],
+                                     [c for _, _, c in left_seen], [c for _, _, c in right_seen],
+                                     rectified=rectified, rect=rect)
+            paired = [p for p in pairs if p.tips is not None]
+            unpaired += len(pairs) - len(paired)
+            for number, p in enumerate(paired, start=1):
+                rows += triangulation_rows([frame], [p.tips], instrument=number)
+                results.append(p.tips)
+    else:
+        ids = sorted({k for views in seen for view in views for k, _, _ in view})
+        for k in ids:
+            tips_of = [np.array([next((t for i, t, _ in view if i == k), np.full((2, 2), np.nan)) for view in
+                                 (views[side] for views in seen)], np.float64).reshape(-1, 2, 2) for side in (0, 1)]
+            inferred = None
+            if fill_hidden:
+                from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
+
+                fills = [fill_hidden_tips(frame_numbers(frames), t) for t in tips_of]
+                tips_of = [f.tips for f in fills]
+            mine = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(*tips_of)]
+            if fill_hidden:
+                inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred)
+                filled += int(inferred.any(axis=1).sum())
+            rows += triangulation_rows(frames, mine, inferred, instrument=k)
+            results += mine
     _write_csv(out, TRIANGULATION_COLUMNS, rows)
     console = Console()
     pts = np.array([r.points for r in results]).reshape(-1, 3)
     err = np.array([r.reprojection_error for r in results]).ravel()
     found = np.isfinite(pts).all(axis=1)
-    console.print(f"{len(frames)} frame(s), {int(found.sum())} of {len(found)} tips triangulated; baseline "
-                  f"{calib.baseline:.3f} mm"
-                  + (f"; a hidden tip put back in {int(inferred.any(axis=1).sum())} frames" if fill_hidden else ""))
+    instruments = len({row["instrument"] for row in rows})
+    console.print(f"{len(frames)} frame(s), {int(found.sum())} of {len(found)} tips triangulated"
+                  + (f" ({instruments} instruments" + (f": {', '.join(named)})" if named else ")")
+                     if instruments > 1 or named else "")
+                  + f"; baseline {calib.baseline:.3f} mm"
+                  + (f"; a hidden tip put back in {filled} frames" if fill_hidden else "")
+                  + (f"; {unpaired} instrument(s) seen in one view only" if unpaired else ""))
     if found.any():
         console.print(f"reprojection error: median {np.median(err[found]):.3f} px, max {np.max(err[found]):.3f} px; "
                       f"depth z {np.min(pts[found, 2]):.1f} .. {np.max(pts[found, 2]):.1f} mm")

@@ -236,6 +236,96 @@ def triangulate_tips(calib: StereoCalibration, left_tips: np.ndarray, right_tips
     return TipsTriangulation(tri.points, tri.reprojection_left, tri.reprojection_right, swapped)
 
 
+# --------------------------------------------------------------------------------------------- several instruments
+
+#: A left and a right instrument whose tips and part centres reproject worse than this (px, RMS) are not taken for
+#: one instrument. On 300 simulated pairs (``benchmarks/bench_stereo_instruments.py``, seed 0) 10 px left 0.02 of
+#: the instruments unpaired even with instance maps (a tip the detector misses in one view), 20 px 0.002, 40 px
+#: none; with the splitter's instruments, 20 px paired 0.897 rightly against 0.875 at 10 px, and paired the left
+#: view's second instrument after it was taken out of the right view in 0.030 of the frames (0.037 at 40 px).
+#: A pair's tips keep their own reprojection errors, which say how far to trust its 3D tips.
+MAX_PAIRING_ERROR_PX = 20.0
+#: The parts whose centres join the tips in telling which left instrument is which right one: small and whole in
+#: both views, where a shaft is cut by the image border at different places.
+PAIRING_PARTS = ("gripper", "wrist")
+#: How much a part centre counts in the pairing cost beside a tip. The centres pair instruments whose tips are
+#: missing or lie on shared epipolar lines. On 150 simulated pairs (seed 0) with the splitter's instruments, weight
+#: 0 (the tips alone) paired 0.850 of them rightly, 0.1 and 0.3 0.903, 1 0.907; on 300 (seed 1) weights 0, 0.3
+#: and 1 paired 0.827, 0.895 and 0.895, and with instance maps 0.960, 0.968 and 0.972 (all at 10 px).
+CENTRE_WEIGHT = 1.0
+
+
+def part_centres(labels: np.ndarray) -> np.ndarray:
+    """(len(PAIRING_PARTS), 2) the centroid (px, project convention) of each of :data:`PAIRING_PARTS` in one
+    instrument's ``labels`` (H, W), NaN for a part it does not show."""
+    from tooltipnet.labels import Part
+
+    labels = np.asarray(labels)
+    centres = np.full((len(PAIRING_PARTS), 2), np.nan)
+    for k, name in enumerate(PAIRING_PARTS):
+        rows, cols = np.nonzero(labels == Part[name.upper()])
+        if rows.size:
+            centres[k] = cols.mean(), rows.mean()
+    return centres
+
+
+@dataclass(frozen=True)
+class InstrumentTriangulation:
+    """One instrument of a stereo pair: its index in the left and the right view's lists (None where one view has
+    no partner), its tips (None without a partner), and ``pairing_error_px``, the RMS reprojection error of its
+    tips and part centres that the pairing was chosen by."""
+
+    left_index: int | None
+    right_index: int | None
+    tips: TipsTriangulation | None
+    pairing_error_px: float
+
+
+def pair_instruments(calib: StereoCalibration, left_tips: list[np.ndarray], right_tips: list[np.ndarray],
+                     left_centres: list[np.ndarray] | None = None, right_centres: list[np.ndarray] | None = None,
+                     rectified: bool = False, rect: StereoRectification | None = None,
+                     max_error_px: float = MAX_PAIRING_ERROR_PX,
+                     centre_weight: float = CENTRE_WEIGHT) -> list[InstrumentTriangulation]:
+    """Tell which instrument of the left view is which of the right one, and triangulate each pair's tips.
+
+    ``left_tips``/``right_tips``: each view's instruments, tips (2, 2) px each (NaN where none); ``left_centres``/
+    ``right_centres``: the same instruments' :func:`part_centres`. Every left-right choice is triangulated; the
+    one-to-one choice with the least summed RMS reprojection error of the tips and part centres wins (Hungarian
+    assignment), and a pair above ``max_error_px`` is two instruments, each seen in one view only. The answer
+    lists the left instruments in order, then the right ones left without a partner.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    n_left, n_right = len(left_tips), len(right_tips)
+    for name, centres, n in (("left", left_centres, n_left), ("right", right_centres, n_right)):
+        if centres is not None and len(centres) != n:
+            raise InputError(f"{n} {name} instruments but {len(centres)} sets of {name} part centres")
+    cost = np.full((n_left, n_right), np.inf)
+    tips = {}
+    for i in range(n_left):
+        for j in range(n_right):
+            tri = triangulate_tips(calib, left_tips[i], right_tips[j], rectified=rectified, rect=rect)
+            squares, weights = [tri.reprojection_error**2], [np.ones(2)]
+            if left_centres is not None and right_centres is not None:
+                centre = triangulate_points(calib, left_centres[i], right_centres[j], rectified=rectified, rect=rect)
+                squares.append(centre.reprojection_error**2)
+                weights.append(np.full(len(centre.reprojection_error), centre_weight))
+            squares, weights = np.concatenate(squares), np.concatenate(weights)
+            known = np.isfinite(squares) & (weights > 0)
+            if known.any():
+                cost[i, j] = float(np.sqrt(np.sum(weights[known] * squares[known]) / np.sum(weights[known])))
+            tips[i, j] = tri
+    paired: dict[int, tuple[int, float]] = {}
+    if n_left and n_right:
+        rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e9))
+        paired = {int(i): (int(j), float(cost[i, j])) for i, j in zip(rows, cols) if cost[i, j] <= max_error_px}
+    answer = [InstrumentTriangulation(i, paired[i][0], tips[i, paired[i][0]], paired[i][1]) if i in paired
+              else InstrumentTriangulation(i, None, None, float("nan")) for i in range(n_left)]
+    used = {j for j, _ in paired.values()}
+    answer += [InstrumentTriangulation(None, j, None, float("nan")) for j in range(n_right) if j not in used]
+    return answer
+
+
 # --------------------------------------------------------------------------------------------- files
 
 #: Columns of a stereo tips CSV: one row per frame, empty cells where a view has no tip.
@@ -269,7 +359,7 @@ def read_stereo_tips_csv(path) -> tuple[list[str], np.ndarray, np.ndarray]:
     return frames, arr[:, 0], arr[:, 1]
 
 
-TRIANGULATION_COLUMNS = ("frame", "tip", "x_mm", "y_mm", "z_mm", "reprojection_left_px", "reprojection_right_px",
+TRIANGULATION_COLUMNS = ("instrument", "frame", "tip", "x_mm", "y_mm", "z_mm", "reprojection_left_px", "reprojection_right_px",
                          "right_swapped", "inferred")
 
 
@@ -281,10 +371,11 @@ def inferred_3d(results: list[TipsTriangulation], left_inferred: np.ndarray, rig
     return np.asarray(left_inferred, bool) | right.reshape(-1, 2)
 
 
-def triangulation_rows(frames: list[str], results: list[TipsTriangulation], inferred: np.ndarray | None = None
-                       ) -> list[dict]:
+def triangulation_rows(frames: list[str], results: list[TipsTriangulation], inferred: np.ndarray | None = None,
+                       instrument: int = 1) -> list[dict]:
     """One row per frame and tip, in :data:`TRIANGULATION_COLUMNS` (empty cells for NaN); ``inferred`` (F, 2):
-    the tips that rest on a 2D tip put back from the neighbouring frames (:func:`inferred_3d`)."""
+    the tips that rest on a 2D tip put back from the neighbouring frames (:func:`inferred_3d`); ``instrument``:
+    the id written in every row."""
 
     def cell(v: float) -> str:
         return "" if not np.isfinite(v) else f"{v:.4f}"
@@ -293,7 +384,7 @@ def triangulation_rows(frames: list[str], results: list[TipsTriangulation], infe
     for f, (frame, res) in enumerate(zip(frames, results)):
         for k in range(2):
             x, y, z = res.points[k]
-            rows.append({"frame": frame, "tip": k + 1, "x_mm": cell(x), "y_mm": cell(y), "z_mm": cell(z),
+            rows.append({"instrument": instrument, "frame": frame, "tip": k + 1, "x_mm": cell(x), "y_mm": cell(y), "z_mm": cell(z),
                          "reprojection_left_px": cell(res.reprojection_left[k]),
                          "reprojection_right_px": cell(res.reprojection_right[k]),
                          "right_swapped": int(res.right_swapped),

@@ -81,14 +81,15 @@ class StereoSample:
     placed: PlacedInstrument
 
 
-def render_stereo(rig: StereoRig, placed: PlacedInstrument, renderer: Renderer | None = None
+def render_stereo(rig: StereoRig, placed: PlacedInstrument | list[PlacedInstrument], renderer: Renderer | None = None
                   ) -> tuple[RenderResult, RenderResult]:
-    """Render a placement (pose in the left camera frame) in both views."""
+    """Render a placement, or several (poses in the left camera frame), in both views."""
     renderer = renderer or default_renderer()
-    left = renderer.render(Scene(rig.left, [placed]))
-    right_placed = PlacedInstrument(placed.instrument, placed.joints, rig.right_T_left @ placed.cam_T_instrument,
-                                    placed.instance_id)
-    right = renderer.render(Scene(rig.right, [right_placed]))
+    placed = [placed] if isinstance(placed, PlacedInstrument) else list(placed)
+    left = renderer.render(Scene(rig.left, placed))
+    right_placed = [PlacedInstrument(p.instrument, p.joints, rig.right_T_left @ p.cam_T_instrument, p.instance_id)
+                    for p in placed]
+    right = renderer.render(Scene(rig.right, right_placed))
     return left, right
 
 
@@ -109,3 +110,38 @@ def sample_stereo(rng: np.random.Generator, rig: StereoRig, config: SceneConfig 
                                 left.tips_inside[0], right.tips_inside[0], left.tips_occluded[0],
                                 right.tips_occluded[0], placed)
     raise InputError(f"stereo sampler: no pose with both tips in both views in {max_tries} tries")
+
+
+@dataclass
+class StereoInstruments:
+    """Several instruments in one stereo pair: each view's render (``labels``, ``instances`` with ids 1..K in the
+    order of ``placed``, ``tips`` (K, 2, 2) px), and ``tips_3d_mm`` (K, 2, 3) in the left camera frame."""
+
+    left: RenderResult
+    right: RenderResult
+    tips_3d_mm: np.ndarray
+    placed: list[PlacedInstrument]
+
+
+def sample_stereo_instruments(rng: np.random.Generator, rig: StereoRig, count: int = 2,
+                              config: SceneConfig | None = None, instrument: Instrument | None = None,
+                              renderer: Renderer | None = None, min_gripper_pixels: int = 40,
+                              max_tries: int = 200) -> StereoInstruments:
+    """Draw ``count`` poses in front of the left camera whose bodies keep 2 mm apart
+    (:func:`tooltipnet.sim.multi.instruments_clear`) and whose tips, and a gripper of at least
+    ``min_gripper_pixels`` each, both views see; render the pair."""
+    from tooltipnet.labels import Part
+    from tooltipnet.sim.multi import instruments_clear
+
+    config = config or SceneConfig(tip_distance=(0.04, 0.12), border_rate=0.0, inner_margin=0.15)
+    instrument = instrument or builtin_lnd()
+    for _ in range(max_tries):
+        placed = [sample_placement(rng, rig.left, config, instrument, instance_id=k + 1) for k in range(count)]
+        if not all(instruments_clear(a, b) for i, a in enumerate(placed) for b in placed[i + 1:]):
+            continue
+        left, right = render_stereo(rig, placed, renderer)
+        grippers = [int(np.count_nonzero((r.labels == Part.GRIPPER) & (r.instances == k + 1)))
+                    for r in (left, right) for k in range(count)]
+        if min(grippers) >= min_gripper_pixels and left.tips_inside.all() and right.tips_inside.all():
+            return StereoInstruments(left, right, left.tips_3d * 1000.0, placed)
+    raise InputError(f"stereo sampler: no {count} clear poses with every tip in both views in {max_tries} tries")

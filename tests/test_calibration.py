@@ -67,6 +67,18 @@ def test_calibration_on_held_out_data_removes_the_overconfidence(method):
     assert np.allclose(cal(probe), probe**3, atol=0.07 if method == "isotonic" else 0.12)
 
 
+def test_logistic_fit_recovers_the_curve_the_hits_were_drawn_from():
+    from tooltipnet.eval.calibration import logistic, logistic_fit
+
+    rng = np.random.default_rng(3)
+    z = rng.uniform(-4.0, 4.0, (20_000, 2))
+    hit = rng.random(len(z)) < logistic(z @ np.array([1.5, -0.7]) + 0.4)
+    a, b = logistic_fit(z, hit)
+    np.testing.assert_allclose([*a, b], [1.5, -0.7, 0.4], atol=0.08)
+    a1, b1 = logistic_fit(z[:, 0], hit)  # one input: a plain number; the other input's effect averages out
+    assert isinstance(a1, float) and 0.9 < a1 < 1.5
+
+
 def test_ece_is_zero_for_perfect_bins_and_counts_the_gap():
     prob = np.repeat([0.25, 0.75], 400)
     hit = np.concatenate([np.arange(400) < 100, np.arange(400) < 300])

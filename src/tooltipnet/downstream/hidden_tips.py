@@ -60,7 +60,7 @@ PATH_MIN_PX = 1.0
 #: A frame farther than this many frame numbers from every anchor is not filled (None: no limit). No limit by
 #: default: on 60 simulated sequences (seeds 5-7) the filled frames were hits more often than the same frames
 #: unfilled at every distance (10-19 frames away: 0.19 against 0.06), though not in every seed (seed 6: 0.00
-#: against 0.35; docs/bench-downstream.md, "How far a filled tip can be trusted").
+#: against 0.35; docs/bench-downstream.md, "A confidence for filled tips").
 MAX_ANCHOR_DISTANCE: int | None = None
 #: A filled tip's chance of lying within 10 px of the true tip: ``1 / (1 + exp(-(a path + b)))``, with ``path`` the
 #: pixels the visible jaw moved from the frame whose opening was carried over. Fitted by ``python

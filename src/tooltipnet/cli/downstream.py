@@ -81,6 +81,16 @@ def _mask_files(path: Path, what: str) -> list[Path]:
     raise InputError(f"{what} {path}: no such mask file or folder")
 
 
+def _instrument_tips(seen: list, side: int, instrument: int):
+    """(F, 2, 2) one instrument's tips in one view (0 left, 1 right) from triangulate's per-frame ``seen`` lists of
+    (id, tips, part centres); NaN in the frames that view does not show it."""
+    import numpy as np
+
+    none = np.full((2, 2), np.nan)
+    return np.array([next((tips for k, tips, _ in views[side] if k == instrument), none) for views in seen],
+                    np.float64).reshape(-1, 2, 2)
+
+
 def triangulate_cmd(
     calibration: Path = typer.Argument(..., help="StereoCalibrationDVRK.ini (SurgPose) or OpenCV .yaml/.xml/.json."),
     tips: Optional[Path] = typer.Option(None, help="CSV of 2D tips: frame, left_tip1_x .. right_tip2_y."),
@@ -191,8 +201,7 @@ def triangulate_cmd(
     else:
         ids = sorted({k for views in seen for view in views for k, _, _ in view})
         for k in ids:
-            tips_of = [np.array([next((t for i, t, _ in view if i == k), np.full((2, 2), np.nan)) for view in
-                                 (views[side] for views in seen)], np.float64).reshape(-1, 2, 2) for side in (0, 1)]
+            tips_of = [_instrument_tips(seen, side, k) for side in (0, 1)]
             inferred = None
             if fill_hidden:
                 from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
@@ -212,8 +221,8 @@ def triangulate_cmd(
     found = np.isfinite(pts).all(axis=1)
     instruments = len({row["instrument"] for row in rows})
     console.print(f"{len(frames)} frame(s), {int(found.sum())} of {len(found)} tips triangulated"
-                  + (f" ({instruments} instruments" + (f": {', '.join(named)})" if named else ")")
-                     if instruments > 1 or named else "")
+                  + (f" ({instruments} instrument{'s' if instruments != 1 else ''}"
+                     + (f": {', '.join(named)})" if named else ")") if instruments > 1 or named else "")
                   + f"; baseline {calib.baseline:.3f} mm"
                   + (f"; a hidden tip put back in {filled} frames" if fill_hidden else "")
                   + (f"; {unpaired} instrument(s) seen in one view only" if unpaired else ""))

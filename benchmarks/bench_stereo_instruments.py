@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from tooltipnet.downstream.stereo import (CENTRE_WEIGHT, MAX_PAIRING_ERROR_PX, p
                                          triangulate_tips)
 from tooltipnet.instances import detect_instances
 from tooltipnet.models.detector import TipDetector
+from tooltipnet.models.predict import draw_instances_overlay
 from tooltipnet.sim.render import default_renderer
 from tooltipnet.sim.stereo import endoscope_rig, render_stereo, sample_stereo_instruments
 from tooltipnet.sim.sequences import default_camera
@@ -55,6 +57,9 @@ def main() -> None:
                         help="pair_instruments's centre_weight values to compare (0: the tips alone)")
     parser.add_argument("--max-errors", type=float, nargs="+", default=[MAX_PAIRING_ERROR_PX],
                         help="pair_instruments's max_error_px values to compare")
+    parser.add_argument("--figure", type=Path, default=None,
+                        help="PNG of the first frame whose instruments the tips alone pair wrongly and the default "
+                             "pairing rightly (splitter; needs --centre-weights 0 and the default)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
 
@@ -73,6 +78,7 @@ def main() -> None:
     errors: dict[tuple, list[float]] = {w: [] for w in ways}
     alone_errors: list[float] = []
     found = {"instances": [], "splitter": []}  # instruments found per view
+    shown = None  # the first frame the tips alone pair wrongly and the default pairs rightly (splitter)
     start = time.perf_counter()
     for f in range(args.frames):
         sample = sample_stereo_instruments(rng, rig, renderer=renderer)
@@ -89,9 +95,10 @@ def main() -> None:
                 else:
                     _, results = detect_instances(render.labels, detector)
                 views.append(([r.prediction.tips for r in results], [part_centres(r.instance.labels) for r in results],
-                              [true_id(r.instance.mask, render.instances) for r in results]))
+                              [true_id(r.instance.mask, render.instances) for r in results], results, render.labels))
                 found[source].append(len(results))
-            (lt, lc, lid), (rt, rc, rid) = views
+            (lt, lc, lid, _, _), (rt, rc, rid, _, _) = views
+            rightly = {}  # centre weight -> both instruments paired rightly (for the figure)
             keep = [j for j, k in enumerate(rid) if k != 2]
             for way in (w for w in ways if w[0] == source):
                 _, weight, limit = way
@@ -110,10 +117,14 @@ def main() -> None:
                 good = min(good, 2)
                 right_instruments[way] += good
                 right_frames[way] += good == 2
+                rightly[weight] = (good == 2, pairs)
                 alone = pair_instruments(calib, lt, [rt[j] for j in keep], lc, [rc[j] for j in keep],
                                          centre_weight=weight, max_error_px=limit)
                 lone_paired[way] += any(p.left_index is not None and p.right_index is not None
                                         and lid[p.left_index] == 2 for p in alone)
+            if (shown is None and source == "splitter" and 0.0 in rightly and CENTRE_WEIGHT in rightly
+                    and not rightly[0.0][0] and rightly[CENTRE_WEIGHT][0]):
+                shown = (f, views, rightly[0.0][1], rightly[CENTRE_WEIGHT][1])
         if (f + 1) % 25 == 0:
             print(f"{f + 1} frames, {time.perf_counter() - start:.0f} s", flush=True)
 
@@ -136,6 +147,48 @@ def main() -> None:
         cell = f"{np.nanmean(e):.2f} / {np.nanmedian(e):.2f} ({int(np.isnan(e).sum())})" if e.size else "-"
         print(f"| {w[0]} | {w[1]:g} | {w[2]:g} | {right_instruments[w] / (2 * n):.3f} | {right_frames[w] / n:.3f} | "
               f"{wrong_pairs[w]} | {unpaired[w]} | {cell} | {lone_paired[w] / n:.3f} |")
+
+    if args.figure is not None:
+        if shown is None:
+            print("\nno frame for the figure: the tips alone never paired wrongly where the default paired rightly")
+        else:
+            _plot_pairs(args.figure, *shown)
+            print(f"\nwrote {args.figure} (frame {shown[0]})")
+
+
+def _plot_pairs(path: Path, frame: int, views: list, by_tips: list, by_default: list) -> None:
+    """Left and right views side by side, each instrument outlined with its id, a line from each left instrument's
+    gripper centre to its partner's: dashed for the tips alone, solid for the default pairing."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    (_, left_centres, _, left_results, left_labels), (_, right_centres, _, right_results, right_labels) = views
+    width = left_labels.shape[1]
+    canvas = np.concatenate([draw_instances_overlay(left_labels, left_results),
+                             np.full((left_labels.shape[0], 8, 3), 255, np.uint8),
+                             draw_instances_overlay(right_labels, right_results)], axis=1)
+    fig, ax = plt.subplots(figsize=(12, 4.4), dpi=110)
+    ax.imshow(canvas)
+    for pairs, style, label in ((by_tips, "--", "tips alone"), (by_default, "-", "tips + part centres (default)")):
+        first = True
+        for p in pairs:
+            if p.left_index is None or p.right_index is None:
+                continue
+            a, b = left_centres[p.left_index][0], right_centres[p.right_index][0]
+            if not (np.isfinite(a).all() and np.isfinite(b).all()):
+                continue
+            ax.plot([a[0], b[0] + width + 8], [a[1], b[1]], style, lw=1.6, color="white" if style == "-" else "yellow",
+                    label=label if first else None)
+            first = False
+    ax.set_axis_off()
+    ax.set_title(f"simulated stereo frame {frame}: left and right views, the splitter's instruments paired across")
+    ax.legend(loc="lower center", fontsize=8, facecolor="0.3", labelcolor="white")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

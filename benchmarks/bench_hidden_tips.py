@@ -81,8 +81,8 @@ def main() -> None:
     parser.add_argument("--flicker", action="store_true", help="with --realistic: flaws placed afresh per frame")
     parser.add_argument("--max-anchor-distance", type=int, default=MAX_ANCHOR_DISTANCE,
                         help="fill_hidden_tips's limit (0: none)")
-    parser.add_argument("--fit-out", type=Path, default=None, help="write isotonic fill-confidence maps fitted here")
-    parser.add_argument("--fit-check", type=Path, default=None, help="score a --fit-out file's maps on this run")
+    parser.add_argument("--fit-out", type=Path, default=None, help="write the confidence curves fitted here (JSON)")
+    parser.add_argument("--fit-check", type=Path, default=None, help="score a --fit-out file's curves on this run")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
 

@@ -9,7 +9,8 @@ two Large Needle Drivers whose bodies keep 2 mm apart, every tip in both views
 maps (``instances``: as a palette that names each instrument's parts gives them) or from the splitter alone
 (``splitter``), their tips from the bundled model. :func:`tooltipnet.downstream.stereo.pair_instruments` pairs
 them across the views by the reprojection error of the tips and of the gripper's and wrist's centres, the
-centres weighed by each of ``--centre-weights`` (0: the tips alone). Printed per way: the share of true instruments paired with their own partner, of frames with both
+centres weighed by each of ``--centre-weights`` (0: the tips alone) and cut off at each of ``--max-errors``.
+Printed per way: the share of true instruments paired with their own partner, of frames with both
 paired rightly, and the 3D tip error (mean over tips, best jaw pairing) of the rightly paired instruments, beside
 the same instruments rendered alone and triangulated with ``triangulate_tips`` (the one-instrument figure).
 """

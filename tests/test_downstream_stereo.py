@@ -109,8 +109,9 @@ def test_two_instruments_pair_across_views_by_their_tips_and_part_centres():
     assert wrong.reprojection_error.max() < 0.05  # a's left tips with b's right ones triangulate as well
     left_tips = [project(calib, a, "left"), project(calib, b, "left"), project(calib, c, "left")]
     right_tips = [project(calib, b, "right"), project(calib, d, "right"), project(calib, a, "right")]
-    left_centres = [project(calib, centres["a"], "left"), project(calib, centres["b"], "left"), np.full((2, 2), np.nan)]
-    right_centres = [project(calib, centres["b"], "right"), np.full((2, 2), np.nan), project(calib, centres["a"], "right")]
+    none = np.full((2, 2), np.nan)
+    left_centres = [project(calib, centres["a"], "left"), project(calib, centres["b"], "left"), none]
+    right_centres = [project(calib, centres["b"], "right"), none, project(calib, centres["a"], "right")]
     pairs = pair_instruments(calib, left_tips, right_tips, left_centres, right_centres)
     assert [(p.left_index, p.right_index) for p in pairs] == [(0, 2), (1, 0), (2, None), (None, 1)]
     np.testing.assert_allclose(pairs[0].tips.points, a, atol=1e-3)

@@ -359,8 +359,8 @@ def read_stereo_tips_csv(path) -> tuple[list[str], np.ndarray, np.ndarray]:
     return frames, arr[:, 0], arr[:, 1]
 
 
-TRIANGULATION_COLUMNS = ("instrument", "frame", "tip", "x_mm", "y_mm", "z_mm", "reprojection_left_px", "reprojection_right_px",
-                         "right_swapped", "inferred")
+TRIANGULATION_COLUMNS = ("instrument", "frame", "tip", "x_mm", "y_mm", "z_mm", "reprojection_left_px",
+                         "reprojection_right_px", "right_swapped", "inferred")
 
 
 def inferred_3d(results: list[TipsTriangulation], left_inferred: np.ndarray, right_inferred: np.ndarray
@@ -384,7 +384,8 @@ def triangulation_rows(frames: list[str], results: list[TipsTriangulation], infe
     for f, (frame, res) in enumerate(zip(frames, results)):
         for k in range(2):
             x, y, z = res.points[k]
-            rows.append({"instrument": instrument, "frame": frame, "tip": k + 1, "x_mm": cell(x), "y_mm": cell(y), "z_mm": cell(z),
+            rows.append({"instrument": instrument, "frame": frame, "tip": k + 1,
+                         "x_mm": cell(x), "y_mm": cell(y), "z_mm": cell(z),
                          "reprojection_left_px": cell(res.reprojection_left[k]),
                          "reprojection_right_px": cell(res.reprojection_right[k]),
                          "right_swapped": int(res.right_swapped),

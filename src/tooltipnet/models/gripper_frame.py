@@ -154,9 +154,9 @@ def gripper_frame(labels: np.ndarray, side: int, margin: float = 1.4, ahead: flo
     gripper's radius (:func:`gripper_extent`), so the jaws' tips, which lie on the gripper's outline, stay inside.
     With ``shaft_floor > 0`` the radius is at least that many shaft widths (:func:`shaft_width`), but the floor
     never shrinks the frame below one frame pixel per image pixel: the gripper's extent misses a jaw hidden behind
-    the wrist, whose tip then falls outside the crop. The floor widens the crop round the same centre. Up: from the wrist's centroid (else the shaft's) to the
-    gripper's; a gripper alone keeps the image's orientation, or with ``lone_axis="border"`` points away from where
-    it touches the image's border.
+    the wrist, whose tip then falls outside the crop. The floor widens the crop round the same centre. Up: from the
+    wrist's centroid (else the shaft's) to the gripper's; a gripper alone keeps the image's orientation, or with
+    ``lone_axis="border"`` points away from where it touches the image's border.
     """
     extent = gripper_extent(labels, min_extent_px)
     if extent is None:

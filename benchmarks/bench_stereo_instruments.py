@@ -59,8 +59,9 @@ def main() -> None:
     parser.add_argument("--max-errors", type=float, nargs="+", default=[MAX_PAIRING_ERROR_PX],
                         help="pair_instruments's max_error_px values to compare")
     parser.add_argument("--figure", type=Path, default=None,
-                        help="PNG of the first frame whose instruments the tips alone pair wrongly and the default "
-                             "pairing rightly (splitter; needs --centre-weights 0 and the default)")
+                        help="PNG of a frame whose two instruments the splitter answers in both views and the "
+                             "default pairs rightly: the first the tips alone pair wrongly (with --centre-weights 0), "
+                             "else the first")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
 
@@ -79,7 +80,7 @@ def main() -> None:
     errors: dict[tuple, list[float]] = {w: [] for w in ways}
     alone_errors: list[float] = []
     found = {"instances": [], "splitter": []}  # instruments found per view
-    shown = None  # the first frame the tips alone pair wrongly and the default pairs rightly (splitter)
+    shown: dict[str, tuple] = {}  # the first frame of each kind: (frame, views, pairs by the tips alone, by default)
     start = time.perf_counter()
     for f in range(args.frames):
         sample = sample_stereo_instruments(rng, rig, renderer=renderer)
@@ -123,9 +124,12 @@ def main() -> None:
                                          centre_weight=weight, max_error_px=limit)
                 lone_paired[way] += any(p.left_index is not None and p.right_index is not None
                                         and lid[p.left_index] == 2 for p in alone)
-            if (shown is None and source == "splitter" and 0.0 in rightly and CENTRE_WEIGHT in rightly
-                    and not rightly[0.0][0] and rightly[CENTRE_WEIGHT][0]):
-                shown = (f, views, rightly[0.0][1], rightly[CENTRE_WEIGHT][1])
+            answered = all(len(v[3]) == 2 and all(r.prediction.answered for r in v[3]) for v in views)
+            if source == "splitter" and answered and rightly.get(CENTRE_WEIGHT, (False,))[0]:
+                candidate = (f, views, rightly.get(0.0, (True, []))[1], rightly[CENTRE_WEIGHT][1])
+                shown.setdefault("paired rightly", candidate)
+                if not rightly.get(0.0, (True,))[0]:
+                    shown.setdefault("not by the tips alone", candidate)
         if (f + 1) % 25 == 0:
             print(f"{f + 1} frames, {time.perf_counter() - start:.0f} s", flush=True)
 
@@ -150,11 +154,12 @@ def main() -> None:
               f"{wrong_pairs[w]} | {unpaired[w]} | {cell} | {lone_paired[w] / n:.3f} |")
 
     if args.figure is not None:
-        if shown is None:
-            print("\nno frame for the figure: the tips alone never paired wrongly where the default paired rightly")
+        kind = next((k for k in ("not by the tips alone", "paired rightly") if k in shown), None)
+        if kind is None:
+            print("\nno frame for the figure: the splitter never answered two instruments in both views")
         else:
-            _plot_pairs(args.figure, *shown)
-            print(f"\nwrote {args.figure} (frame {shown[0]})")
+            _plot_pairs(args.figure, *shown[kind])
+            print(f"\nwrote {args.figure} (frame {shown[kind][0]}: {kind})")
 
 
 def _plot_pairs(path: Path, frame: int, views: list, by_tips: list, by_default: list) -> None:
@@ -172,7 +177,7 @@ def _plot_pairs(path: Path, frame: int, views: list, by_tips: list, by_default: 
                              draw_instances_overlay(right_labels, right_results)], axis=1)
     fig, ax = plt.subplots(figsize=(12, 4.4), dpi=110)
     ax.imshow(canvas)
-    for pairs, style, label in ((by_tips, "--", "tips alone"), (by_default, "-", "tips + part centres (default)")):
+    for pairs, style, label in ((by_default, "-", "tips + part centres (default)"), (by_tips, "--", "tips alone")):
         first = True
         for p in pairs:
             if p.left_index is None or p.right_index is None:
@@ -182,6 +187,9 @@ def _plot_pairs(path: Path, frame: int, views: list, by_tips: list, by_default: 
                 continue
             ax.plot([a[0], b[0] + width + 8], [a[1], b[1]], style, lw=1.6, color="white" if style == "-" else "yellow",
                     label=label if first else None)
+            if style == "-" and np.isfinite(p.tips.points).all():
+                ax.text(a[0] + 12, a[1] - 8, f"tips {p.tips.points[:, 2].mean():.0f} mm away", color="white",
+                        fontsize=8)
             first = False
     ax.set_axis_off()
     ax.set_title(f"simulated stereo frame {frame}: left and right views, the splitter's instruments paired across")

@@ -285,7 +285,50 @@ def test_cli_triangulate_two_instruments_by_name_and_by_the_splitter(tmp_path):
     # the splitter numbers the instruments its own way; the pairs are the named ones
     split_sorted = sorted(points["split"].tolist(), key=lambda p: p[0][2])
     np.testing.assert_allclose(split_sorted, sorted(points["named"].tolist(), key=lambda p: p[0][2]), atol=1e-3)
-    for extra, message in ((["--palette", names, "--split"], "--split and a --palette that names instruments"),
-                           (["--split", "--fill-hidden"], "name each instrument's parts with --palette instead")):
-        r = CliRunner().invoke(app, [*base, *extra])
-        assert r.exit_code == 2 and message in r.output, r.output
+    r = CliRunner().invoke(app, [*base, "--palette", names, "--split"])
+    assert r.exit_code == 2 and "--split and a --palette that names instruments" in r.output, r.output
+
+
+def test_cli_triangulate_split_follows_each_instrument_through_a_video(tmp_path):
+    """A stereo video of two rendered instruments drifting across the image, the first one gone from frames 2-3:
+    with --split the second keeps its id throughout (numbered by each frame's order it would become 1 there)."""
+    import csv
+
+    import cv2
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+    from tooltipnet.downstream.calibration import write_stereo_calibration
+    from tooltipnet.sim.stereo import sample_stereo_instruments
+
+    rig = endoscope_rig(camera=default_camera(320, 256, 400))
+    sample = sample_stereo_instruments(np.random.default_rng(3), rig)
+    for side, render in (("left", sample.left), ("right", sample.right)):
+        (tmp_path / side).mkdir()
+        for k in range(5):
+            # both views shift alike: the same depths, the instruments moving across
+            labels = np.roll(render.labels, (k, 2 * k), axis=(0, 1))
+            instances = np.roll(render.instances, (k, 2 * k), axis=(0, 1))
+            if k in (2, 3):
+                labels = np.where(instances == 1, 0, labels)
+            cv2.imwrite(str(tmp_path / side / f"frame_{k:04d}.png"), labels.astype(np.uint8))
+    write_stereo_calibration(tmp_path / "rig.ini", rig.calibration())
+    out = tmp_path / "tips3d.csv"
+    r = CliRunner().invoke(app, ["triangulate", str(tmp_path / "rig.ini"), "--left", str(tmp_path / "left"),
+                                 "--right", str(tmp_path / "right"), "--split", "--fill-hidden", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader(out.open()))
+    grasp = {}  # instrument id -> frame -> grasp point (mm)
+    for row in rows:
+        if row["z_mm"]:
+            point = np.array([float(row[c]) for c in ("x_mm", "y_mm", "z_mm")])
+            grasp.setdefault(row["instrument"], {}).setdefault(row["frame"], []).append(point)
+    assert len(grasp) == 2
+    seen_frames = {i: sorted(f) for i, f in grasp.items()}
+    assert sorted(map(len, seen_frames.values())) == [3, 5]  # one instrument is gone from two frames
+    true_centre = sample.tips_3d_mm.mean(axis=1)
+    for frames_of in grasp.values():
+        centres = np.array([np.mean(frames_of[f], axis=0) for f in sorted(frames_of)])
+        # each id stays on one instrument: its grasp point keeps to one true one's depth, frame after frame
+        nearest = np.argmin(np.abs(centres[:, None, 2] - true_centre[None, :, 2]), axis=1)
+        assert len(set(nearest)) == 1

@@ -83,11 +83,11 @@ def _mask_files(path: Path, what: str) -> list[Path]:
 
 def _instrument_tips(seen: list, side: int, instrument: int):
     """(F, 2, 2) one instrument's tips in one view (0 left, 1 right) from triangulate's per-frame ``seen`` lists of
-    (id, tips, part centres); NaN in the frames that view does not show it."""
+    (id, tips); NaN in the frames that view does not show it."""
     import numpy as np
 
     none = np.full((2, 2), np.nan)
-    return np.array([next((tips for k, tips, _ in views[side] if k == instrument), none) for views in seen],
+    return np.array([next((tips for k, tips in views[side] if k == instrument), none) for views in seen],
                     np.float64).reshape(-1, 2, 2)
 
 
@@ -115,9 +115,9 @@ def triangulate_cmd(
                                      "view first (as track --fill-hidden); flagged in the CSV's inferred column."),
     split: bool = typer.Option(False, "--split", help="Several instruments in each view, their parts not named by "
                                "--palette: split each mask into instruments (as track --split) and pair the left "
-                               "and right ones by how well their tips and part centres triangulate; the CSV's "
-                               "instrument column numbers each frame's pairs. A palette that names each "
-                               "instrument's parts pairs them by name instead, with no flag."),
+                               "and right ones by how well their tips and part centres triangulate, followed from "
+                               "frame to frame by their left masks (as track --split follows them). A palette that "
+                               "names each instrument's parts pairs them by name instead, with no flag."),
     device: str = device_option("ToolTipNet's network on --left/--right masks"),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
@@ -128,7 +128,7 @@ def triangulate_cmd(
 
     from tooltipnet.downstream.calibration import read_stereo_calibration
     from tooltipnet.downstream.stereo import (
-        TRIANGULATION_COLUMNS, inferred_3d, pair_instruments, part_centres, read_stereo_tips_csv, rectification,
+        TRIANGULATION_COLUMNS, inferred_3d, link_instrument_pairs, read_stereo_tips_csv, rectification,
         triangulate_tips, triangulation_rows,
     )
     from tooltipnet.errors import InputError
@@ -136,14 +136,15 @@ def triangulate_cmd(
     calib = read_stereo_calibration(calibration, transpose_rotation)
     if (tips is None) == (left is None and right is None):
         raise InputError("give either --tips CSV or both --left and --right masks")
-    # per frame and view: the instruments seen, as (id, tips (2, 2), part centres or None)
+    # per frame and view: the instruments seen, as (id, tips (2, 2)); with --split, each view's InstanceResults
     seen: list[tuple[list, list]] = []
+    split_views: list[list] = []
     named: tuple = ()
     if tips is not None:
         if split:
             raise InputError("--split splits masks into instruments: it goes with --left/--right, not --tips")
         frames, left_tips, right_tips = read_stereo_tips_csv(tips)
-        seen = [([(1, lt, None)], [(1, rt, None)]) for lt, rt in zip(left_tips, right_tips)]
+        seen = [([(1, lt)], [(1, rt)]) for lt, rt in zip(left_tips, right_tips)]
         if image_size is not None:
             try:
                 w, h = (int(v) for v in image_size.lower().split("x"))
@@ -162,9 +163,6 @@ def triangulate_cmd(
         if split and named:
             raise InputError(f"--split and a --palette that names instruments ({', '.join(named)}): give one way to "
                              "tell the instruments apart")
-        if split and fill_hidden:
-            raise InputError("--fill-hidden follows each instrument from frame to frame, which the splitter's "
-                             "instruments are not: name each instrument's parts with --palette instead of --split")
         left_files, right_files = _mask_files(left, "--left"), _mask_files(right, "--right")
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
@@ -179,41 +177,37 @@ def triangulate_cmd(
             if calib.image_size is not None and calib.image_size != size:
                 calib = calib.resized(size)
             frames.append(lf.stem)
-            if split or named:
-                seen.append(tuple([(r.instance_id, r.prediction.tips, part_centres(r.instance.labels))
+            if split:
+                split_views.append([detect_instances(labels, detector)[1] for labels in (lm, rm)])
+            elif named:
+                seen.append(tuple([(r.instance_id, r.prediction.tips)
                                    for r in detect_instances(labels, detector, instance_map=imap)[1]]
                                   for labels, imap in ((lm, lmap), (rm, rmap))))
             else:  # a detector of several instruments answers a list: the first instrument is triangulated
-                seen.append(([(1, as_predictions(detector(lm))[0].tips, None)],
-                             [(1, as_predictions(detector(rm))[0].tips, None)]))
+                seen.append(([(1, as_predictions(detector(lm))[0].tips)],
+                             [(1, as_predictions(detector(rm))[0].tips)]))
     rect = rectification(calib) if rectified else None
     rows, results, unpaired, filled = [], [], 0, 0
     if split:
-        for frame, (left_seen, right_seen) in zip(frames, seen):
-            pairs = pair_instruments(calib, [t for _, t, _ in left_seen], [t for _, t, _ in right_seen],
-                                     [c for _, _, c in left_seen], [c for _, _, c in right_seen],
-                                     rectified=rectified, rect=rect)
-            paired = [p for p in pairs if p.tips is not None]
-            unpaired += len(pairs) - len(paired)
-            for number, p in enumerate(paired, start=1):
-                rows += triangulation_rows([frame], [p.tips], instrument=number)
-                results.append(p.tips)
-    else:
-        ids = sorted({k for views in seen for view in views for k, _, _ in view})
-        for k in ids:
-            tips_of = [_instrument_tips(seen, side, k) for side in (0, 1)]
-            inferred = None
-            if fill_hidden:
-                from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
+        linked, unpaired = link_instrument_pairs(calib, [v[0] for v in split_views], [v[1] for v in split_views],
+                                                 rectified=rectified, rect=rect)
+        seen = [([(k, pair[0]) for k, pair in frame.items()], [(k, pair[1]) for k, pair in frame.items()])
+                for frame in linked]
+    ids = sorted({k for views in seen for view in views for k, _ in view})
+    for k in ids:
+        tips_of = [_instrument_tips(seen, side, k) for side in (0, 1)]
+        inferred = None
+        if fill_hidden:
+            from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
 
-                fills = [fill_hidden_tips(frame_numbers(frames), t) for t in tips_of]
-                tips_of = [f.tips for f in fills]
-            mine = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(*tips_of)]
-            if fill_hidden:
-                inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred)
-                filled += int(inferred.any(axis=1).sum())
-            rows += triangulation_rows(frames, mine, inferred, instrument=k)
-            results += mine
+            fills = [fill_hidden_tips(frame_numbers(frames), t) for t in tips_of]
+            tips_of = [f.tips for f in fills]
+        mine = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(*tips_of)]
+        if fill_hidden:
+            inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred)
+            filled += int(inferred.any(axis=1).sum())
+        rows += triangulation_rows(frames, mine, inferred, instrument=k)
+        results += mine
     _write_csv(out, TRIANGULATION_COLUMNS, rows)
     console = Console()
     pts = np.array([r.points for r in results]).reshape(-1, 3)

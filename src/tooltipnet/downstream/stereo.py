@@ -326,6 +326,36 @@ def pair_instruments(calib: StereoCalibration, left_tips: list[np.ndarray], righ
     return answer
 
 
+def link_instrument_pairs(calib: StereoCalibration, left: list[list], right: list[list], rectified: bool = False,
+                          rect: StereoRectification | None = None) -> tuple[list[dict[int, tuple]], int]:
+    """Several instruments through a stereo video, their parts not named: each frame's left and right instruments
+    (``left[f]``, ``right[f]``: :class:`tooltipnet.instances.InstanceResult` lists, as the splitter gives them) are
+    paired by :func:`pair_instruments`, and the pairs are followed from frame to frame by the left instruments'
+    masks (:class:`tooltipnet.downstream.tracking.InstrumentAssociation`, as ``track --split`` follows them).
+
+    Returns per frame ``{track id: (left tips (2, 2), right tips (2, 2))}``, and how many instruments were seen in
+    one view only."""
+    from tooltipnet.downstream.tracking import InstrumentAssociation
+
+    if len(left) != len(right):
+        raise InputError(f"{len(left)} left frames but {len(right)} right frames")
+    association = InstrumentAssociation()
+    linked, unpaired = [], 0
+    for k, (lr, rr) in enumerate(zip(left, right)):
+        left_tips, right_tips = [r.prediction.tips for r in lr], [r.prediction.tips for r in rr]
+        pairs = pair_instruments(calib, left_tips, right_tips, [part_centres(r.instance.labels) for r in lr],
+                                 [part_centres(r.instance.labels) for r in rr], rectified=rectified, rect=rect)
+        ids = association.assign(k, [r.instance.mask for r in lr], left_tips)
+        frame = {}
+        for p in pairs:
+            if p.left_index is None or p.right_index is None:
+                unpaired += 1
+            else:
+                frame[ids[p.left_index]] = (left_tips[p.left_index], right_tips[p.right_index])
+        linked.append(frame)
+    return linked, unpaired
+
+
 # --------------------------------------------------------------------------------------------- files
 
 #: Columns of a stereo tips CSV: one row per frame, empty cells where a view has no tip.

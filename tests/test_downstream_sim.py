@@ -120,6 +120,47 @@ def test_cli_simulate_stereo_then_triangulate_tips(tmp_path):
     np.testing.assert_allclose(got, true, atol=2e-3)  # 4-decimal pixels in tips.csv
 
 
+def test_cli_simulate_stereo_two_instruments_then_triangulate_by_their_palette(tmp_path):
+    import csv
+
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    runner = CliRunner()
+    st = tmp_path / "st"
+    r = runner.invoke(app, ["simulate-stereo", str(st), "--pairs", "2", "--size", "320x256", "--focal", "400",
+                            "--instruments", "2", "--seed", "4"])
+    assert r.exit_code == 0, r.output
+    assert "psm3" in (st / "palette.yaml").read_text()
+    r = runner.invoke(app, ["triangulate", str(st / "StereoCalibrationDVRK.ini"), "--left", str(st / "left"),
+                            "--right", str(st / "right"), "--palette", str(st / "palette.yaml"), "-o",
+                            str(tmp_path / "out.csv")])
+    assert r.exit_code == 0, r.output
+    assert "(2 instruments: psm1, psm3)" in r.output
+
+    def grasp_points(path):  # (instrument, frame) -> the mean of its two tips, mm
+        points = {}
+        for row in csv.DictReader(path.open()):
+            points.setdefault((row["instrument"], row["frame"]), []).append(
+                [float(row[c]) for c in ("x_mm", "y_mm", "z_mm")])
+        return {key: np.mean(value, axis=0) for key, value in points.items()}
+
+    got, true = grasp_points(tmp_path / "out.csv"), grasp_points(st / "tips_3d.csv")
+    assert sorted(got) == sorted(true) == [(i, f) for i in ("1", "2") for f in ("000000", "000001")]
+    # the bundled model's tips, triangulated: most grasp points near the truth (a tip the model misplaces in one
+    # view throws its 3D point off), and every one nearer its own instrument's than the other's
+    errors = [np.linalg.norm(got[key] - true[key]) / true[key][2] for key in true]
+    assert np.median(errors) < 0.1, errors
+    for (instrument, frame), point in got.items():
+        other = ("2" if instrument == "1" else "1", frame)
+        assert np.linalg.norm(point - true[instrument, frame]) < np.linalg.norm(point - true[other])
+    for extra, message in ((["--instruments", "3"], "stereo pairs hold 1 or 2 instruments"),
+                           (["--instruments", "2", "--touches", "2"], "--touches moves one instrument")):
+        r = runner.invoke(app, ["simulate-stereo", str(tmp_path / "bad"), *extra])
+        assert r.exit_code == 2 and message in r.output, r.output
+
+
 def test_cli_simulate_sequence_bad_size():
     from typer.testing import CliRunner
 

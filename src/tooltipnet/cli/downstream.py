@@ -206,8 +206,11 @@ def triangulate_cmd(
         if fill_hidden:
             inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred)
             filled += int(inferred.any(axis=1).sum())
-        rows += triangulation_rows(frames, mine, inferred, instrument=k)
-        results += mine
+        # the frames where either view shows this instrument: another instrument's frames are none of its business
+        shown = [f for f, views in enumerate(seen) if any(i == k for view in views for i, _ in view)]
+        rows += triangulation_rows([frames[f] for f in shown], [mine[f] for f in shown],
+                                   inferred[shown] if inferred is not None else None, instrument=k)
+        results += [mine[f] for f in shown]
     _write_csv(out, TRIANGULATION_COLUMNS, rows)
     console = Console()
     pts = np.array([r.points for r in results]).reshape(-1, 3)
@@ -487,6 +490,9 @@ def simulate_stereo_cmd(
                                 "(30 fps) that stops and holds this many times, as a tip pressed on tissue does: "
                                 "triangulate, then tooltipnet touches, then register. The holds' frames go to "
                                 "sequence.json."),
+    instruments: int = typer.Option(1, "--instruments", help="1, or 2: two instruments in each pair, written as "
+                                    "SAM 2 object ids (three per instrument) with palette.yaml naming them psm1 and "
+                                    "psm3, for triangulate --palette OUT/palette.yaml (or --split)."),
 ) -> None:
     """Render stereo pairs of the instrument with a known calibration and known 3D tips, to try
     `tooltipnet triangulate` on (and, with --touches, `tooltipnet touches`)."""
@@ -502,6 +508,10 @@ def simulate_stereo_cmd(
 
     if pairs < 1:
         raise InputError(f"--pairs {pairs}: need at least one pair")
+    if instruments not in (1, 2):
+        raise InputError(f"--instruments {instruments}: stereo pairs hold 1 or 2 instruments")
+    if instruments == 2 and touches:
+        raise InputError("--touches moves one instrument: give --instruments 1")
     w, h = _size(size, "--size")
     rig = endoscope_rig(baseline_mm / 1000.0, toe_in_deg, default_camera(w, h, focal))
     rng = np.random.default_rng(seed)
@@ -511,6 +521,8 @@ def simulate_stereo_cmd(
         from tooltipnet.sim.stereo import render_stereo
 
         plan = plan_sequence(rng, SequenceConfig(n_frames=pairs, touches=touches), rig.left)
+    if instruments == 2:
+        return _simulate_stereo_instruments(out, pairs, rig, rng)
     tips2d, tips3d = [], []
     for k in tqdm(range(pairs), desc="render", unit="pair"):
         if plan is None:
@@ -540,6 +552,44 @@ def simulate_stereo_cmd(
                                                             indent=1) + "\n")
     typer.echo(f"wrote {pairs} pairs to {out} (left/, right/, StereoCalibrationDVRK.ini, tips.csv, tips_3d.csv"
                + (", sequence.json)" if plan is not None else ")"))
+
+
+#: simulate-stereo --instruments 2: each instrument's parts as SAM 2 object ids, as a user prompting per part gets
+STEREO_PAIR_PALETTE = {"psm1": {"gripper": 1, "wrist": 2, "shaft": 3}, "psm3": {"gripper": 4, "wrist": 5, "shaft": 6}}
+
+
+def _simulate_stereo_instruments(out: Path, pairs: int, rig, rng) -> None:
+    """simulate-stereo --instruments 2: object-id masks, palette.yaml and tips_3d.csv with an instrument column."""
+    import numpy as np
+    import yaml
+    from tqdm import tqdm
+
+    from tooltipnet.downstream.calibration import write_stereo_calibration
+    from tooltipnet.io.atomic import write_bytes_atomic, write_text_atomic
+    from tooltipnet.io.masks import encode_png
+    from tooltipnet.labels import Part
+    from tooltipnet.sim.stereo import sample_stereo_instruments
+
+    tips3d = []
+    for k in tqdm(range(pairs), desc="render", unit="pair"):
+        sample = sample_stereo_instruments(rng, rig)
+        for side, render in (("left", sample.left), ("right", sample.right)):
+            ids = np.zeros(render.labels.shape, np.uint8)
+            for number, parts in enumerate(STEREO_PAIR_PALETTE.values(), start=1):
+                for name, value in parts.items():
+                    ids[(render.instances == number) & (render.labels == Part[name.upper()])] = value
+            (out / side).mkdir(parents=True, exist_ok=True)
+            write_bytes_atomic(out / side / f"{k:06d}.png", encode_png(ids))
+        for number in range(2):
+            for t in range(2):
+                tips3d.append({"instrument": number + 1, "frame": f"{k:06d}", "tip": t + 1,
+                               **{c: f"{v:.4f}" for c, v in zip(("x_mm", "y_mm", "z_mm"),
+                                                                 sample.tips_3d_mm[number, t])}})
+    write_stereo_calibration(out / "StereoCalibrationDVRK.ini", rig.calibration())
+    write_text_atomic(out / "palette.yaml", yaml.safe_dump(STEREO_PAIR_PALETTE, sort_keys=False))
+    _write_csv(out / "tips_3d.csv", ("instrument", "frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
+    typer.echo(f"wrote {pairs} pairs of two instruments to {out} (left/, right/: SAM 2 object ids named in "
+               f"palette.yaml; StereoCalibrationDVRK.ini, tips_3d.csv)")
 
 
 def motion_cmd(

@@ -251,7 +251,8 @@ PAIRING_PARTS = ("gripper", "wrist")
 #: How much a part centre counts in the pairing cost beside a tip. The centres pair instruments whose tips are
 #: missing or lie on shared epipolar lines. On 150 simulated pairs (seed 0) with the splitter's instruments, weight
 #: 0 (the tips alone) paired 0.850 of them rightly, 0.1 and 0.3 0.903, 1 0.907; on 300 (seed 1) weights 0, 0.3
-#: and 1 paired 0.827, 0.895 and 0.895, and with instance maps 0.960, 0.968 and 0.972 (all at 10 px).
+#: and 1 paired 0.827, 0.895 and 0.895, and with instance maps 0.960, 0.968 and 0.972 (all at 10 px). At 20 px on
+#: 300 pairs of seed 0, weight 1 paired 0.998 (instance maps) and 0.897 (splitter), 0.3 0.995 and 0.892.
 CENTRE_WEIGHT = 1.0
 
 

@@ -81,14 +81,14 @@ def _mask_files(path: Path, what: str) -> list[Path]:
     raise InputError(f"{what} {path}: no such mask file or folder")
 
 
-def _instrument_tips(seen: list, side: int, instrument: int):
-    """(F, 2, 2) one instrument's tips in one view (0 left, 1 right) from triangulate's per-frame ``seen`` lists of
-    (id, tips); NaN in the frames that view does not show it."""
+def _by_instrument(left_seen: list, right_seen: list) -> dict:
+    """One frame's ``(id, tips)`` lists of each view -> ``{id: (left tips, right tips)}``, NaN for a view that does
+    not show the instrument (:func:`tooltipnet.downstream.stereo.triangulate_instruments` takes them)."""
     import numpy as np
 
     none = np.full((2, 2), np.nan)
-    return np.array([next((tips for k, tips in views[side] if k == instrument), none) for views in seen],
-                    np.float64).reshape(-1, 2, 2)
+    left, right = dict(left_seen), dict(right_seen)
+    return {k: (left.get(k, none), right.get(k, none)) for k in sorted(set(left) | set(right))}
 
 
 def triangulate_cmd(
@@ -128,8 +128,8 @@ def triangulate_cmd(
 
     from tooltipnet.downstream.calibration import read_stereo_calibration
     from tooltipnet.downstream.stereo import (
-        TRIANGULATION_COLUMNS, inferred_3d, link_instrument_pairs, read_stereo_tips_csv, rectification,
-        triangulate_tips, triangulation_rows,
+        TRIANGULATION_COLUMNS, link_instrument_pairs, read_stereo_tips_csv, rectification, triangulate_instruments,
+        triangulation_rows,
     )
     from tooltipnet.errors import InputError
 
@@ -187,30 +187,21 @@ def triangulate_cmd(
                 seen.append(([(1, as_predictions(detector(lm))[0].tips)],
                              [(1, as_predictions(detector(rm))[0].tips)]))
     rect = rectification(calib) if rectified else None
-    rows, results, unpaired, filled = [], [], 0, 0
-    if split:
-        linked, unpaired = link_instrument_pairs(calib, [v[0] for v in split_views], [v[1] for v in split_views],
-                                                 rectified=rectified, rect=rect)
-        seen = [([(k, pair[0]) for k, pair in frame.items()], [(k, pair[1]) for k, pair in frame.items()])
-                for frame in linked]
-    ids = sorted({k for views in seen for view in views for k, _ in view})
-    for k in ids:
-        tips_of = [_instrument_tips(seen, side, k) for side in (0, 1)]
-        inferred = None
-        if fill_hidden:
-            from tooltipnet.downstream.hidden_tips import fill_hidden_tips, frame_numbers
+    from tooltipnet.downstream.hidden_tips import frame_numbers
 
-            fills = [fill_hidden_tips(frame_numbers(frames), t) for t in tips_of]
-            tips_of = [f.tips for f in fills]
-        mine = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(*tips_of)]
-        if fill_hidden:
-            inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred)
-            filled += int(inferred.any(axis=1).sum())
-        # the frames where either view shows this instrument: another instrument's frames are none of its business
-        shown = [f for f, views in enumerate(seen) if any(i == k for view in views for i, _ in view)]
-        rows += triangulation_rows([frames[f] for f in shown], [mine[f] for f in shown],
-                                   inferred[shown] if inferred is not None else None, instrument=k)
-        results += [mine[f] for f in shown]
+    unpaired = 0
+    if split:
+        views, unpaired = link_instrument_pairs(calib, [v[0] for v in split_views], [v[1] for v in split_views],
+                                                rectified=rectified, rect=rect)
+    else:
+        views = [_by_instrument(left_seen, right_seen) for left_seen, right_seen in seen]
+    tracks = triangulate_instruments(calib, frame_numbers(frames), views, fill_hidden, rectified, rect)
+    rows, results = [], []
+    for k, track in tracks.items():  # an instrument's rows for the frames that show it
+        rows += triangulation_rows([frames[f] for f in track.frames], track.tips,
+                                   track.inferred if fill_hidden else None, instrument=k)
+        results += track.tips
+    filled = sum(int(track.inferred.any(axis=1).sum()) for track in tracks.values())
     _write_csv(out, TRIANGULATION_COLUMNS, rows)
     console = Console()
     pts = np.array([r.points for r in results]).reshape(-1, 3)

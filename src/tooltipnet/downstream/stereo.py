@@ -357,6 +357,43 @@ def link_instrument_pairs(calib: StereoCalibration, left: list[list], right: lis
     return linked, unpaired
 
 
+@dataclass
+class InstrumentTrack3D:
+    """One instrument through a stereo video: ``frames`` the indices of the frames that show it in either view,
+    ``tips`` their triangulations, ``inferred`` (len(frames), 2) the 3D tips resting on a 2D tip put back by
+    ``fill_hidden`` (:func:`inferred_3d`; all False without it)."""
+
+    frames: list[int]
+    tips: list[TipsTriangulation]
+    inferred: np.ndarray
+
+
+def triangulate_instruments(calib: StereoCalibration, frame_numbers: np.ndarray, views: list[dict[int, tuple]],
+                            fill_hidden: bool = False, rectified: bool = False,
+                            rect: StereoRectification | None = None) -> dict[int, InstrumentTrack3D]:
+    """Each instrument's tips in 3D through a video: ``views`` per frame ``{instrument id: (left tips (2, 2), right
+    tips (2, 2))}`` (NaN for a view that does not show it), as :func:`link_instrument_pairs` gives them or a
+    palette's names do; ``frame_numbers`` (F,) increasing. ``fill_hidden``: each view's hidden jaws put back first
+    (:func:`tooltipnet.downstream.hidden_tips.fill_hidden_tips`), per instrument."""
+    from tooltipnet.downstream.hidden_tips import fill_hidden_tips
+
+    if len(frame_numbers) != len(views):
+        raise InputError(f"{len(frame_numbers)} frame numbers for {len(views)} frames")
+    none = np.full((2, 2), np.nan)
+    tracks = {}
+    for k in sorted({k for frame in views for k in frame}):
+        tips_of = [np.array([frame.get(k, (none, none))[side] for frame in views], np.float64).reshape(-1, 2, 2)
+                   for side in (0, 1)]
+        fills = [fill_hidden_tips(frame_numbers, t) for t in tips_of] if fill_hidden else None
+        if fills:
+            tips_of = [f.tips for f in fills]
+        mine = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(*tips_of)]
+        inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred) if fills else np.zeros((len(mine), 2), bool)
+        shown = [f for f, frame in enumerate(views) if k in frame]
+        tracks[k] = InstrumentTrack3D(shown, [mine[f] for f in shown], inferred[shown])
+    return tracks
+
+
 # --------------------------------------------------------------------------------------------- files
 
 #: Columns of a stereo tips CSV: one row per frame, empty cells where a view has no tip.

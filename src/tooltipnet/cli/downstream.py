@@ -127,6 +127,7 @@ def triangulate_cmd(
     from tqdm import tqdm
 
     from tooltipnet.downstream.calibration import read_stereo_calibration
+    from tooltipnet.downstream.hidden_tips import frame_numbers
     from tooltipnet.downstream.stereo import (
         TRIANGULATION_COLUMNS, link_instrument_pairs, read_stereo_tips_csv, rectification, triangulate_instruments,
         triangulation_rows,
@@ -187,8 +188,6 @@ def triangulate_cmd(
                 seen.append(([(1, as_predictions(detector(lm))[0].tips)],
                              [(1, as_predictions(detector(rm))[0].tips)]))
     rect = rectification(calib) if rectified else None
-    from tooltipnet.downstream.hidden_tips import frame_numbers
-
     unpaired = 0
     if split:
         views, unpaired = link_instrument_pairs(calib, [v[0] for v in split_views], [v[1] for v in split_views],

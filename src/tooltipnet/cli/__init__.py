@@ -46,8 +46,8 @@ def palette_option(what: str = "the masks"):
     return typer.Option(None, "--palette", help=f"Which value or colour of {what} is which part: 'gripper=1;"
                         "wrist=2;shaft=3' (SAM 2 object ids in prompt order), 'shaft=R,G,B;wrist=R,G,B;"
                         "gripper=R,G,B', or a YAML file. Several instruments, each part its own id: "
-                        "'psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=4;...' (instruments, track and "
-                        "convert-masks then tell them apart by these ids).")
+                        "'psm1.gripper=1;psm1.wrist=2;psm1.shaft=3;psm3.gripper=4;...' (instruments, track, "
+                        "triangulate and convert-masks then tell them apart by these ids).")
 
 
 class _Group(TyperGroup):

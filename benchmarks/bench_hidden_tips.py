@@ -168,7 +168,7 @@ def main() -> None:
           "fill | filled tips within 10 px | their mean confidence |")
     print("|---|---:|---:|---:|---:|---:|")
     dist = np.array(by_distance, float).reshape(-1, 6)
-    confidence = fill_confidence(dist[:, 0], dist[:, 1])
+    confidence = fill_confidence(dist[:, 1])
     tip_hit = np.nan_to_num(dist[:, 4], nan=np.inf) < DEFAULT_THRESHOLD_PX
     for lo, hi in DISTANCE_BINS:
         sel = (dist[:, 0] >= lo) & (dist[:, 0] < hi)

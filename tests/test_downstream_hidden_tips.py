@@ -137,9 +137,9 @@ def test_the_fill_measures_how_far_the_visible_jaw_moved_and_stops_at_the_limit(
 
 def test_a_filled_tip_is_trusted_less_the_farther_its_jaw_moved_from_the_anchor():
     path = np.linspace(0.0, 400.0, 401)
-    conf = fill_confidence(np.ones_like(path), path)
+    conf = fill_confidence(path)
     assert ((conf > 0) & (conf < 1)).all() and (np.diff(conf) <= 0).all() and conf[0] - conf[-1] > 0.3
-    assert np.isnan(fill_confidence(np.array([np.nan]), np.array([np.nan]))).all()
+    assert np.isnan(fill_confidence(np.array([np.nan]))).all()
 
 
 def test_tracking_flags_the_filled_tips_and_gives_them_the_fills_confidence():

@@ -90,13 +90,11 @@ class HiddenTipFill:
         return int(self.inferred.any(axis=1).sum())
 
 
-def fill_confidence(anchor_distance: np.ndarray, anchor_path: np.ndarray) -> np.ndarray:
+def fill_confidence(anchor_path: np.ndarray) -> np.ndarray:
     """(F,) the chance that each filled tip lies within 10 px of the true one (:data:`FILL_CONFIDENCE_LOGISTIC`),
-    from :class:`HiddenTipFill`'s ``anchor_distance`` (frames) and ``anchor_path`` (px); NaN where either is NaN."""
-    distance, path = np.asarray(anchor_distance, float), np.asarray(anchor_path, float)
+    from :class:`HiddenTipFill`'s ``anchor_path`` (px); NaN where it is NaN (nothing filled)."""
     a, b = FILL_CONFIDENCE_LOGISTIC
-    with np.errstate(invalid="ignore"):
-        return np.where(np.isfinite(distance) & np.isfinite(path), logistic(a * path + b), np.nan)
+    return logistic(a * np.asarray(anchor_path, float) + b)
 
 
 def collapsed(tips: np.ndarray, collapse_px: float = COLLAPSE_PX) -> np.ndarray:
@@ -193,7 +191,7 @@ def fill_hidden_tips(frames: Sequence[int], tips: np.ndarray, collapse_px: float
             inferred[k, 1] = True
             anchor_distance[k] = gap
             anchor_path[k] = moved_from_anchor
-    return HiddenTipFill(out, inferred, anchor_distance, anchor_path, fill_confidence(anchor_distance, anchor_path))
+    return HiddenTipFill(out, inferred, anchor_distance, anchor_path, fill_confidence(anchor_path))
 
 
 def _blend(openings: list[np.ndarray], share: dict) -> "Callable[[int], np.ndarray]":

@@ -81,6 +81,11 @@ class StereoSample:
     placed: PlacedInstrument
 
 
+#: Where the stereo samplers pose instruments by default: tips 4-12 cm from the endoscope, away from the border, so
+#: that both views see them.
+STEREO_SCENE = SceneConfig(tip_distance=(0.04, 0.12), border_rate=0.0, inner_margin=0.15)
+
+
 def render_stereo(rig: StereoRig, placed: PlacedInstrument | list[PlacedInstrument], renderer: Renderer | None = None
                   ) -> tuple[RenderResult, RenderResult]:
     """Render a placement, or several (poses in the left camera frame), in both views."""
@@ -99,7 +104,7 @@ def sample_stereo(rng: np.random.Generator, rig: StereoRig, config: SceneConfig 
     """Draw a pose in front of the left camera whose tips both views see, and render the pair."""
     from tooltipnet.labels import Part
 
-    config = config or SceneConfig(tip_distance=(0.04, 0.12), border_rate=0.0, inner_margin=0.15)
+    config = config or STEREO_SCENE
     instrument = instrument or builtin_lnd()
     for _ in range(max_tries):
         placed = sample_placement(rng, rig.left, config, instrument)
@@ -133,7 +138,7 @@ def sample_stereo_instruments(rng: np.random.Generator, rig: StereoRig, count: i
     from tooltipnet.labels import Part
     from tooltipnet.sim.multi import instruments_clear
 
-    config = config or SceneConfig(tip_distance=(0.04, 0.12), border_rate=0.0, inner_margin=0.15)
+    config = config or STEREO_SCENE
     instrument = instrument or builtin_lnd()
     for _ in range(max_tries):
         placed = [sample_placement(rng, rig.left, config, instrument, instance_id=k + 1) for k in range(count)]

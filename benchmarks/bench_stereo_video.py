@@ -28,7 +28,7 @@ import warnings
 
 import numpy as np
 
-from tooltipnet.downstream.stereo import link_instrument_pairs, triangulate_instruments
+from tooltipnet.downstream.stereo import link_instrument_pairs, triangulate_instruments, views_by_id
 from tooltipnet.instances import detect_instances
 from tooltipnet.models.detector import TipDetector
 from tooltipnet.sim.multi import instruments_clear
@@ -85,10 +85,8 @@ def main() -> None:
                                         for r, m in zip((left, right), maps)])
         for source, fill in ways:
             if source == "named":
-                views = [{r.instance_id: (r.prediction.tips, next((q.prediction.tips for q in rr
-                                                                    if q.instance_id == r.instance_id),
-                                                                   np.full((2, 2), np.nan)))
-                          for r in lr} for lr, rr in results[source]]
+                views = [views_by_id(*([(r.instance_id, r.prediction.tips) for r in view] for view in (lr, rr)))
+                         for lr, rr in results[source]]
             else:
                 views, _ = link_instrument_pairs(calib, [v[0] for v in results[source]],
                                                  [v[1] for v in results[source]])

@@ -81,16 +81,6 @@ def _mask_files(path: Path, what: str) -> list[Path]:
     raise InputError(f"{what} {path}: no such mask file or folder")
 
 
-def _by_instrument(left_seen: list, right_seen: list) -> dict:
-    """One frame's ``(id, tips)`` lists of each view -> ``{id: (left tips, right tips)}``, NaN for a view that does
-    not show the instrument (:func:`tooltipnet.downstream.stereo.triangulate_instruments` takes them)."""
-    import numpy as np
-
-    none = np.full((2, 2), np.nan)
-    left, right = dict(left_seen), dict(right_seen)
-    return {k: (left.get(k, none), right.get(k, none)) for k in sorted(set(left) | set(right))}
-
-
 def triangulate_cmd(
     calibration: Path = typer.Argument(..., help="StereoCalibrationDVRK.ini (SurgPose) or OpenCV .yaml/.xml/.json."),
     tips: Optional[Path] = typer.Option(None, help="CSV of 2D tips: frame, left_tip1_x .. right_tip2_y."),
@@ -130,7 +120,7 @@ def triangulate_cmd(
     from tooltipnet.downstream.hidden_tips import frame_numbers
     from tooltipnet.downstream.stereo import (
         TRIANGULATION_COLUMNS, link_instrument_pairs, read_stereo_tips_csv, rectification, triangulate_instruments,
-        triangulation_rows,
+        triangulation_rows, views_by_id,
     )
     from tooltipnet.errors import InputError
 
@@ -193,7 +183,7 @@ def triangulate_cmd(
         views, unpaired = link_instrument_pairs(calib, [v[0] for v in split_views], [v[1] for v in split_views],
                                                 rectified=rectified, rect=rect)
     else:
-        views = [_by_instrument(left_seen, right_seen) for left_seen, right_seen in seen]
+        views = [views_by_id(left_seen, right_seen) for left_seen, right_seen in seen]
     tracks = triangulate_instruments(calib, frame_numbers(frames), views, fill_hidden, rectified, rect)
     rows, results = [], []
     for k, track in tracks.items():  # an instrument's rows for the frames that show it

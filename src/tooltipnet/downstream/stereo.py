@@ -387,11 +387,21 @@ def triangulate_instruments(calib: StereoCalibration, frame_numbers: np.ndarray,
         fills = [fill_hidden_tips(frame_numbers, t) for t in tips_of] if fill_hidden else None
         if fills:
             tips_of = [f.tips for f in fills]
-        mine = [triangulate_tips(calib, lt, rt, rectified=rectified, rect=rect) for lt, rt in zip(*tips_of)]
-        inferred = inferred_3d(mine, fills[0].inferred, fills[1].inferred) if fills else np.zeros((len(mine), 2), bool)
+        # The fill needs the whole sequence; the triangulation only the frames that show the instrument.
         shown = [f for f, frame in enumerate(views) if k in frame]
-        tracks[k] = InstrumentTrack3D(shown, [mine[f] for f in shown], inferred[shown])
+        mine = [triangulate_tips(calib, tips_of[0][f], tips_of[1][f], rectified=rectified, rect=rect) for f in shown]
+        inferred = (inferred_3d(mine, fills[0].inferred[shown], fills[1].inferred[shown]) if fills
+                    else np.zeros((len(mine), 2), bool))
+        tracks[k] = InstrumentTrack3D(shown, mine, inferred)
     return tracks
+
+
+def views_by_id(left: list[tuple[int, np.ndarray]], right: list[tuple[int, np.ndarray]]) -> dict[int, tuple]:
+    """One frame's instruments as each view names them, ``(id, tips (2, 2))`` lists, -> ``{id: (left tips, right
+    tips)}`` for :func:`triangulate_instruments`, NaN for a view that does not show the instrument."""
+    none = np.full((2, 2), np.nan)
+    left_of, right_of = dict(left), dict(right)
+    return {k: (left_of.get(k, none), right_of.get(k, none)) for k in sorted(set(left_of) | set(right_of))}
 
 
 # --------------------------------------------------------------------------------------------- files

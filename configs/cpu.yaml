@@ -11,7 +11,7 @@ model:
   frame_size: [256, 256]
   gripper_margin: 1.4
   lone_gripper_axis: border  # no wrist or shaft in view: turn away from the border (sim test 0.891 -> 0.904)
-  shaft_floor: 0.0  # 0.5: radius >= half the shaft's width; +37/-23 frames in a fine-tune, not bundled (bench-model.md)
+  shaft_floor: 0.0  # 0.5: radius >= half the shaft's width; +37/-23 frames in a fine-tune, a tie in a full reproduction (bench-model.md, sessions 25, 28)
   coarse_downsample: 2
   neck_channels: 64
   head_channels: 64

@@ -75,6 +75,7 @@ def main() -> None:
                 break
         renders = [render_stereo(rig, [first.placed(k), second.placed(k, 2)], renderer) for k in range(args.frames)]
         true = np.array([left.tips_3d for left, _ in renders]) * 1000.0  # (F, 2 instruments, 2, 3) mm
+        true_grasp = true.mean(axis=2)  # (F, 2, 3)
         seen = np.array([left.tips_inside.all(axis=1) & right.tips_inside.all(axis=1) for left, right in renders])
         numbers = np.arange(args.frames)
         results = {"named": [], "splitter": []}
@@ -92,7 +93,6 @@ def main() -> None:
                                                  [v[1] for v in results[source]])
             tracks = triangulate_instruments(calib, numbers, views, fill_hidden=fill)
             points = {k: grasp_points(t, args.frames) for k, t in tracks.items()}
-            true_grasp = true.mean(axis=2)  # (F, 2, 3)
             dist = {k: np.nan_to_num(np.linalg.norm(p[:, None] - true_grasp, axis=2), nan=np.inf)
                     for k, p in points.items()}  # track -> (F, 2) mm to each true instrument
             # each track belongs to the instrument it lies nearer in more frames
@@ -107,7 +107,7 @@ def main() -> None:
                     continue
                 best = max(mine, key=lambda k: votes[k][i])  # its following track
                 d = dist[best][frames, i]
-                followed[source, fill].append(float(np.mean(np.nan_to_num(d, nan=np.inf) < WITHIN_MM)))
+                followed[source, fill].append(float(np.mean(d < WITHIN_MM)))  # d: inf where no answer
                 errors[source, fill] += list(d[np.isfinite(d)])
         print(f"sequence {s}: {time.perf_counter() - start:.0f} s", flush=True)
 

@@ -100,6 +100,48 @@ def test_precision_auto_follows_the_cpu_and_a_slow_bf16_is_named(monkeypatch, ca
         assert training_precision("32", "cpu") == "32"
 
 
+def _spinner(seconds: float) -> subprocess.Popen:
+    """A child process that keeps one core busy for ``seconds``."""
+    return subprocess.Popen([sys.executable, "-c", f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"])
+
+
+@pytest.mark.skipif(not Path("/proc/stat").is_file(), reason="reads Linux's /proc")
+def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog):
+    """A child that spins one core is its parent tree's own work and another tree's 'others'; the training
+    callback names the cores that others take, and a machine with room for both says nothing."""
+    import types
+
+    from tooltipnet import hardware
+    from tooltipnet.training.run import _contention_callback
+
+    bystander = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        mine, theirs = hardware.CpuShare(), hardware.CpuShare(root=bystander.pid)
+        callback = _contention_callback()(threads=2, every_s=0.5)
+        trainer = types.SimpleNamespace(is_global_zero=True, global_step=7)
+        callback.on_train_start(trainer, types.SimpleNamespace(device=torch.device("cpu")))
+        callback.share = hardware.CpuShare(root=bystander.pid)  # as if the spinner ran beside the run
+        spinner = _spinner(1.5)
+        spinner.wait()
+        own, others = mine.sample()
+        own_theirs, others_theirs = theirs.sample()
+        with caplog.at_level("WARNING", logger="tooltipnet.train"):
+            callback.on_train_batch_end(trainer, None, None, None, 0)
+    finally:
+        bystander.kill()
+        bystander.wait()
+    assert own >= 0.6, own  # the spinner, reaped by this process, is this tree's
+    assert others_theirs >= 0.6 and own_theirs < 0.2, (own_theirs, others_theirs)
+    cores = os.cpu_count()
+    warned = [r.getMessage() for r in caplog.records if "other processes are using" in r.getMessage()]
+    assert len(warned) == (1 if 2 + others_theirs > cores + 0.5 else 0), (warned, others_theirs, cores)
+    message = hardware.contention_warning("training", 2, 1.0, cores=2)
+    assert message.startswith("training: other processes are using 1.0 of this machine's 2 cores")
+    assert "\n" not in message
+    assert hardware.contention_warning("training", 2, 0.3, cores=2) is None  # a little noise beside the run
+    assert hardware.contention_warning("training", 2, 1.0, cores=16) is None  # room for both
+
+
 def _cli(*args, **kw):
     return subprocess.Popen([sys.executable, "-c", "from tooltipnet.cli import main; main()", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, **kw)

@@ -4,12 +4,17 @@ bfloat16 autocast pays only where the CPU has bf16 units (Intel AMX or AVX-512 B
 it, and a training step of the CPU preset took 15x as long as in float32 (AMD EPYC, AVX2: 749 against 51 ms a mask
 at batch 32, 2026-12-18), while on the Xeon with AMX that the preset was tuned on it was 3-4x faster than float32
 (docs/benchmarks.md, "A CPU without bf16 units"). ``train.precision: auto`` and the warnings of
-``--precision bf16`` read this module, and inference checks here the device it is asked to run on.
+``--precision bf16`` read this module, and inference checks here the device it is asked to run on. A training run
+also watches here for other processes on its cores (:class:`CpuShare`), which can slow it far more than their
+share of the cores.
 """
 
 from __future__ import annotations
 
+import os
+import time
 from functools import lru_cache
+from pathlib import Path
 
 #: ``train.precision`` values besides Lightning's own: ``auto`` picks by :func:`auto_precision`.
 AUTO_PRECISION = "auto"
@@ -81,3 +86,85 @@ def check_device(device, name: str = "device"):
     if chosen.type == "cpu":
         chosen = torch.device("cpu")  # "cpu:0" and "cpu" are one device
     return chosen
+
+
+#: Other processes' CPU use, in cores, above which training beside them is warned about. Two torch processes of
+#: two threads each on two cores nearly stopped a training run (60 steps in 12 minutes against about 60 a minute
+#: alone, docs/bench-model.md "Session 28"): OpenMP threads that wait at a barrier for a thread the kernel has
+#: preempted make the slowdown far worse than the share of cores lost.
+CONTENTION_MARGIN_CORES = 0.5
+
+
+def _own_tree_pids(root: int) -> set[int]:
+    """``root`` and every process descended from it (a training run's data-loader workers are its children)."""
+    parents: dict[int, int] = {}
+    for entry in os.scandir("/proc"):
+        if entry.name.isdigit():
+            try:
+                stat = Path(entry.path, "stat").read_text()
+            except OSError:  # gone between the listing and the read
+                continue
+            parents[int(entry.name)] = int(stat[stat.rindex(")") + 2:].split()[1])
+    tree, grew = {root}, True
+    while grew:
+        grew = False
+        for pid, parent in parents.items():
+            if parent in tree and pid not in tree:
+                tree.add(pid)
+                grew = True
+    return tree
+
+
+def _process_cpu_seconds(pid: int, tick: float) -> float:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0.0
+    fields = stat[stat.rindex(")") + 2:].split()
+    return sum(int(v) for v in fields[11:15]) * tick  # utime, stime, and those of the children it has reaped
+
+
+class CpuShare:
+    """CPU time, in cores, used by a process tree and by everything else on the machine between two calls of
+    :meth:`sample`. Read from Linux's ``/proc`` (``available`` is False elsewhere, and ``sample`` returns None).
+
+    ``root`` names the tree (this process by default). A child that ended between two samples stays the tree's
+    once its parent has reaped it (the kernel adds its time to the parent's); until then it counts as the
+    others'. A data-loader worker lives as long as its run, so this stays small against the seconds a check
+    spans."""
+
+    def __init__(self, root: int | None = None):
+        self.root = os.getpid() if root is None else root
+        self.available = Path("/proc/stat").is_file()
+        self._tick = 1.0 / os.sysconf("SC_CLK_TCK") if self.available else 0.0
+        self._last = self._read() if self.available else None
+
+    def _read(self) -> tuple[float, float, float]:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+        jiffies = [int(v) for v in fields[:8]]  # user nice system idle iowait irq softirq steal
+        busy = (sum(jiffies) - jiffies[3] - jiffies[4]) * self._tick
+        own = sum(_process_cpu_seconds(pid, self._tick) for pid in _own_tree_pids(self.root))
+        return time.monotonic(), busy, own
+
+    def sample(self) -> tuple[float, float] | None:
+        """``(own_cores, other_cores)`` on average since the last call (or since construction)."""
+        if not self.available:
+            return None
+        now = self._read()
+        (t0, busy0, own0), (t1, busy1, own1) = self._last, now
+        self._last = now
+        wall = max(t1 - t0, 1e-6)
+        own = max(own1 - own0, 0.0) / wall
+        return own, max((busy1 - busy0) / wall - own, 0.0)
+
+
+def contention_warning(what: str, threads: int, other_cores: float, cores: int | None = None) -> str | None:
+    """A one-line warning where ``what``, running ``threads`` threads, shares its cores with other processes that
+    used ``other_cores`` cores; None where the machine has room for both."""
+    if cores is None:
+        cores = os.cpu_count() or 1  # machine-wide, as /proc/stat counts
+    if other_cores < CONTENTION_MARGIN_CORES or threads + other_cores <= cores + CONTENTION_MARGIN_CORES:
+        return None
+    return (f"{what}: other processes are using {other_cores:.1f} of this machine's {cores} cores beside its "
+            f"{threads} threads; torch threads that share cores can run many times slower (two 2-thread runs on 2 "
+            f"cores: about 12x), so give each job its own cores (train.threads) or run them one after another")

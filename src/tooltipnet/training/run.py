@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -60,6 +61,45 @@ def _last_checkpoint_callback():
             self._save(trainer)
 
     return LastCheckpoint
+
+
+#: Seconds between two looks at what else runs on the CPU, and at least between two warnings about it.
+CONTENTION_CHECK_S = 60.0
+CONTENTION_REPEAT_S = 600.0
+
+
+def _contention_callback():
+    import lightning as L
+
+    from tooltipnet import hardware
+
+    class CpuContention(L.Callback):
+        """Warns in the run's log when other processes take the cores a CPU run trains on: a run beside another
+        torch job can slow down many times over and say nothing (``hardware.contention_warning``)."""
+
+        def __init__(self, threads: int, every_s: float = CONTENTION_CHECK_S, repeat_s: float = CONTENTION_REPEAT_S):
+            self.threads, self.every_s, self.repeat_s = threads, every_s, repeat_s
+            self.share = None
+            self._checked = self._warned = float("-inf")
+
+        def on_train_start(self, trainer, pl_module) -> None:
+            if pl_module.device.type == "cpu" and trainer.is_global_zero:
+                self.share = hardware.CpuShare()
+                self._checked = time.monotonic()
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+            now = time.monotonic()
+            if self.share is None or not self.share.available or now - self._checked < self.every_s:
+                return
+            self._checked = now
+            own, others = self.share.sample()
+            message = hardware.contention_warning("training", self.threads, others)
+            if message and now - self._warned >= self.repeat_s:
+                self._warned = now
+                log.warning("%s (step %d; this run used %.1f cores over the last %.0f s)", message,
+                            trainer.global_step, own, self.every_s)
+
+    return CpuContention
 
 
 def _setup_logging(out: Path) -> None:
@@ -134,6 +174,7 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
     from tooltipnet.training.module import TipNetModule
 
     LastCheckpoint = _last_checkpoint_callback()
+    CpuContention = _contention_callback()
 
     out = Path(out)
     last = out / "checkpoints" / "last.ckpt"
@@ -177,7 +218,8 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
 
     best = ModelCheckpoint(dirpath=out / "checkpoints", filename="best-{epoch:03d}", monitor="val/rmse", mode="min",
                            save_top_k=1, auto_insert_metric_name=False, every_n_epochs=1)
-    callbacks = [best, LastCheckpoint(last, CHECKPOINT_EVERY_STEPS), LearningRateMonitor(logging_interval="step")]
+    callbacks = [best, LastCheckpoint(last, CHECKPOINT_EVERY_STEPS), LearningRateMonitor(logging_interval="step"),
+                 CpuContention(int(t.threads))]
     if progress:
         callbacks.append(TQDMProgressBar(refresh_rate=10))
     precision = training_precision(t.precision, t.accelerator)

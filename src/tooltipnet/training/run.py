@@ -96,8 +96,8 @@ def _contention_callback():
             message = hardware.contention_warning("training", self.threads, others)
             if message and now - self._warned >= self.repeat_s:
                 self._warned = now
-                log.warning("%s (step %d; this run used %.1f cores over the last %.0f s)", message,
-                            trainer.global_step, own, self.every_s)
+                log.warning("%s (step %d; this run used %.1f cores since the last look)", message,
+                            trainer.global_step, own)
 
     return CpuContention
 

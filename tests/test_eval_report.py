@@ -2,6 +2,10 @@
 datasets x several methods, the Python API and the command line."""
 
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -186,6 +190,34 @@ def test_a_crashing_method_is_a_miss_not_the_end(tmp_path):
     assert cell.summary.n_no_answer == 1 and cell.summary.accuracy == pytest.approx(0.75)
     assert "boom" in str(cell.issues[0]) and cell.status[2] == "method_failed"
     assert cell.ms_per_frame is not None and cell.ms_per_frame >= 0
+
+
+def _foreign_spinner(seconds: float) -> None:
+    """A process that keeps one core busy for ``seconds`` and descends from no process of this test (the shell that
+    started it has exited), so this process counts its CPU time as another's."""
+    code = f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"
+    subprocess.run(["sh", "-c", f'"{sys.executable}" -c "$0" &', code], check=True)
+
+
+@pytest.mark.skipif(not Path("/proc/stat").is_file(), reason="reads Linux's /proc")
+def test_evaluate_warns_once_when_other_processes_take_its_cores(monkeypatch, capsys):
+    from tooltipnet import hardware
+
+    monkeypatch.setattr(hardware, "CONTENTION_CHECK_S", 0.5)
+    monkeypatch.setattr(hardware, "machine_cores", lambda: 1)  # one busy core then leaves the job too few
+    labels = {f"f{i}": instrument(i)[0] for i in range(6)}
+    tips = {f"f{i}": instrument(i)[1] for i in range(6)}
+
+    def slow(lab):
+        time.sleep(0.3)
+        return TipPrediction(instrument(int((lab[30] == Part.SHAFT).sum()) - 30)[1])
+
+    _foreign_spinner(3.0)
+    report, _ = evaluate({"slow": slow}, {"mem": ground_truth_from_arrays("mem", labels, tips)}, progress=False)
+    assert report.cell("mem", "slow").summary.accuracy == 1.0  # the warning changes no answer
+    warned = [line for line in capsys.readouterr().err.splitlines() if "other processes are using" in line]
+    assert len(warned) == 1, warned  # looked at three times or more, said once (CONTENTION_REPEAT_S)
+    assert warned[0].startswith("warning: evaluate: other processes are using ")
 
 
 def test_bad_options_are_one_line_errors(tmp_path):

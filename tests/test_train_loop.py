@@ -120,7 +120,7 @@ def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog):
         callback = _contention_callback()(threads=2, every_s=0.5)
         trainer = types.SimpleNamespace(is_global_zero=True, global_step=7)
         callback.on_train_start(trainer, types.SimpleNamespace(device=torch.device("cpu")))
-        callback.share = hardware.CpuShare(root=bystander.pid)  # as if the spinner ran beside the run
+        callback.watch.share = hardware.CpuShare(root=bystander.pid)  # as if the spinner ran beside the run
         spinner = _spinner(1.5)
         spinner.wait()
         own, others = mine.sample()

@@ -5,8 +5,8 @@ it, and a training step of the CPU preset took 15x as long as in float32 (AMD EP
 at batch 32, 2026-12-18), while on the Xeon with AMX that the preset was tuned on it was 3-4x faster than float32
 (docs/benchmarks.md, "A CPU without bf16 units"). ``train.precision: auto`` and the warnings of
 ``--precision bf16`` read this module, and inference checks here the device it is asked to run on. A training run
-also watches here for other processes on its cores (:class:`CpuShare`), which can slow it far more than their
-share of the cores.
+and the long loops of prediction and evaluation also watch here for other processes on their cores
+(:class:`ContentionWatch`), which can slow them far more than their share of the cores.
 """
 
 from __future__ import annotations
@@ -93,6 +93,14 @@ def check_device(device, name: str = "device"):
 #: alone, docs/bench-model.md "Session 28"): OpenMP threads that wait at a barrier for a thread the kernel has
 #: preempted make the slowdown far worse than the share of cores lost.
 CONTENTION_MARGIN_CORES = 0.5
+#: Seconds between two looks at what else runs on the CPU, and at least between two warnings about it.
+CONTENTION_CHECK_S = 60.0
+CONTENTION_REPEAT_S = 600.0
+
+
+def machine_cores() -> int:
+    """The machine's CPU count, as ``/proc/stat``'s busy time counts them."""
+    return os.cpu_count() or 1
 
 
 def _own_tree_pids(root: int) -> set[int]:
@@ -162,9 +170,41 @@ def contention_warning(what: str, threads: int, other_cores: float, cores: int |
     """A one-line warning where ``what``, running ``threads`` threads, shares its cores with other processes that
     used ``other_cores`` cores; None where the machine has room for both."""
     if cores is None:
-        cores = os.cpu_count() or 1  # machine-wide, as /proc/stat counts
+        cores = machine_cores()
     if other_cores < CONTENTION_MARGIN_CORES or threads + other_cores <= cores + CONTENTION_MARGIN_CORES:
         return None
     return (f"{what}: other processes are using {other_cores:.1f} of this machine's {cores} cores beside its "
             f"{threads} threads; torch threads that share cores can run many times slower (two 2-thread runs on 2 "
             f"cores: about 12x), so give each job its own cores (train.threads) or run them one after another")
+
+
+class ContentionWatch:
+    """For a long job's loop: :meth:`check` looks at :class:`CpuShare` at most every ``every_s`` seconds
+    (``CONTENTION_CHECK_S``) and returns :func:`contention_warning`'s line where others take the job's cores, at
+    most every ``repeat_s`` seconds (``CONTENTION_REPEAT_S``); None otherwise (and always where ``/proc`` is missing). ``threads``: the job's compute threads
+    (torch's, where torch is loaded, by default)."""
+
+    def __init__(self, what: str, threads: int | None = None, every_s: float | None = None,
+                 repeat_s: float | None = None, root: int | None = None):
+        import sys
+
+        if threads is None:
+            threads = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else 1
+        self.what, self.threads = what, int(threads)
+        self.every_s = CONTENTION_CHECK_S if every_s is None else every_s
+        self.repeat_s = CONTENTION_REPEAT_S if repeat_s is None else repeat_s
+        self.share = CpuShare(root)
+        self.own_cores = self.other_cores = None
+        self._checked, self._warned = time.monotonic(), float("-inf")
+
+    def check(self) -> str | None:
+        now = time.monotonic()
+        if not self.share.available or now - self._checked < self.every_s:
+            return None
+        self._checked = now
+        self.own_cores, self.other_cores = self.share.sample()
+        message = contention_warning(self.what, self.threads, self.other_cores)
+        if message is None or now - self._warned < self.repeat_s:
+            return None
+        self._warned = now
+        return message

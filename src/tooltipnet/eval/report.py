@@ -23,6 +23,7 @@ import datetime as _dt
 import json
 import math
 import re
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -434,6 +435,8 @@ def evaluate(
     :meth:`Report.write` needs for the worst-frame overlays)."""
     from tqdm import tqdm
 
+    from tooltipnet.hardware import ContentionWatch
+
     if not methods:
         raise InputError("no method to evaluate: give --method, --checkpoint or --predictions")
     if not datasets:
@@ -441,6 +444,7 @@ def evaluate(
     if not threshold_px > 0:
         raise InputError(f"--threshold {threshold_px}: must be a positive number of pixels")
     resolved = {m: _resolve_method(m, spec, strict, instrument) for m, spec in methods.items()}
+    watch = ContentionWatch("evaluate")  # after the models load: torch's thread count is theirs
     truths: dict[str, GroundTruth] = {}
     cells: dict[tuple[str, str], Cell] = {}
     skipped: dict[str, list[FrameIssue]] = {}
@@ -466,6 +470,9 @@ def evaluate(
         snapped[d] = 0
         bar = tqdm(truth.frames, desc=f"evaluate {d}", unit="mask", disable=not progress, leave=False)
         for frame in bar:
+            busy = watch.check()
+            if busy:  # the ms-per-mask column is then the machine's load as much as the method's cost
+                bar.write(f"warning: {busy}", file=sys.stderr)
             try:
                 labels, n_snapped = truth.read_labels(frame)
             except InputError as exc:

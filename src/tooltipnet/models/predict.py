@@ -67,7 +67,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     ``torch``, or ``onnx`` / ``onnx-int8`` for the exported pipeline beside the weights in onnxruntime. ``device``:
     where the torch runtime runs the network (``cpu``, ``cuda``, ``cuda:N``, ``mps``). ``palette``: which mask
     value or colour is which part (:func:`tooltipnet.io.masks.parse_palette`). Returns a one-line summary."""
-    from tooltipnet.hardware import slow_bf16_warning
+    from tooltipnet.hardware import ContentionWatch, slow_bf16_warning
     from tooltipnet.models.detector import check_precision, check_runtime_device
 
     check_precision(precision, "--precision")  # before the model loads
@@ -104,6 +104,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     sizes: list[tuple[int, int]] = []
     notes = _Notes()
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
+    watch = ContentionWatch("predict", threads)
     try:
         for f, labels, pred in _predicted(files, batch_size, mask_format, strict, detector, notes):
             predictions.append(pred)
@@ -112,6 +113,9 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                 with atomic_path(out / "overlays" / f"{f.stem}.png") as tmp:
                     cv2.imwrite(str(tmp), cv2.cvtColor(draw_overlay(labels, pred), cv2.COLOR_RGB2BGR))
             bar.update(1)
+            busy = watch.check()
+            if busy:
+                bar.write(f"warning: {busy}", file=sys.stderr)
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
     warnings, several = notes.warnings, notes.several

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from pathlib import Path
 from typing import Sequence
 
@@ -63,11 +62,6 @@ def _last_checkpoint_callback():
     return LastCheckpoint
 
 
-#: Seconds between two looks at what else runs on the CPU, and at least between two warnings about it.
-CONTENTION_CHECK_S = 60.0
-CONTENTION_REPEAT_S = 600.0
-
-
 def _contention_callback():
     import lightning as L
 
@@ -75,29 +69,21 @@ def _contention_callback():
 
     class CpuContention(L.Callback):
         """Warns in the run's log when other processes take the cores a CPU run trains on: a run beside another
-        torch job can slow down many times over and say nothing (``hardware.contention_warning``)."""
+        torch job can slow down many times over and say nothing (``hardware.ContentionWatch``)."""
 
-        def __init__(self, threads: int, every_s: float = CONTENTION_CHECK_S, repeat_s: float = CONTENTION_REPEAT_S):
+        def __init__(self, threads: int, every_s: float | None = None, repeat_s: float | None = None):
             self.threads, self.every_s, self.repeat_s = threads, every_s, repeat_s
-            self.share = None
-            self._checked = self._warned = float("-inf")
+            self.watch = None
 
         def on_train_start(self, trainer, pl_module) -> None:
             if pl_module.device.type == "cpu" and trainer.is_global_zero:
-                self.share = hardware.CpuShare()
-                self._checked = time.monotonic()
+                self.watch = hardware.ContentionWatch("training", self.threads, self.every_s, self.repeat_s)
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-            now = time.monotonic()
-            if self.share is None or not self.share.available or now - self._checked < self.every_s:
-                return
-            self._checked = now
-            own, others = self.share.sample()
-            message = hardware.contention_warning("training", self.threads, others)
-            if message and now - self._warned >= self.repeat_s:
-                self._warned = now
+            message = self.watch.check() if self.watch is not None else None
+            if message:
                 log.warning("%s (step %d; this run used %.1f cores since the last look)", message,
-                            trainer.global_step, own)
+                            trainer.global_step, self.watch.own_cores)
 
     return CpuContention
 

@@ -64,5 +64,5 @@ def test_bundled_model_beats_the_baseline_on_the_samples(demo_run):
     assert np.isfinite(cells[("flawed", MODEL_NAME)]["rmse_mean"])
 
 
-CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.833 (20 of 24) with the session 9 bundle (sessions 8, 7: 0.833; 6 and 4: 0.875)
-CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 1.31 px with the session 9 bundle (session 8: 1.36; 7: 1.63; 6: 1.94; 4: 2.68)
+CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.875 (21 of 24) with the session 29 bundle (9, 8, 7: 0.833; 6 and 4: 0.875)
+CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 2.16 px with the session 29 bundle (9: 1.31; 8: 1.36; 7: 1.63; 6: 1.94; 4: 2.68)

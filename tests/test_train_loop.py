@@ -102,7 +102,8 @@ def test_precision_auto_follows_the_cpu_and_a_slow_bf16_is_named(monkeypatch, ca
 
 def _spinner(seconds: float) -> subprocess.Popen:
     """A child process that keeps one core busy for ``seconds``."""
-    return subprocess.Popen([sys.executable, "-c", f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"])
+    code = f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"
+    return subprocess.Popen([sys.executable, "-c", code])
 
 
 @pytest.mark.skipif(not Path("/proc/stat").is_file(), reason="reads Linux's /proc")
@@ -134,7 +135,8 @@ def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog):
     assert others_theirs >= 0.6 and own_theirs < 0.2, (own_theirs, others_theirs)
     cores = os.cpu_count()
     warned = [r.getMessage() for r in caplog.records if "other processes are using" in r.getMessage()]
-    assert len(warned) == (1 if 2 + others_theirs > cores + 0.5 else 0), (warned, others_theirs, cores)
+    seen = callback.watch.other_cores  # the callback's own look, over the same seconds as ``theirs``
+    assert seen >= 0.6 and len(warned) == (1 if 2 + seen > cores + 0.5 else 0), (warned, seen, cores)
     message = hardware.contention_warning("training", 2, 1.0, cores=2)
     assert message.startswith("training: other processes are using 1.0 of this machine's 2 cores")
     assert "\n" not in message

@@ -175,14 +175,15 @@ def contention_warning(what: str, threads: int, other_cores: float, cores: int |
         return None
     return (f"{what}: other processes are using {other_cores:.1f} of this machine's {cores} cores beside its "
             f"{threads} threads; torch threads that share cores can run many times slower (two 2-thread runs on 2 "
-            f"cores: about 12x), so give each job its own cores (train.threads) or run them one after another")
+            f"cores: about 12x), so give each job its own cores (fewer threads: train.threads, --threads) or run "
+            f"them one after another")
 
 
 class ContentionWatch:
     """For a long job's loop: :meth:`check` looks at :class:`CpuShare` at most every ``every_s`` seconds
     (``CONTENTION_CHECK_S``) and returns :func:`contention_warning`'s line where others take the job's cores, at
-    most every ``repeat_s`` seconds (``CONTENTION_REPEAT_S``); None otherwise (and always where ``/proc`` is missing). ``threads``: the job's compute threads
-    (torch's, where torch is loaded, by default)."""
+    most every ``repeat_s`` seconds (``CONTENTION_REPEAT_S``); None otherwise (and always where ``/proc`` is
+    missing). ``threads``: the job's compute threads (torch's, where torch is loaded, by default)."""
 
     def __init__(self, what: str, threads: int | None = None, every_s: float | None = None,
                  repeat_s: float | None = None, root: int | None = None):

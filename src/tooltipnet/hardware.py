@@ -12,6 +12,7 @@ and the long loops of prediction and evaluation also watch here for other proces
 from __future__ import annotations
 
 import os
+import sys
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -103,33 +104,32 @@ def machine_cores() -> int:
     return os.cpu_count() or 1
 
 
-def _own_tree_pids(root: int) -> set[int]:
-    """``root`` and every process descended from it (a training run's data-loader workers are its children)."""
-    parents: dict[int, int] = {}
+def _tree_cpu_ticks(root: int) -> int:
+    """Clock ticks of CPU spent by ``root`` and every process descended from it (a training run's data-loader
+    workers are its children), each process's ``/proc/PID/stat`` read once: its parent and its utime, stime and
+    the times of the children it has reaped."""
+    parent_of: dict[int, int] = {}
+    ticks_of: dict[int, int] = {}
     for entry in os.scandir("/proc"):
         if entry.name.isdigit():
             try:
                 stat = Path(entry.path, "stat").read_text()
             except OSError:  # gone between the listing and the read
                 continue
-            parents[int(entry.name)] = int(stat[stat.rindex(")") + 2:].split()[1])
-    tree, grew = {root}, True
-    while grew:
-        grew = False
-        for pid, parent in parents.items():
-            if parent in tree and pid not in tree:
-                tree.add(pid)
-                grew = True
-    return tree
-
-
-def _process_cpu_seconds(pid: int, tick: float) -> float:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return 0.0
-    fields = stat[stat.rindex(")") + 2:].split()
-    return sum(int(v) for v in fields[11:15]) * tick  # utime, stime, and those of the children it has reaped
+            fields = stat[stat.rindex(")") + 2:].split()
+            pid = int(entry.name)
+            parent_of[pid] = int(fields[1])
+            ticks_of[pid] = sum(int(v) for v in fields[11:15])
+    children: dict[int, list[int]] = {}
+    for pid, parent in parent_of.items():
+        children.setdefault(parent, []).append(pid)
+    tree, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        if pid not in tree:
+            tree.add(pid)
+            todo += children.get(pid, [])
+    return sum(ticks_of.get(pid, 0) for pid in tree)
 
 
 class CpuShare:
@@ -151,7 +151,7 @@ class CpuShare:
         fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
         jiffies = [int(v) for v in fields[:8]]  # user nice system idle iowait irq softirq steal
         busy = (sum(jiffies) - jiffies[3] - jiffies[4]) * self._tick
-        own = sum(_process_cpu_seconds(pid, self._tick) for pid in _own_tree_pids(self.root))
+        own = _tree_cpu_ticks(self.root) * self._tick
         return time.monotonic(), busy, own
 
     def sample(self) -> tuple[float, float] | None:
@@ -187,8 +187,6 @@ class ContentionWatch:
 
     def __init__(self, what: str, threads: int | None = None, every_s: float | None = None,
                  repeat_s: float | None = None, root: int | None = None):
-        import sys
-
         if threads is None:
             threads = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else 1
         self.what, self.threads = what, int(threads)

@@ -2,8 +2,6 @@
 datasets x several methods, the Python API and the command line."""
 
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -192,15 +190,8 @@ def test_a_crashing_method_is_a_miss_not_the_end(tmp_path):
     assert cell.ms_per_frame is not None and cell.ms_per_frame >= 0
 
 
-def _foreign_spinner(seconds: float) -> None:
-    """A process that keeps one core busy for ``seconds`` and descends from no process of this test (the shell that
-    started it has exited), so this process counts its CPU time as another's."""
-    code = f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"
-    subprocess.run(["sh", "-c", f'"{sys.executable}" -c "$0" &', code], check=True)
-
-
 @pytest.mark.skipif(not Path("/proc/stat").is_file(), reason="reads Linux's /proc")
-def test_evaluate_warns_once_when_other_processes_take_its_cores(monkeypatch, capsys):
+def test_evaluate_warns_once_when_other_processes_take_its_cores(monkeypatch, capsys, spin_core):
     from tooltipnet import hardware
 
     monkeypatch.setattr(hardware, "CONTENTION_CHECK_S", 0.5)
@@ -212,7 +203,7 @@ def test_evaluate_warns_once_when_other_processes_take_its_cores(monkeypatch, ca
         time.sleep(0.3)
         return TipPrediction(instrument(int((lab[30] == Part.SHAFT).sum()) - 30)[1])
 
-    _foreign_spinner(3.0)
+    spin_core(3.0, outside=True)
     report, _ = evaluate({"slow": slow}, {"mem": ground_truth_from_arrays("mem", labels, tips)}, progress=False)
     assert report.cell("mem", "slow").summary.accuracy == 1.0  # the warning changes no answer
     warned = [line for line in capsys.readouterr().err.splitlines() if "other processes are using" in line]

@@ -100,14 +100,8 @@ def test_precision_auto_follows_the_cpu_and_a_slow_bf16_is_named(monkeypatch, ca
         assert training_precision("32", "cpu") == "32"
 
 
-def _spinner(seconds: float) -> subprocess.Popen:
-    """A child process that keeps one core busy for ``seconds``."""
-    code = f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"
-    return subprocess.Popen([sys.executable, "-c", code])
-
-
 @pytest.mark.skipif(not Path("/proc/stat").is_file(), reason="reads Linux's /proc")
-def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog):
+def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog, spin_core):
     """A child that spins one core is its parent tree's own work and another tree's 'others'; the training
     callback names the cores that others take, and a machine with room for both says nothing."""
     import types
@@ -122,7 +116,7 @@ def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog):
         trainer = types.SimpleNamespace(is_global_zero=True, global_step=7)
         callback.on_train_start(trainer, types.SimpleNamespace(device=torch.device("cpu")))
         callback.watch.share = hardware.CpuShare(root=bystander.pid)  # as if the spinner ran beside the run
-        spinner = _spinner(1.5)
+        spinner = spin_core(1.5)
         spinner.wait()
         own, others = mine.sample()
         own_theirs, others_theirs = theirs.sample()
@@ -133,7 +127,7 @@ def test_cpu_share_tells_a_tree_s_own_work_from_the_others(caplog):
         bystander.wait()
     assert own >= 0.6, own  # the spinner, reaped by this process, is this tree's
     assert others_theirs >= 0.6 and own_theirs < 0.2, (own_theirs, others_theirs)
-    cores = os.cpu_count()
+    cores = hardware.machine_cores()
     warned = [r.getMessage() for r in caplog.records if "other processes are using" in r.getMessage()]
     seen = callback.watch.other_cores  # the callback's own look, over the same seconds as ``theirs``
     assert seen >= 0.6 and len(warned) == (1 if 2 + seen > cores + 0.5 else 0), (warned, seen, cores)

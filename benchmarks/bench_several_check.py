@@ -6,7 +6,7 @@ a frame as holding several instruments, and what it costs per mask.
 For each dataset folder (``masks/`` of ``tooltipnet simulate``, one- or two-instrument) it reads the first ``--num``
 masks by name and prints, as a Markdown row: the masks flagged, those whose full split
 (:func:`tooltipnet.instances.split_instruments`) finds two or more instruments holding a gripper (what the check
-can at best flag), and the check's mean milliseconds per mask. ``--scale K`` resizes every mask K times (nearest
+can at best flag), the check's mean milliseconds per mask and the full split's. ``--scale K`` resizes every mask K times (nearest
 neighbour), as high-definition video masks are: 1280x1024 from the simulator's 640x512 at K = 2.
 """
 
@@ -30,18 +30,22 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0, help="enlarge every mask this many times (nearest)")
     args = parser.parse_args()
     print(f"masks enlarged {args.scale} times" if args.scale != 1 else "masks as they are")
-    print("| dataset | masks | flagged | split finds 2+ grippers | check ms/mask |")
-    print("|---|---:|---:|---:|---:|")
+    print("| dataset | masks | flagged | split finds 2+ grippers | check ms/mask | split ms/mask |")
+    print("|---|---:|---:|---:|---:|---:|")
     for folder in args.datasets:
         masks = [read_mask(f) for f in collect_mask_files([folder / "masks"])[:args.num]]
         if args.scale != 1:
             masks = [cv2.resize(m, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_NEAREST)
                      for m in masks]
+        split_instruments(masks[0])  # the splitter's first call imports scipy: not a cost per mask
         t0 = time.perf_counter()
         flagged = sum(looks_like_several_instruments(m) for m in masks)
         ms = (time.perf_counter() - t0) / len(masks) * 1e3
-        several = sum(sum(Part.GRIPPER in inst.parts for inst in split_instruments(m).instances) >= 2 for m in masks)
-        print(f"| {folder.name} | {len(masks)} | {flagged} | {several} | {ms:.1f} |", flush=True)
+        t0 = time.perf_counter()
+        splits = [split_instruments(m) for m in masks]
+        split_ms = (time.perf_counter() - t0) / len(masks) * 1e3
+        several = sum(sum(Part.GRIPPER in inst.parts for inst in split.instances) >= 2 for split in splits)
+        print(f"| {folder.name} | {len(masks)} | {flagged} | {several} | {ms:.1f} | {split_ms:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

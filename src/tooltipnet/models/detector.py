@@ -353,7 +353,7 @@ class TipDetector:
         """Many label maps (any sizes) -> one :class:`TipPrediction` each, run ``batch_size`` at a time.
         ``check_several``: one ``UserWarning`` naming the masks that seem to hold several instruments. Off by
         default here, unlike :meth:`predict`: evaluations and speed benchmarks call this on thousands of masks of
-        one instrument, and the check costs up to 4 ms on a flawed one."""
+        one instrument, and the check costs about 2 ms on a flawed one (``docs/benchmarks.md``)."""
         results, several = self._predict_batch(masks, batch_size, wheres, check_several)
         if several:
             warnings.warn(_several_instruments_message(several, len(masks)), UserWarning, stacklevel=2)

@@ -122,10 +122,14 @@ def instrument_width_px(labels: np.ndarray) -> float:
     background, since otherwise a shaft leaving the image across a corner would measure wider than it is (a
     shaft stub shorter than half its width is then measured short). At least 1 px; 0 for an empty mask.
     """
-    fg = np.asarray(labels) > 0
+    fg = (np.asarray(labels) > 0).view(np.uint8)
     if not fg.any():
         return 0.0
-    padded = np.pad(fg.astype(np.uint8), 1)
+    # Within the instrument's bounding box and a ring of background round it: every pixel outside the box is
+    # background, so the nearest one is never farther than the ring, and the answer is the whole image's for a
+    # fifth of its time (the splitter measures every mask it is given).
+    x, y, w, h = cv2.boundingRect(fg)
+    padded = np.pad(fg[y:y + h, x:x + w], 1)
     inside = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     # Distances run between pixel centres; the edge lies half a pixel beyond the last centre on either side.
     return max(1.0, 2.0 * float(inside.max()) - 1.0)

@@ -524,3 +524,57 @@ def test_a_gripper_across_its_own_wrist_is_not_shared_out_as_two_instruments_jaw
     frame = _kept_image("gripper_across_its_own_wrist")
     split = split_instruments(frame)
     assert sum(inst.case == OK and (inst.labels == Part.GRIPPER).any() for inst in split.instances) <= 1
+
+
+def _box_bound_test_masks() -> list[np.ndarray]:
+    """Bundled sample masks, and two of them moved so that the instrument runs off the image's edges and corner:
+    where a bounding box meets the border, cropping to it is easiest to get wrong."""
+    from tooltipnet.demo import SAMPLES_DIR
+
+    masks = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+             for name in ("clean", "flawed") for f in sorted((SAMPLES_DIR / name / "masks").glob("*.png"))[:6]]
+    for m in masks[:2]:
+        rows, cols = np.nonzero(m)
+        masks.append(np.roll(m, (-int(rows.min()) - 5, -int(cols.min()) - 5), axis=(0, 1)))
+    return masks
+
+
+def test_the_splitter_s_measures_in_a_bounding_box_equal_their_whole_frame_definitions():
+    """The splitter measures within the instruments' bounding box for speed; each measure must equal its definition
+    over the whole frame, written out here independently: the instrument's width (the image border counts as
+    background), the pixels where two pieces meet (8-neighbours), a band's ridge half-width, and where a shaft meets
+    the border."""
+    from tooltipnet.instances import _contacts, _entry_point, _pieces, _ridge_half_width
+    from tooltipnet.sim.flaws import instrument_width_px
+
+    for labels in _box_bound_test_masks():
+        whole = cv2.distanceTransform(np.pad((labels > 0).astype(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        assert instrument_width_px(labels) == pytest.approx(max(1.0, 2.0 * float(whole.max()) - 1.0), abs=1e-5)
+
+        pieces, piece_map = _pieces(labels)
+        h, w = piece_map.shape
+        padded = np.pad(piece_map, 1)
+        expected: dict[tuple[int, int], set[tuple[int, int]]] = {}
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                other = padded[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+                for r, c in zip(*np.nonzero((piece_map > 0) & (other > 0) & (other != piece_map))):
+                    key = (int(piece_map[r, c]) - 1, int(other[r, c]) - 1)
+                    expected.setdefault(key, set()).add((int(r), int(c)))
+        got = {k: {tuple(map(int, px)) for px in v} for k, v in _contacts(piece_map).items()}
+        assert got == expected
+
+        for p in pieces[:4]:
+            region = np.zeros(labels.shape, np.uint8)
+            region[p.rows, p.cols] = 1
+            dist = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+            ridge = (dist > 1.0) & (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8)))
+            want = float(np.median(dist[ridge])) if ridge.any() else float(dist.max())
+            assert _ridge_half_width(labels.shape, [p]) == pytest.approx(want, abs=1e-4)
+
+        shaft = labels == Part.SHAFT
+        edge = np.zeros(labels.shape, bool)
+        edge[[0, -1], :] = edge[:, [0, -1]] = True
+        rows, cols = np.nonzero(edge & (shaft if (edge & shaft).any() else labels > 0))
+        want = [np.median(cols), np.median(rows)] if rows.size else [np.nan, np.nan]
+        np.testing.assert_array_equal(_entry_point(np.where(shaft, labels, 0), labels > 0), want)

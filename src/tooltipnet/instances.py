@@ -209,6 +209,8 @@ def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray]:
     # Within the box that holds the instruments: the same components, numbered in the same order (by their first
     # pixel in rows), over a fraction of the frame.
     x0, y0, w, h = cv2.boundingRect((labels > 0).view(np.uint8))
+    if w == 0:
+        return pieces, piece_map
     box = labels[y0:y0 + h, x0:x0 + w]
     for part in (Part.SHAFT, Part.WRIST, Part.GRIPPER):
         count, comp = cv2.connectedComponents((box == part).view(np.uint8), connectivity=8)
@@ -404,8 +406,10 @@ def _ridge_half_width(shape: tuple[int, int], pieces: list[_Piece]) -> float:
     distance is a local maximum), which a crossing of two bands does not inflate the way the maximum would."""
     # In the pieces' box and a ring of background round it (the image's border is background too): the nearest
     # background pixel lies in that ring or nearer, so the distances are the whole frame's, for a fraction of it.
-    rows = np.concatenate([p.rows for p in pieces])
-    cols = np.concatenate([p.cols for p in pieces])
+    rows = np.concatenate([p.rows for p in pieces] or [np.zeros(0, np.intp)])
+    cols = np.concatenate([p.cols for p in pieces] or [np.zeros(0, np.intp)])
+    if rows.size == 0:
+        return 0.0
     r0, c0 = int(rows.min()), int(cols.min())
     region = np.zeros((int(rows.max()) - r0 + 3, int(cols.max()) - c0 + 3), np.uint8)
     region[rows - r0 + 1, cols - c0 + 1] = 1
@@ -1247,7 +1251,6 @@ def _entry_point(inst_labels: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def _border_pixels(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """The (rows, cols) of an image's border pixels, each once: reading a mask there instead of over a whole
     frame's copy made the splitter's entry points a tenth of its cost cheaper."""
-    h, w = shape
     border = np.zeros(shape, bool)
     border[0], border[-1], border[:, 0], border[:, -1] = True, True, True, True
     rows, cols = np.nonzero(border)

@@ -6,8 +6,8 @@ a frame as holding several instruments, and what it costs per mask.
 For each dataset folder (``masks/`` of ``tooltipnet simulate``, one- or two-instrument) it reads the first ``--num``
 masks by name and prints, as a Markdown row: the masks flagged, those whose full split
 (:func:`tooltipnet.instances.split_instruments`) finds two or more instruments holding a gripper (what the check
-can at best flag), the check's mean milliseconds per mask and the full split's. ``--scale K`` resizes every mask K times (nearest
-neighbour), as high-definition video masks are: 1280x1024 from the simulator's 640x512 at K = 2.
+can at best flag), the check's mean milliseconds per mask and the full split's. ``--scale K`` resizes every mask K
+times (nearest neighbour), as high-definition video masks are: 1280x1024 from the simulator's 640x512 at K = 2.
 """
 
 from __future__ import annotations

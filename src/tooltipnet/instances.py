@@ -404,16 +404,11 @@ def _split_by_nearest_shaft(wp: _Piece, groups: list[int], pieces: list[_Piece],
 def _ridge_half_width(shape: tuple[int, int], pieces: list[_Piece]) -> float:
     """Half the width of a band-like region: the median distance-to-background on its ridge (the pixels whose
     distance is a local maximum), which a crossing of two bands does not inflate the way the maximum would."""
-    # In the pieces' box and a ring of background round it (the image's border is background too): the nearest
-    # background pixel lies in that ring or nearer, so the distances are the whole frame's, for a fraction of it.
     rows = np.concatenate([p.rows for p in pieces] or [np.zeros(0, np.intp)])
     cols = np.concatenate([p.cols for p in pieces] or [np.zeros(0, np.intp)])
     if rows.size == 0:
         return 0.0
-    r0, c0 = int(rows.min()), int(cols.min())
-    region = np.zeros((int(rows.max()) - r0 + 3, int(cols.max()) - c0 + 3), np.uint8)
-    region[rows - r0 + 1, cols - c0 + 1] = 1
-    dist = distance_to_zero(region)
+    dist = distance_to_zero(_ringed_box(rows, cols))
     ridge = (dist > 1.0) & (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8)))
     return float(np.median(dist[ridge])) if ridge.any() else float(dist.max())
 
@@ -708,11 +703,17 @@ def _cut_shafts_entering_apart(group_pieces: list[_Piece], shape: tuple[int, int
 def _thickness(piece: _Piece, shape: tuple[int, int]) -> float:
     """Twice the largest distance from a pixel of the piece to its outside (the border of the image counts as
     outside): the width of a band-like piece, in pixels."""
-    r0, r1 = int(piece.rows.min()), int(piece.rows.max()) + 1
-    c0, c1 = int(piece.cols.min()), int(piece.cols.max()) + 1
-    crop = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)
-    crop[piece.rows - r0 + 1, piece.cols - c0 + 1] = 1
-    return 2.0 * float(distance_to_zero(crop).max())
+    return 2.0 * float(distance_to_zero(_ringed_box(piece.rows, piece.cols)).max())
+
+
+def _ringed_box(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The pixels ``rows, cols`` (non-empty) as 1 in a uint8 map of their bounding box and a ring of 0 round it.
+    Every pixel outside the box is 0 too, so a distance to the nearest 0 comes out as over the whole frame with the
+    image's border as 0 (the ring or a nearer 0 is always reached first), for a fraction of the frame's pixels."""
+    r0, c0 = int(rows.min()), int(cols.min())
+    box = np.zeros((int(rows.max()) - r0 + 3, int(cols.max()) - c0 + 3), np.uint8)
+    box[rows - r0 + 1, cols - c0 + 1] = 1
+    return box
 
 
 def _wrist_families(wrists: list[_Piece], pieces: list[_Piece], touching) -> list[list[_Piece]]:

@@ -3,12 +3,13 @@ rate (within 10 px), the tip ECE of the raw and of the calibrated confidence, th
 telling hits from misses, and the coverage / accuracy of answering only above a calibrated frame confidence
 (``predict --min-confidence T``).
 
-    python benchmarks/bench_confidence.py [--checkpoint DIR_OR_CKPT] \
+    python benchmarks/bench_confidence.py [--checkpoint DIR_OR_CKPT] [--calibration clean] \
         [-d clean=data/clean77 -d realistic=data/real78] [--out figures_dir]
 
 The default sets are the held-out folders of ``reproduce_table1.py``'s data root: simulator seed 77 (clean) and 78
 (realistic), every frame with a gripper (``--tips-inside``: only those whose two tips lie inside the image); the
-bundled calibration was fitted on every frame of seed 79. Prints Markdown tables and,
+bundled calibration was fitted on every frame of seed 79 (realistic), its ``--calibration clean`` on every frame of
+seed 80 (clean). Prints Markdown tables and,
 with ``--out``, writes the reliability diagram of each set (raw and calibrated tip confidence).
 """
 
@@ -51,9 +52,12 @@ def main() -> None:
     parser.add_argument("--split", default="all")
     parser.add_argument("--tips-inside", action="store_true",
                         help="only frames whose two tips lie inside the image (the calibration is fitted on all)")
+    parser.add_argument("--calibration", default=None,
+                        help="clean, or a calibration .json (default: the one fitted on flawed masks)")
     parser.add_argument("--out", type=Path, default=None, help="folder for the reliability diagrams")
     args = parser.parse_args()
-    detector = (TipDetector.pretrained() if args.checkpoint is None else TipDetector.from_checkpoint(args.checkpoint))
+    detector = (TipDetector.pretrained(calibration=args.calibration) if args.checkpoint is None
+                else TipDetector.from_checkpoint(args.checkpoint, calibration=args.calibration))
     if detector.calibration is None:
         parser.error(f"{args.checkpoint}: no calibration beside it (run `tooltipnet calibrate-confidence` first)")
     specs = args.dataset or [f"{name}={args.data_root / sub}" for name, sub in (s.split("=") for s in DEFAULT_SETS)]
@@ -78,7 +82,8 @@ def main() -> None:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         for name, (_, m) in results.items():
-            path = plot_reliability(args.out / f"calibration-heldout-{name}.png",
+            suffix = f"-{Path(args.calibration).stem}" if args.calibration else ""  # clean -> ...-clean.png
+            path = plot_reliability(args.out / f"calibration-heldout-{name}{suffix}.png",
                                     {"raw": (m.tip_raw, m.tip_hit), "calibrated": (m.tip_calibrated, m.tip_hit)},
                                     title=f"Tip confidence on held-out {name} masks")
             print(f"wrote {path}")

@@ -8,7 +8,8 @@ The samples are simulated with fixed seeds (disjoint from the training seed 0) a
 inside the image, so every sample has an answer to compare with; the flawed set passes the same kind of masks
 through the real-mask flaw model. The weights are exported from a training checkpoint as safetensors + JSON, with
 the int8 ONNX pipeline beside them (calibrated on the bundled samples; ``TipDetector.pretrained(runtime=
-"onnx-int8")``). A checkpoint's confidence calibration (``<stem>.calibration.json``) goes along.
+"onnx-int8")``). A checkpoint's confidence calibrations go along (``<stem>.calibration.json``, fitted on flawed
+masks, and ``<stem>.calibration-clean.json``, on clean ones; ``reproduce_table1.py`` fits both).
 """
 
 from __future__ import annotations

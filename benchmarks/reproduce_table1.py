@@ -12,7 +12,8 @@
 3. fits the confidence calibration of stage 2's final checkpoint (``last.ckpt``: the schedule anneals to the end of
    the budget, and in three runs the annealed model was as good as or better than the one picked by validation
    RMSE on the test splits, docs/bench-model.md "Session 7") on a held-out realistic set (1,000 masks seed 79;
-   ``last.calibration.json``, which ``make_bundle.py --weights`` ships with the weights);
+   ``last.calibration.json``, which ``make_bundle.py --weights`` ships with the weights), and the calibration for
+   clean masks on a held-out clean set (1,000 masks seed 80; ``last.calibration-clean.json``);
 4. evaluates the SVD baseline and ToolTipNet on every test split and prints a table laid out like Table 1.
 
 The simulated test rows count the frames whose two tips lie inside the image (the paper's frames each show one
@@ -29,6 +30,8 @@ import sys
 import time
 from pathlib import Path
 
+from tooltipnet.eval.calibration import calibration_path
+
 PAPER = {  # Table 1 of the paper: (RMSE px, accuracy)
     "SVD (Yang et al.)": {"sim": (28.14, 0.287), "real": (27.64, 0.583)},
     "ToolTipNet": {"sim": (3.73, 0.959), "real": (9.04, 0.813)},
@@ -40,6 +43,7 @@ DATASETS = {  # name: (num, seed, realistic)
     "realistic_train3000": (3000, 3, True),
     "realistic_train7000": (7000, 11, True),  # more flawed masks (tip clip/bleed cost most, bench-model)
     "realistic_calib1000": (1000, 79, True),  # held out: fits the confidence calibration shipped with the model
+    "clean_calib1000": (1000, 80, False),  # held out: fits the calibration for clean masks (--calibration clean)
 }
 
 
@@ -82,6 +86,9 @@ def main() -> None:
     checkpoint = final_checkpoint(finetune_run)
     tooltipnet("calibrate-confidence", "--checkpoint", str(checkpoint), "--dataset",
                str(args.data_root / "realistic_calib1000"), "--split", "all", "--no-progress")
+    tooltipnet("calibrate-confidence", "--checkpoint", str(checkpoint), "--dataset",
+               str(args.data_root / "clean_calib1000"), "--split", "all", "--no-progress",
+               "--out", str(calibration_path(checkpoint, "clean")))
     tooltipnet("evaluate", "--out", str(args.out), "--checkpoint", f"ToolTipNet={checkpoint}", "--method", "svd",
                "--dataset", f"sim={args.data_root / 'sim9915'}", "--split", "test", "--tips-inside",
                "--no-progress")

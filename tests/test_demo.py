@@ -66,3 +66,27 @@ def test_bundled_model_beats_the_baseline_on_the_samples(demo_run):
 
 CLEAN_ACCURACY_FLOOR = 0.70  # measured 0.875 (21 of 24) with the session 29 bundle (9, 8, 7: 0.833; 6 and 4: 0.875)
 CLEAN_MEDIAN_CEILING_PX = 4.0  # measured 2.16 px with the session 29 bundle (9: 1.31; 8: 1.36; 7: 1.63; 6: 1.94; 4: 2.68)
+
+
+def test_the_bundled_calibration_for_clean_masks_is_the_nearer_one_on_the_clean_samples():
+    # The default calibration was fitted on flawed masks, where a raw confidence means fewer hits than on clean
+    # ones: on clean masks it runs low (held-out clean masks: tip ECE 0.089 against 0.009 for the clean one,
+    # docs/benchmarks.md). Measured on the 24 clean samples: hit rate 0.896, mean confidence 0.775 by the default
+    # and 0.866 by the clean calibration.
+    from tooltipnet.eval.calibration import TipCalibration, calibration_path, tip_hits
+    from tooltipnet.eval.truth import load_dataset_dir
+    from tooltipnet.models.detector import ASSET_DIR, TipDetector
+
+    fitted_on = TipCalibration.load(calibration_path(ASSET_DIR, "clean")).source["dataset"]
+    assert "clean" in fitted_on  # a set without flaws (reproduce_table1.py: clean_calib1000)
+    truth = load_dataset_dir(SAMPLES_DIR / "clean", split="all")
+    labels = [truth.read_labels(f)[0] for f in truth.frames]
+    true = np.stack([f.tips for f in truth.frames])
+    default = TipDetector.pretrained().predict_batch(labels)
+    clean = TipDetector.pretrained(calibration="clean").predict_batch(labels)
+    hit_rate = tip_hits(np.stack([p.tips for p in default]), true).mean()
+    gap_default = abs(np.mean([p.confidence for p in default]) - hit_rate)
+    gap_clean = abs(np.mean([p.confidence for p in clean]) - hit_rate)
+    assert gap_clean < 0.06 and gap_clean < gap_default - 0.05
+    for p, q in zip(default, clean):
+        assert np.array_equal(p.tips, q.tips)  # the calibration moves the confidence only

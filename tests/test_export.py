@@ -382,3 +382,51 @@ def test_the_bundled_model_on_a_gpu_agrees_with_the_cpu():
     # cuDNN convolves in TF32 by default, so the two differ by more than rounding, but not by a tip's width
     shift = np.linalg.norm(np.array([a.tips for a in cpu]) - np.array([b.tips for b in gpu]), axis=-1)
     assert np.median(shift) < 0.05 and shift.max() < 0.5, shift
+
+
+def test_a_calibration_for_clean_masks_is_chosen_by_name_or_file_and_both_travel_with_export(trained, masks,
+                                                                                             tmp_path):
+    from tooltipnet.eval.calibration import Calibrator, TipCalibration, calibration_path
+
+    _, data, ckpt = trained
+    export_weights(TipDetector.from_checkpoint(ckpt), tmp_path / "m")
+    raw = TipDetector.from_checkpoint(tmp_path / "m").predict_batch(masks)
+    knots = np.linspace(0, 1, 21)
+    frame = Calibrator("isotonic", [0.0, 1.0], [0.5, 0.5])
+    halved = TipCalibration(Calibrator("isotonic", knots.tolist(), (0.5 * knots).tolist()), frame)
+    raised = TipCalibration(Calibrator("isotonic", knots.tolist(), (0.5 + 0.5 * knots).tolist()), frame)
+    # Asked for by name before it exists: one line that says how to make it, before any weights load.
+    with pytest.raises(InputError, match="calibrate-confidence"):
+        TipDetector.from_checkpoint(tmp_path / "m", calibration="clean")
+    halved.save(calibration_path(tmp_path / "m"))
+    raised.save(calibration_path(tmp_path / "m", "clean"))
+    assert calibration_path(tmp_path / "m", "clean").name == "model.calibration-clean.json"
+    default = TipDetector.from_checkpoint(tmp_path / "m")
+    clean = TipDetector.from_checkpoint(tmp_path / "m", calibration="clean")
+    own = TipDetector.from_checkpoint(tmp_path / "m", calibration=calibration_path(tmp_path / "m", "clean"))
+    for p, d, c, o in zip(raw, default.predict_batch(masks), clean.predict_batch(masks), own.predict_batch(masks)):
+        assert np.allclose(d.confidence, 0.5 * p.confidence, atol=1e-6)
+        assert np.allclose(c.confidence, 0.5 + 0.5 * p.confidence, atol=1e-6)
+        assert np.allclose(o.confidence, c.confidence)
+    # Exported from either, both calibrations go along under their own names.
+    for name, detector in (("from_default", default), ("from_clean", clean)):
+        export_weights(detector, tmp_path / name)
+        for kind in ("flawed", "clean"):
+            assert (calibration_path(tmp_path / name, kind).read_text()
+                    == calibration_path(tmp_path / "m", kind).read_text())
+    # A file of one's own becomes the export's default calibration.
+    (tmp_path / "mine.json").write_text(calibration_path(tmp_path / "m", "clean").read_text())
+    export_weights(TipDetector.from_checkpoint(tmp_path / "m", calibration=tmp_path / "mine.json"), tmp_path / "e")
+    assert calibration_path(tmp_path / "e").read_text() == (tmp_path / "mine.json").read_text()
+    for bad, words in (("cleaner", "choose flawed or clean"), (str(tmp_path / "none.json"), "no such file")):
+        with pytest.raises(InputError, match=words):
+            TipDetector.from_checkpoint(tmp_path / "m", calibration=bad)
+    one = sorted((data / "masks").glob("*.png"))[0]
+    for kind in ("clean", "flawed"):
+        ok = _cli("predict", str(one), "--checkpoint", str(tmp_path / "m"), "--out", str(tmp_path / f"o_{kind}"),
+                  "--no-progress", "--calibration", kind)
+        assert ok.returncode == 0, ok.stderr
+    bad = _cli("predict", str(one), "--checkpoint", str(tmp_path / "m"), "--out", str(tmp_path / "o_bad"),
+               "--no-progress", "--calibration", "cleaner")
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o_bad").exists()

@@ -35,6 +35,14 @@ def runtime_option():
                         "faster on CPUs with VNNI/AMX).")
 
 
+def calibration_option():
+    """The ``--calibration`` option of every command that reports ToolTipNet's confidence
+    (:func:`tooltipnet.eval.calibration.resolve_calibration`)."""
+    return typer.Option(None, "--calibration", help="Which confidence calibration: flawed (the default, fitted on "
+                        "SAM-2-like masks with real-mask flaws), clean (fitted on clean masks: rendered or "
+                        "hand-labelled), or a calibration .json of your own ('tooltipnet calibrate-confidence').")
+
+
 def mask_encoding_option(what: str = "the masks"):
     """The ``--mask-encoding`` option of every command that reads masks (:mod:`tooltipnet.io.masks`)."""
     return typer.Option("auto", "--mask-encoding", help=f"Encoding of {what}: auto, indexed, endovis, colour or "

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option, runtime_option
+from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, runtime_option
 
 
 def register_cmd(
@@ -90,6 +90,7 @@ def triangulate_cmd(
     checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
                                                          "(default: the bundled weights)."),
     runtime: str = runtime_option(),
+    confidence_calibration: Optional[str] = calibration_option(),
     mask_encoding: str = mask_encoding_option("--left/--right"),
     palette: Optional[str] = palette_option("--left/--right"),
     transpose_rotation: bool = typer.Option(False, "--transpose-rotation",
@@ -158,7 +159,8 @@ def triangulate_cmd(
         if len(left_files) != len(right_files):
             raise InputError(f"{len(left_files)} left masks but {len(right_files)} right masks; they pair up in "
                              "sorted order, so the counts must match")
-        detector = load_detector(method, checkpoint, device=device, runtime=runtime)
+        detector = load_detector(method, checkpoint, device=device, runtime=runtime,
+                                 calibration=confidence_calibration)
         frames = []
         for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
             (lm, lmap), (rm, rmap) = (read_mask_instances(f, mask_encoding, chosen) for f in (lf, rf))
@@ -226,6 +228,7 @@ def track_cmd(
     overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
                                                    "'none' for no overlay."),
     runtime: str = runtime_option(),
+    confidence_calibration: Optional[str] = calibration_option(),
     mask_encoding: str = mask_encoding_option(),
     palette: Optional[str] = palette_option(),
     instances: Optional[Path] = typer.Option(None, "--instances", help="Folder of instance maps, one per mask "
@@ -293,7 +296,8 @@ def track_cmd(
         from tooltipnet.io.keypoints import read_instrument_tracks
 
         true_tracks = read_instrument_tracks(truth)  # before any detection: a bad file costs nothing
-    detector = load_detector(method, checkpoint, device=device, runtime=runtime)
+    detector = load_detector(method, checkpoint, device=device, runtime=runtime,
+                             calibration=confidence_calibration)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
     frames_read = iter_mask_frames(frames, mask_encoding, chosen)

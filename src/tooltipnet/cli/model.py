@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option, runtime_option
+from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, runtime_option
 
 
 def register(app: typer.Typer) -> None:
@@ -52,6 +52,7 @@ def register(app: typer.Typer) -> None:
         precision: str = typer.Option("32", "--precision", help="32, or bf16 (autocast; faster on CPUs with bf16 "
                                       "units, tips move by ~0.02 px median)."),
         runtime: str = runtime_option(),
+        confidence_calibration: Optional[str] = calibration_option(),
         device: str = device_option("the torch runtime's network"),
     ) -> None:
         """Find the two jaw tips in each mask: CSV and COCO JSON, in the pixels of each original mask, with a
@@ -59,7 +60,8 @@ def register(app: typer.Typer) -> None:
         from tooltipnet.models.predict import predict_files
 
         summary = predict_files(masks, out, checkpoint, overlay, batch_size, mask_encoding, strict, threads,
-                                progress, min_confidence, precision, runtime, device, palette)
+                                progress, min_confidence, precision, runtime, device, palette,
+                                confidence_calibration)
         typer.echo(summary)
 
     @app.command()

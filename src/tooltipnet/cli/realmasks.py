@@ -9,7 +9,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option, runtime_option
+from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, runtime_option
 
 
 def flaws_sheet(
@@ -73,6 +73,7 @@ def instruments(
     mask_encoding: str = mask_encoding_option(),
     palette: Optional[str] = palette_option(),
     runtime: str = runtime_option(),
+    confidence_calibration: Optional[str] = calibration_option(),
     device: str = device_option(),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
@@ -121,7 +122,8 @@ def instruments(
     from tooltipnet.downstream.tracking import load_detector
 
     # the bundled weights where no checkpoint is given
-    detector = load_detector(method, checkpoint, device=device, runtime=runtime)
+    detector = load_detector(method, checkpoint, device=device, runtime=runtime,
+                             calibration=confidence_calibration)
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     swapped = SwappedPartsCheck()
@@ -197,7 +199,9 @@ def calibrate(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint to calibrate "
                                               "(default: the SVD baseline with its consistency confidence)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Calibration JSON (default: beside the checkpoint, "
-                                       "or ./svd.calibration.json: never inside the data)."),
+                                       "or ./svd.calibration.json: never inside the data). Fitted on clean "
+                                       "masks, write it beside the checkpoint as <stem>.calibration-clean.json: "
+                                       "--calibration clean reads it there."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Reliability plot PNG (default: beside --out)."),
     method: str = typer.Option("isotonic", "--method", help="isotonic or platt."),
     confidence: str = typer.Option("shape", "--confidence", help="Raw confidence of the SVD baseline: shape "

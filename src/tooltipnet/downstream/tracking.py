@@ -64,9 +64,11 @@ ACCEL_GRID = np.geomspace(0.05, 20.0, 13)
 
 
 def load_detector(method: str = "model", checkpoint: str | Path | None = None, calibrated: bool = True,
-                  device: str = "cpu", runtime: str = "torch") -> Detector:
+                  device: str = "cpu", runtime: str = "torch", calibration: str | Path | None = None) -> Detector:
     """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights;
-    ``calibrated=False``: its raw confidence, which a calibration is fitted to; ``device``: where its network runs,
+    ``calibrated=False``: its raw confidence, which a calibration is fitted to; ``calibration``: ``clean``, the
+    calibration fitted on clean masks, or a calibration file, instead of the one fitted on flawed masks;
+    ``device``: where its network runs,
     ``TipDetector.to``; ``runtime``: torch, or onnxruntime on the exported ``onnx`` / ``onnx-int8`` pipeline),
     ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction).
     Imported only when asked for, so tracking works without torch."""
@@ -75,6 +77,8 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
                          "the CPU")
     if method != "model" and runtime != "torch":
         raise InputError(f"--runtime {runtime}: only --method model (ToolTipNet) has an ONNX pipeline")
+    if method != "model" and calibration is not None:
+        raise InputError(f"--calibration {calibration}: only --method model (ToolTipNet) carries a calibration")
     if method == "svd":
         from tooltipnet.baseline.svd import detect_tips_svd
 
@@ -86,8 +90,10 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
             raise InputError(f"the ToolTipNet detector is not available ({exc}); use --method svd") from None
         if checkpoint is None:
             # the bundled weights; an error where none ship
-            return TipDetector.pretrained(calibrated=calibrated, device=device, runtime=runtime)
-        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated, device=device, runtime=runtime)
+            return TipDetector.pretrained(calibrated=calibrated, device=device, runtime=runtime,
+                                          calibration=calibration)
+        return TipDetector.from_checkpoint(checkpoint, calibrated=calibrated, device=device, runtime=runtime,
+                                           calibration=calibration)
     if ":" in method:
         # "package.module:function", a detector of the user's own
         import importlib

@@ -330,15 +330,51 @@ class TipCalibration:
         return cls.from_dict(d, str(path))
 
 
-def calibration_path(checkpoint: str | Path) -> Path:
-    """Where the calibration of a checkpoint lives: ``best.ckpt`` -> ``best.calibration.json`` beside it; an
-    exported folder keeps it beside its weights (``DIR/model.calibration.json``)."""
+#: The calibrations a model can carry beside its weights, by the masks they were fitted on. ``flawed`` (masks with
+#: the flaws of SAM 2 output, :mod:`tooltipnet.sim.flaws`) is the default and keeps the plain file name; ``clean``
+#: (rendered or hand-labelled masks) is ``<stem>.calibration-clean.json``. Fitted on one kind and used on the
+#: other, the confidence is off by about 0.09 (docs/benchmarks.md, "confidence calibration").
+CALIBRATION_KINDS: tuple[str, ...] = ("flawed", "clean")
+DEFAULT_CALIBRATION = "flawed"
+
+
+def calibration_path(checkpoint: str | Path, kind: str = DEFAULT_CALIBRATION) -> Path:
+    """Where a calibration of a checkpoint lives: ``best.ckpt`` -> ``best.calibration.json`` beside it (``kind``
+    ``clean``: ``best.calibration-clean.json``); an exported folder keeps it beside its weights
+    (``DIR/model.calibration.json``)."""
     from tooltipnet.models.weights import WEIGHTS_NAME
 
+    if kind not in CALIBRATION_KINDS:
+        raise InputError(f"calibration {kind!r}: choose {' or '.join(CALIBRATION_KINDS)}, or give a calibration "
+                         ".json file")
     checkpoint = Path(checkpoint)
     if checkpoint.is_dir():
         checkpoint = checkpoint / WEIGHTS_NAME
-    return checkpoint.with_name(checkpoint.stem + ".calibration.json")
+    suffix = "" if kind == DEFAULT_CALIBRATION else f"-{kind}"
+    return checkpoint.with_name(f"{checkpoint.stem}.calibration{suffix}.json")
+
+
+def resolve_calibration(checkpoint: str | Path, choice: str | Path | None) -> Path | None:
+    """The calibration file a user's ``choice`` names for ``checkpoint``: None -> the default kind's file if it
+    exists (else None: raw confidences); a kind (:data:`CALIBRATION_KINDS`) -> its file beside the weights, which
+    must exist; anything else -> a calibration ``.json`` of the user's own (``tooltipnet calibrate-confidence
+    --out``)."""
+    if choice is None:
+        path = calibration_path(checkpoint)
+        return path if path.is_file() else None
+    if str(choice) in CALIBRATION_KINDS:
+        path = calibration_path(checkpoint, str(choice))
+        if not path.is_file():
+            raise InputError(f"--calibration {choice}: {path} does not exist; fit it with 'tooltipnet "
+                             f"calibrate-confidence --checkpoint {checkpoint} --dataset HELD_OUT --out {path}'")
+        return path
+    path = Path(choice)
+    if path.suffix.lower() != ".json":
+        raise InputError(f"--calibration {choice}: choose {' or '.join(CALIBRATION_KINDS)}, or give a calibration "
+                         ".json file")
+    if not path.is_file():
+        raise InputError(f"--calibration {choice}: no such file")
+    return path
 
 
 def fit_tip_calibration(raw_tips: np.ndarray, pred: np.ndarray, true: np.ndarray,

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from tooltipnet.coords import resize_points
-from tooltipnet.eval.calibration import TipCalibration, calibrate_prediction, calibration_path
+from tooltipnet.eval.calibration import (CALIBRATION_KINDS, TipCalibration, calibrate_prediction, calibration_path,
+                                         resolve_calibration)
 from tooltipnet.errors import InputError, TooltipnetError
 from tooltipnet.labels import NUM_LABELS, Part, one_hot
 from tooltipnet.models.network import ModelConfig, ToolTipNet
@@ -130,6 +131,11 @@ class TipDetector:
         self.calibration = calibration
         #: With a calibration: frames whose calibrated frame confidence falls below this answer "no tip".
         self.min_frame_confidence = min_frame_confidence
+        #: Which of :data:`~tooltipnet.eval.calibration.CALIBRATION_KINDS` :attr:`calibration` is; None for a
+        #: calibration file of the user's own.
+        self.calibration_kind: str | None = None
+        #: The calibrations that lay beside the weights this detector was loaded from, by kind: export carries them.
+        self.calibration_files: dict[str, Path] = {}
         self.original_net = self.net  # unfused: what export writes, so the weights load into a fresh ToolTipNet
         self.config: ModelConfig = net.cfg
         self.meta = dict(meta or {})
@@ -226,18 +232,25 @@ class TipDetector:
     @classmethod
     def from_checkpoint(cls, path: str | Path, threads: int | None = 2, fuse: bool = True,
                         calibrated: bool = True, runtime: str = "torch",
-                        device: str | torch.device = "cpu") -> "TipDetector":
+                        device: str | torch.device = "cpu",
+                        calibration: str | Path | None = None) -> "TipDetector":
         """From an exported folder (``model.safetensors`` + ``model.json``), a ``.safetensors`` file with its
         ``.json`` beside it, or a Lightning ``.ckpt`` of a training run. A confidence calibration beside the
-        weights (``<name>.calibration.json``) is applied unless ``calibrated=False``. ``runtime`` ``"onnx"`` or
+        weights (``<name>.calibration.json``, fitted on flawed masks) is applied unless ``calibrated=False``;
+        ``calibration="clean"`` takes the one fitted on clean masks (``<name>.calibration-clean.json``) and a
+        ``.json`` path a calibration of your own (:func:`tooltipnet.eval.calibration.resolve_calibration`).
+        ``runtime`` ``"onnx"`` or
         ``"onnx-int8"`` runs the ONNX pipeline exported beside the weights (``model.onnx`` / ``model.int8.onnx``;
         the bundled model ships the int8 one) in onnxruntime, on the CPU. ``device``: where the torch runtime runs
         the network (:meth:`to`)."""
         chosen = check_runtime_device(runtime, device)  # before the weights load
+        calib = resolve_calibration(path, calibration) if calibrated else None  # a wrong name fails before loading
         detector = cls._load(Path(path), threads, fuse).to(chosen)
-        calib = calibration_path(path)
-        if calibrated and calib.is_file():
+        detector.calibration_files = {kind: f for kind in CALIBRATION_KINDS
+                                      if (f := calibration_path(path, kind)).is_file()}
+        if calib is not None:
             detector.calibration = TipCalibration.load(calib)
+            detector.calibration_kind = next((k for k, f in detector.calibration_files.items() if f == calib), None)
             detector.meta["calibration"] = str(calib)
         if RUNTIMES[runtime] is not None:
             folder = Path(path) if Path(path).is_dir() else Path(path).parent
@@ -284,15 +297,18 @@ class TipDetector:
 
     @classmethod
     def pretrained(cls, threads: int | None = 2, calibrated: bool = True, runtime: str = "torch",
-                   device: str | torch.device = "cpu") -> "TipDetector":
+                   device: str | torch.device = "cpu", calibration: str | Path | None = None) -> "TipDetector":
         """The CPU-preset weights bundled with the package (``tooltipnet/assets/model/``); ``runtime="onnx-int8"``
         runs their shipped int8 ONNX pipeline in onnxruntime (about twice as fast, docs/benchmarks.md);
-        ``device="cuda"`` runs them on a GPU (:meth:`to`)."""
+        ``device="cuda"`` runs them on a GPU (:meth:`to`). ``calibration="clean"``: the confidence calibration
+        fitted on clean masks (rendered or hand-labelled) instead of the default one, fitted on flawed, SAM-2-like
+        masks (:meth:`from_checkpoint`)."""
         weights = ASSET_DIR / WEIGHTS_NAME
         if not weights.is_file():
             raise TooltipnetError(f"no bundled model weights in {ASSET_DIR} (this build ships none yet); train one "
                                   f"with 'tooltipnet train --config configs/cpu.yaml' and pass --checkpoint")
-        return cls.from_checkpoint(weights, threads, calibrated=calibrated, runtime=runtime, device=device)
+        return cls.from_checkpoint(weights, threads, calibrated=calibrated, runtime=runtime, device=device,
+                                   calibration=calibration)
 
     # -- inference ------------------------------------------------------------------------------------------------
     def parts_tensor(self, labels: np.ndarray) -> torch.Tensor:

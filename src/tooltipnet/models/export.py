@@ -60,7 +60,8 @@ def onnx_fingerprint(path: str | Path) -> str | None:
 
 def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None = None) -> Path:
     """Write ``out_dir/model.safetensors`` and ``out_dir/model.json`` (and the detector's confidence calibration,
-    ``model.calibration.json``, when it has one); returns the weights path."""
+    ``model.calibration.json``, when it has one, with the other kinds that lay beside its weights); returns the
+    weights path."""
     from safetensors.torch import save_file
 
     out_dir = Path(out_dir)
@@ -80,10 +81,17 @@ def export_weights(detector: TipDetector, out_dir: str | Path, meta: dict | None
     }
     doc["meta"].pop("calibration", None)  # a path on the exporting machine; the file itself travels below
     write_text_atomic(out_dir / CONFIG_NAME, json.dumps(doc, indent=1, default=str))
-    if detector.calibration is not None:
-        from tooltipnet.eval.calibration import calibration_path
+    from tooltipnet.eval.calibration import DEFAULT_CALIBRATION, calibration_path
 
-        detector.calibration.save(calibration_path(weights))
+    written = set()
+    if detector.calibration is not None:
+        kind = detector.calibration_kind or DEFAULT_CALIBRATION  # one's own calibration: the export's default
+        detector.calibration.save(calibration_path(weights, kind))
+        written.add(kind)
+    for kind, source in detector.calibration_files.items():
+        target = calibration_path(weights, kind)
+        if kind not in written and source.resolve() != target.resolve():
+            write_text_atomic(target, source.read_text())
     return weights
 
 

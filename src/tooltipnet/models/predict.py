@@ -59,14 +59,16 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                   overlay: bool = False, batch_size: int = 16, mask_encoding: str = "auto", strict: bool = False,
                   threads: int = 2, progress: bool = True, min_confidence: float | None = None,
                   precision: str = "32", runtime: str = "torch", device: str = "cpu",
-                  palette: str | Path | None = None) -> str:
+                  palette: str | Path | None = None, calibration: str | Path | None = None) -> str:
     """Run the detector on mask files; write ``out/predictions.csv`` and ``out/predictions.json`` (and overlays).
     ``min_confidence``: frames whose calibrated confidence (P(both tips within 10 px)) is lower answer "no tip"
     (status ``low_confidence``); needs a calibrated model. ``precision="bf16"``: bfloat16 autocast, faster on
     CPUs with bf16 units (``TipDetector.precision``) and slower elsewhere (a warning says so). ``runtime``:
     ``torch``, or ``onnx`` / ``onnx-int8`` for the exported pipeline beside the weights in onnxruntime. ``device``:
     where the torch runtime runs the network (``cpu``, ``cuda``, ``cuda:N``, ``mps``). ``palette``: which mask
-    value or colour is which part (:func:`tooltipnet.io.masks.parse_palette`). Returns a one-line summary."""
+    value or colour is which part (:func:`tooltipnet.io.masks.parse_palette`). ``calibration``: ``clean``, or a
+    calibration file, instead of the calibration fitted on flawed masks (:meth:`TipDetector.from_checkpoint`).
+    Returns a one-line summary."""
     from tooltipnet.hardware import ContentionWatch, slow_bf16_warning
     from tooltipnet.models.detector import check_precision, check_runtime_device
 
@@ -86,8 +88,10 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     files = collect_mask_files(inputs)
     # A bad palette is an error before the model loads.
     mask_format = (mask_encoding, optional_palette(palette, "predict"))
-    detector = (TipDetector.pretrained(threads, runtime=runtime, device=device) if checkpoint is None
-                else TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device))
+    detector = (TipDetector.pretrained(threads, runtime=runtime, device=device, calibration=calibration)
+                if checkpoint is None else
+                TipDetector.from_checkpoint(checkpoint, threads, runtime=runtime, device=device,
+                                            calibration=calibration))
     if min_confidence is not None:
         if detector.calibration is None:
             raise InputError("--min-confidence needs a calibrated model (no <name>.calibration.json beside the "

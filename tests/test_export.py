@@ -395,7 +395,7 @@ def test_a_calibration_for_clean_masks_is_chosen_by_name_or_file_and_both_travel
     frame = Calibrator("isotonic", [0.0, 1.0], [0.5, 0.5])
     halved = TipCalibration(Calibrator("isotonic", knots.tolist(), (0.5 * knots).tolist()), frame)
     raised = TipCalibration(Calibrator("isotonic", knots.tolist(), (0.5 + 0.5 * knots).tolist()), frame)
-    # Asked for by name before it exists: one line that says how to make it, before any weights load.
+    # Asked for by name before it exists: one line that says how to make it.
     with pytest.raises(InputError, match="calibrate-confidence"):
         TipDetector.from_checkpoint(tmp_path / "m", calibration="clean")
     halved.save(calibration_path(tmp_path / "m"))

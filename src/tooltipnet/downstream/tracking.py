@@ -68,8 +68,8 @@ def load_detector(method: str = "model", checkpoint: str | Path | None = None, c
     """A detector by name: ``"model"`` (ToolTipNet's ``TipDetector``: the checkpoint, else the bundled weights;
     ``calibrated=False``: its raw confidence, which a calibration is fitted to; ``calibration``: ``clean``, the
     calibration fitted on clean masks, or a calibration file, instead of the one fitted on flawed masks;
-    ``device``: where its network runs,
-    ``TipDetector.to``; ``runtime``: torch, or onnxruntime on the exported ``onnx`` / ``onnx-int8`` pipeline),
+    ``device``: where its network runs, ``TipDetector.to``; ``runtime``: torch, or onnxruntime on the exported
+    ``onnx`` / ``onnx-int8`` pipeline),
     ``"svd"`` (the principal-axis baseline) or ``"package.module:function"`` (any callable mask -> TipPrediction).
     Imported only when asked for, so tracking works without torch."""
     if method != "model" and device != "cpu":

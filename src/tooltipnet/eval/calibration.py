@@ -333,7 +333,7 @@ class TipCalibration:
 #: The calibrations a model can carry beside its weights, by the masks they were fitted on. ``flawed`` (masks with
 #: the flaws of SAM 2 output, :mod:`tooltipnet.sim.flaws`) is the default and keeps the plain file name; ``clean``
 #: (rendered or hand-labelled masks) is ``<stem>.calibration-clean.json``. Fitted on one kind and used on the
-#: other, the confidence is off by about 0.09 (docs/benchmarks.md, "confidence calibration").
+#: other, the confidence is off by about 0.09 (docs/benchmarks.md, "A second calibration, for clean masks").
 CALIBRATION_KINDS: tuple[str, ...] = ("flawed", "clean")
 DEFAULT_CALIBRATION = "flawed"
 

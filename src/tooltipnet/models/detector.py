@@ -239,13 +239,12 @@ class TipDetector:
         weights (``<name>.calibration.json``, fitted on flawed masks) is applied unless ``calibrated=False``;
         ``calibration="clean"`` takes the one fitted on clean masks (``<name>.calibration-clean.json``) and a
         ``.json`` path a calibration of your own (:func:`tooltipnet.eval.calibration.resolve_calibration`).
-        ``runtime`` ``"onnx"`` or
-        ``"onnx-int8"`` runs the ONNX pipeline exported beside the weights (``model.onnx`` / ``model.int8.onnx``;
-        the bundled model ships the int8 one) in onnxruntime, on the CPU. ``device``: where the torch runtime runs
-        the network (:meth:`to`)."""
+        ``runtime`` ``"onnx"`` or ``"onnx-int8"`` runs the ONNX pipeline exported beside the weights
+        (``model.onnx`` / ``model.int8.onnx``; the bundled model ships the int8 one) in onnxruntime, on the CPU.
+        ``device``: where the torch runtime runs the network (:meth:`to`)."""
         chosen = check_runtime_device(runtime, device)  # before the weights load
-        calib = resolve_calibration(path, calibration) if calibrated else None  # a wrong name fails before loading
         detector = cls._load(Path(path), threads, fuse).to(chosen)
+        calib = resolve_calibration(path, calibration) if calibrated else None
         detector.calibration_files = {kind: f for kind in CALIBRATION_KINDS
                                       if (f := calibration_path(path, kind)).is_file()}
         if calib is not None:

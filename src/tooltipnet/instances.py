@@ -404,10 +404,10 @@ def _split_by_nearest_shaft(wp: _Piece, groups: list[int], pieces: list[_Piece],
 def _ridge_half_width(shape: tuple[int, int], pieces: list[_Piece]) -> float:
     """Half the width of a band-like region: the median distance-to-background on its ridge (the pixels whose
     distance is a local maximum), which a crossing of two bands does not inflate the way the maximum would."""
-    rows = np.concatenate([p.rows for p in pieces] or [np.zeros(0, np.intp)])
-    cols = np.concatenate([p.cols for p in pieces] or [np.zeros(0, np.intp)])
-    if rows.size == 0:
+    if not pieces:
         return 0.0
+    rows = np.concatenate([p.rows for p in pieces])
+    cols = np.concatenate([p.cols for p in pieces])
     dist = distance_to_zero(_ringed_box(rows, cols))
     ridge = (dist > 1.0) & (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8)))
     return float(np.median(dist[ridge])) if ridge.any() else float(dist.max())

@@ -336,6 +336,7 @@ class TipCalibration:
 #: other, the confidence is off by about 0.09 (docs/benchmarks.md, "A second calibration, for clean masks").
 CALIBRATION_KINDS: tuple[str, ...] = ("flawed", "clean")
 DEFAULT_CALIBRATION = "flawed"
+_CHOOSE_CALIBRATION = f"choose {' or '.join(CALIBRATION_KINDS)}, or give a calibration .json file"
 
 
 def calibration_path(checkpoint: str | Path, kind: str = DEFAULT_CALIBRATION) -> Path:
@@ -345,8 +346,7 @@ def calibration_path(checkpoint: str | Path, kind: str = DEFAULT_CALIBRATION) ->
     from tooltipnet.models.weights import WEIGHTS_NAME
 
     if kind not in CALIBRATION_KINDS:
-        raise InputError(f"calibration {kind!r}: choose {' or '.join(CALIBRATION_KINDS)}, or give a calibration "
-                         ".json file")
+        raise InputError(f"calibration {kind!r}: {_CHOOSE_CALIBRATION}")
     checkpoint = Path(checkpoint)
     if checkpoint.is_dir():
         checkpoint = checkpoint / WEIGHTS_NAME
@@ -370,8 +370,7 @@ def resolve_calibration(checkpoint: str | Path, choice: str | Path | None) -> Pa
         return path
     path = Path(choice)
     if path.suffix.lower() != ".json":
-        raise InputError(f"--calibration {choice}: choose {' or '.join(CALIBRATION_KINDS)}, or give a calibration "
-                         ".json file")
+        raise InputError(f"--calibration {choice}: {_CHOOSE_CALIBRATION}")
     if not path.is_file():
         raise InputError(f"--calibration {choice}: no such file")
     return path

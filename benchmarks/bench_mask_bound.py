@@ -3,6 +3,7 @@ against the bundled model's.
 
     python benchmarks/bench_mask_bound.py [--dataset data/sim9915] [--split test] [--all-tips]
         [--out runs/mask_bound] [--limit N] [--no-model] [--sheet docs/figures/mask-bound-sim.png]
+        [--tolerance 0.01]
 
 For each frame the simulator's annotation gives the camera, the pose and the joints (of the instrument the dataset
 was simulated with: the built-in LND or a user's instrument file); :mod:`tooltipnet.eval.ambiguity`
@@ -11,6 +12,10 @@ the simulator's prior and finds the largest share of them that one answer puts w
 split bounds the accuracy of every method that sees the mask (and more than bounds one that sees a flawed mask);
 the integral of its complement bounds the mean frame RMSE from below. Prints Markdown tables by depth class
 (:mod:`tooltipnet.eval.depth`, on the dataset's own masks) with the bundled model's figures beside the bound's.
+
+``--tolerance F`` keeps, beside the exact renders, every setting whose label map differs from the frame's in at most
+F times the gripper pixels of the frame's clean mask: the bound for a method that cannot tell apart masks so close
+(scaled by the gripper, as the model's crop is; ``jaw_posterior``'s ``tolerance``). 0 is the exact bound.
 
 Per-frame results go to ``OUT/<dataset>_<split>.jsonl`` as they are made; a rerun skips the frames it holds.
 A first look in seconds, on the 24 clean masks that ship with the package:
@@ -58,10 +63,17 @@ def main() -> None:
     parser.add_argument("--sheet", type=Path, default=None,
                         help="write a contact sheet of the frames the mask leaves most open")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--tolerance", type=float, default=0.0,
+                        help="also keep jaw settings whose mask differs in at most this share of the frame's "
+                             "gripper pixels (0: pixel for pixel)")
     parser.add_argument("--pairs", type=int, default=0,
                         help="instead: the first N two-instrument frames of bench_realistic.py (seed 7), each "
                              "instrument's bound in the frame and alone")
     args = parser.parse_args()
+    if not 0.0 <= args.tolerance < 1.0:
+        raise SystemExit(f"--tolerance {args.tolerance}: give a share of the gripper's pixels in [0, 1)")
+    if args.tolerance and args.pairs:
+        raise SystemExit("--tolerance applies to one-instrument datasets, not to --pairs")
     if args.pairs:
         pair_bounds(args)
         return
@@ -87,7 +99,8 @@ def main() -> None:
         raise SystemExit(f"{args.dataset}: {len(lacking)} frames (first {lacking[0]}) carry no simulator pose in "
                          f"annotations.json; the bound needs the camera, pose and joints")
     args.out.mkdir(parents=True, exist_ok=True)
-    log = args.out / f"{args.dataset.name}_{args.split}{'_all' if args.all_tips else ''}.jsonl"
+    tolerance = f"_tol{args.tolerance:g}" if args.tolerance else ""
+    log = args.out / f"{args.dataset.name}_{args.split}{'_all' if args.all_tips else ''}{tolerance}.jsonl"
     done = {}
     if log.exists():
         for line in log.read_text().splitlines():
@@ -98,11 +111,13 @@ def main() -> None:
             if f.name in done:
                 continue
             placed, camera = placed_from_record(meta_of[f.name], instrument)
-            post = jaw_posterior(placed, camera, config, px_step=args.px_step, tips_inside=not args.all_tips)
+            post = jaw_posterior(placed, camera, config, px_step=args.px_step, tips_inside=not args.all_tips,
+                                 tolerance=args.tolerance)
             hit = best_hit_probability(post)
             hit_guaranteed = best_hit_probability(post, guaranteed=True)
             labels = truth.read_labels(f)[0]
             row = {"name": f.name, "class": depth_class(frame_depth(tip_depths(labels, f.tips))),
+                   "tolerance_px": post.tolerance_px,
                    "settings": len(post.tips), "renders": post.renders, "determined": post.determined,
                    "spread_px": round(post.spread_px, 2), "hit": [round(float(v), 5) for v in hit],
                    "floor_px": round(float(mean_error_floor(hit)), 4),
@@ -134,7 +149,9 @@ def main() -> None:
                 outside_crop[k] = crop is not None and crop.outside_px(f.tips) > 0
 
     print(f"## {truth.name} ({args.split}, {len(rows)} frames{', all tips' if args.all_tips else ', tips inside'}),"
-          f" lattice step {args.px_step} px\n")
+          f" lattice step {args.px_step} px"
+          + (f", masks within {args.tolerance:g} of the gripper's pixels count as the same" if args.tolerance else "")
+          + "\n")
     print("| frames | n | left open by the mask | best accuracy | (guaranteed) | mean RMSE floor px | (guaranteed) |"
           + (" bundled model: accuracy | RMSE px |" if model_rmse is not None else ""))
     print("|---|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if model_rmse is not None else ""))
@@ -177,8 +194,9 @@ def main() -> None:
             f, r = truth.frames[i], rows[i]
             tiles.append(overlay_tile(truth.read_labels(f)[0], f.tips, np.array(r["far_tips"]),
                                       [f"{f.name} bound {bound[i]:.2f}", f"spread {r['spread_px']:.0f} px"]))
+        same = (f"a mask within {args.tolerance:g} of the gripper's pixels" if args.tolerance else "the same mask")
         contact_sheet(tiles, args.sheet, f"{truth.name}: masks that many jaw settings render (bound = best chance "
-                      f"of a hit)", legend="rings: true tips   crosses: another jaw setting that renders the same mask")
+                      f"of a hit)", legend=f"rings: true tips   crosses: another jaw setting that renders {same}")
         print(f"\nwrote {args.sheet}")
 
 

@@ -95,6 +95,32 @@ def test_a_plain_side_view_pins_both_jaws_and_an_instrument_without_jaws_is_refu
         jaw_posterior(PlacedInstrument(rigid, side_view().joints, side_view().cam_T_instrument), CAM, renderer=renderer)
 
 
+def test_a_tolerance_keeps_the_settings_within_that_share_of_the_gripper_and_opens_a_pinned_view(renderer):
+    from tooltipnet.errors import TooltipnetError
+    from tooltipnet.labels import Part
+
+    placed = side_view()
+    truth = renderer.render(Scene(CAM, [placed])).labels
+    gripper = int(np.count_nonzero(truth == Part.GRIPPER))
+    share = 36.4 / gripper  # one lattice step of this view changes a dozen or more pixels
+    post = jaw_posterior(placed, CAM, renderer=renderer, tolerance=share)
+    assert post.tolerance_px == 36
+    # the exact sweep pins both jaws of this view; the slack lets each jaw turn a little
+    assert not post.determined and len(post.tips) > 4 and post.spread_px > 0.5
+    np.testing.assert_allclose(post.tips[post.true_index], jaw_posterior(placed, CAM, renderer=renderer).tips[0],
+                               atol=1e-9)
+    differing = []
+    for k in range(len(post.tips)):
+        other = PlacedInstrument(placed.instrument, post.joints[k], placed.cam_T_instrument)
+        differing.append(int(np.count_nonzero(renderer.render(Scene(CAM, [other])).labels != truth)))
+    assert 0 < max(differing) <= post.tolerance_px
+    wider = jaw_posterior(placed, CAM, renderer=renderer, tolerance=3 * share)
+    assert wider.spread_px > post.spread_px and len(wider.tips) > len(post.tips)
+    for bad in (-0.01, 1.0):
+        with pytest.raises(TooltipnetError, match="tolerance"):
+            jaw_posterior(placed, CAM, renderer=renderer, tolerance=bad)
+
+
 def test_the_best_answer_on_two_clusters_and_no_answer_beats_it():
     rng = np.random.default_rng(3)
     base = np.array([[100.0, 100.0], [120.0, 90.0]])

@@ -31,6 +31,7 @@ import numpy as np
 from tooltipnet.coords import inside_image
 from tooltipnet.errors import TooltipnetError
 from tooltipnet.eval.metrics import frame_rmse
+from tooltipnet.labels import Part
 from tooltipnet.sim import kinematics as kin
 from tooltipnet.sim.camera import PinholeCamera
 from tooltipnet.sim.render import NEAR, PlacedInstrument, Renderer, Scene, default_renderer
@@ -46,7 +47,8 @@ class JawPosterior:
     """The jaw settings that render a frame's mask: their joints (M, 4), tips (M, 2, 2) px, jaw 1 then jaw 2, and
     prior weights (M,) summing to 1, heaviest first; ``true_index`` is the true setting's row. ``step_rad`` is the
     lattice step; ``renders`` how many settings were rendered; ``determined`` is True where the mask pinned both
-    jaws finer than the lattice (the posterior is the truth alone)."""
+    jaws finer than the lattice (the posterior is the truth alone); ``tolerance_px`` how many pixels a kept
+    setting's mask may differ by (0: none, :func:`jaw_posterior`'s ``tolerance``)."""
 
     joints: np.ndarray
     tips: np.ndarray
@@ -55,6 +57,7 @@ class JawPosterior:
     renders: int
     determined: bool
     true_index: int = 0
+    tolerance_px: int = 0
 
     @property
     def spread_px(self) -> float:
@@ -112,7 +115,8 @@ def jaw_region(placed: PlacedInstrument, camera: PinholeCamera,
 def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: SceneConfig = SceneConfig(),
                   renderer: Renderer | None = None, px_step: float = 0.5, max_renders: int = 6_000,
                   tips_inside: bool = False, others: Sequence[PlacedInstrument] = (),
-                  allowed: Callable[[PlacedInstrument], bool] | None = None) -> JawPosterior:
+                  allowed: Callable[[PlacedInstrument], bool] | None = None,
+                  tolerance: float = 0.0) -> JawPosterior:
     """The jaw settings (yaw q3, opening q4; everything else as ``placed``) that render the label map of the true
     setting, with their prior weights.
 
@@ -126,7 +130,15 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     of a split that was chosen so (``--tips-inside``), where no method need consider a tip past the border.
     ``others`` are more instruments in the frame, held where they are (they hide what they cover); ``allowed``
     keeps only the settings (the instrument posed so) for which it returns True, as a frame's selection did.
+    ``tolerance > 0`` also keeps settings whose label map differs from the true one in at most that share of the
+    true mask's gripper pixels (:attr:`JawPosterior.tolerance_px`): the posterior of an observer who cannot tell
+    masks so close apart. A share rather than a count, because the model's crop is scaled to the gripper
+    (:mod:`tooltipnet.models.gripper_frame`), so a share is a fixed resolution at its input. No learned method
+    reads a mask pixel for pixel (area downsampling, edges that wander), so this is the bound such a method can
+    hope to meet; the exact one (0) holds for every method.
     """
+    if not 0.0 <= tolerance < 1.0:
+        raise TooltipnetError(f"tolerance {tolerance}: give a share of the gripper's pixels in [0, 1)")
     renderer = renderer if renderer is not None else default_renderer()
     inst = placed.instrument
     links = _moving_links(placed)
@@ -147,6 +159,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
         region = (0, 0, w, h)
     visible = region[2] > region[0] and region[3] > region[1]
     target = renderer.render_labels(scene, region) if visible else None
+    # the region holds every pixel the jaws can reach, so all of the gripper
+    tolerance_px = int(round(tolerance * np.count_nonzero(target == Part.GRIPPER))) if visible else 0
 
     pin = placed.link_poses_in_camera()[links[0]][:3, 3]
     true_tips_3d = kin.apply(T, inst.tip_positions(q_true))
@@ -176,7 +190,10 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
             return True
         probe.joints = joints_at(phi)
         renders += 1
-        return bool(np.array_equal(renderer.render_labels(scene, region), target))
+        rendered = renderer.render_labels(scene, region)
+        if tolerance_px == 0:
+            return bool(np.array_equal(rendered, target))
+        return int(np.count_nonzero(rendered != target)) <= tolerance_px
 
     while True:
         renders = 0
@@ -230,10 +247,12 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
         np.broadcast_to(shaft_dir, anchors.shape), rays, config)
     total = weight.sum()
     if len(tips) == 1 or not total > 0:
-        return JawPosterior(q_true[None], camera.project(true_tips_3d)[None], np.ones(1), step, renders, True)
+        return JawPosterior(q_true[None], camera.project(true_tips_3d)[None], np.ones(1), step, renders, True,
+                            tolerance_px=tolerance_px)
     order = np.argsort(-weight, kind="stable")
     true_index = int(np.flatnonzero(order == 0)[0])  # row 0 was the true setting
-    return JawPosterior(qs[order], tips[order], weight[order] / total, step, renders, False, true_index)
+    return JawPosterior(qs[order], tips[order], weight[order] / total, step, renders, False, true_index,
+                        tolerance_px)
 
 
 def best_hit_probability(posterior: JawPosterior, radii: np.ndarray = DEFAULT_RADII_PX, guaranteed: bool = False,

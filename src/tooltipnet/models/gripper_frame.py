@@ -117,10 +117,13 @@ def gripper_extent(labels: np.ndarray, min_extent_px: float = 12.0) -> tuple[np.
 def _border_contact(labels: np.ndarray) -> np.ndarray | None:
     """x, y ``(2,)``: the mean of the gripper's pixels on the image's outermost rows and columns; None if fewer
     than :data:`MIN_BORDER_PIXELS`."""
-    on_border = np.zeros(labels.shape, bool)
-    on_border[[0, -1], :] = True
-    on_border[:, [0, -1]] = True
-    ys, xs = np.nonzero(on_border & (labels == int(Part.GRIPPER)))
+    # The four edges alone (each corner once), not a mask of the whole image.
+    h, w = labels.shape
+    gripper = int(Part.GRIPPER)
+    top, bottom = np.flatnonzero(labels[0] == gripper), np.flatnonzero(labels[-1] == gripper)
+    left, right = np.flatnonzero(labels[1:-1, 0] == gripper) + 1, np.flatnonzero(labels[1:-1, -1] == gripper) + 1
+    xs = np.concatenate([top, bottom, np.zeros(len(left)), np.full(len(right), w - 1)])
+    ys = np.concatenate([np.zeros(len(top)), np.full(len(bottom), h - 1), left, right])
     return np.array([xs.mean(), ys.mean()]) if len(xs) >= MIN_BORDER_PIXELS else None
 
 

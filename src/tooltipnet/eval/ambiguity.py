@@ -131,11 +131,11 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
     ``others`` are more instruments in the frame, held where they are (they hide what they cover); ``allowed``
     keeps only the settings (the instrument posed so) for which it returns True, as a frame's selection did.
     ``tolerance > 0`` also keeps settings whose label map differs from the true one in at most that share of the
-    true mask's gripper pixels (:attr:`JawPosterior.tolerance_px`): the posterior of an observer who cannot tell
-    masks so close apart. A share rather than a count, because the model's crop is scaled to the gripper
-    (:mod:`tooltipnet.models.gripper_frame`), so a share is a fixed resolution at its input. No learned method
-    reads a mask pixel for pixel (area downsampling, edges that wander), so this is the bound such a method can
-    hope to meet; the exact one (0) holds for every method.
+    true mask's gripper pixels in the jaws' reach (:attr:`JawPosterior.tolerance_px`; with ``others``, theirs
+    there count too): the posterior of an observer who cannot tell masks so close apart. A share rather than a
+    count, because the model's crop is scaled to the gripper (:mod:`tooltipnet.models.gripper_frame`), so a share
+    is a fixed resolution at its input. No learned method reads a mask pixel for pixel (area downsampling, edges
+    that wander), so this says what such a method can hope for; the exact bound (0) holds for every method.
     """
     if not 0.0 <= tolerance < 1.0:
         raise TooltipnetError(f"tolerance {tolerance}: give a share of the gripper's pixels in [0, 1)")

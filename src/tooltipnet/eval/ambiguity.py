@@ -190,10 +190,8 @@ def jaw_posterior(placed: PlacedInstrument, camera: PinholeCamera, config: Scene
             return True
         probe.joints = joints_at(phi)
         renders += 1
-        rendered = renderer.render_labels(scene, region)
-        if tolerance_px == 0:
-            return bool(np.array_equal(rendered, target))
-        return int(np.count_nonzero(rendered != target)) <= tolerance_px
+        # with no tolerance, the very same mask
+        return int(np.count_nonzero(renderer.render_labels(scene, region) != target)) <= tolerance_px
 
     while True:
         renders = 0

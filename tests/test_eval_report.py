@@ -389,3 +389,78 @@ def test_frames_are_reported_by_how_plainly_the_mask_shows_their_tips(tmp_path):
     assert doc["summary_by_tip_depth"]["on the outline (|d| < 0.1 r)"]["n_frames"] == 2
     assert all(f["tip_depth"] is not None for f in doc["frames"])
     assert "## By how plainly the mask shows the tips" in report.markdown()
+
+
+def test_the_report_says_how_far_each_methods_confidence_holds(tmp_path):
+    """A method sure of its three right frames (0.9) and unsure of its two wrong ones (0.2) ranks every hit above
+    every miss (AUROC 1) and is off by the ECE worked out by hand; the same answers read back from a keypoint
+    file give the same check, a method sure of its misses ranks them backwards (AUROC 0), and the SVD baseline,
+    which gives no confidence, has no row. The reliability plot is drawn."""
+    ds = make_dataset(tmp_path / "ds", bad=False)
+
+    def answers(sure_of_hits):
+        def method(labels):
+            shift = int((labels[30] == Part.SHAFT).sum()) - 30
+            right = shift < 6  # frames of shift 0, 2, 4 right; 6 and 8 off by 30 px
+            tips = instrument(shift)[1] + (0.0 if right else 30.0)
+            conf = 0.9 if right == sure_of_hits else 0.2
+            return TipPrediction(tips, np.full(2, conf))
+        return method
+
+    truth = load_dataset_dir(ds)
+    sure = answers(True)
+    labels = [truth.read_labels(f)[0] for f in truth.frames]
+    kps = Keypoints([f.name for f in truth.frames], np.array([sure(lab).tips for lab in labels]),
+                    confidence=np.array([sure(lab).confidence for lab in labels]))
+    write_keypoints(tmp_path / "pred.json", kps)
+    report, truths = evaluate({"sure": sure, "backwards": answers(False), "file": tmp_path / "pred.json",
+                               "svd": "svd"}, {"sim": ds}, progress=False)
+    check = report.cell("sim", "sure").confidence_check()
+    assert check.n_tips == 10 and check.hit_rate == pytest.approx(0.6)
+    assert check.mean_confidence == pytest.approx(0.62)
+    assert check.ece == pytest.approx((6 * 0.1 + 4 * 0.2) / 10)
+    assert check.brier == pytest.approx((6 * 0.01 + 4 * 0.04) / 10)
+    assert check.tip_auroc == 1.0 and check.frame_auroc == 1.0
+    assert report.cell("sim", "file").confidence_check().to_dict() == pytest.approx(check.to_dict())
+    backwards = report.cell("sim", "backwards").confidence_check()
+    assert backwards.tip_auroc == 0.0 and backwards.ece == pytest.approx((6 * 0.8 + 4 * 0.9) / 10)
+    assert report.cell("sim", "svd").confidence_check() is None
+    paths = report.write(tmp_path / "out", truths, worst=0)
+    doc = json.loads(paths["JSON"].read_text())
+    assert doc["results"]["sim"]["sure"]["confidence_check"]["ece"] == pytest.approx(0.14)
+    assert doc["results"]["sim"]["svd"]["confidence_check"] is None
+    assert doc["results"]["sim"]["sure"]["frames"][0]["confidence"] == [0.9, 0.9]
+    md = paths["Markdown"].read_text()
+    section = md.split("## Confidence", 1)[1].split("##", 1)[0]
+    assert "| sim | sure | 10 | 0.620 | 0.600 | 0.140 |" in section and "| sim | svd |" not in section
+    with Image.open(paths["reliability"]) as img:
+        assert img.format == "PNG" and img.size[0] > 300
+        assert len(np.unique(np.asarray(img.convert("RGB")).reshape(-1, 3), axis=0)) > 5
+
+
+def test_a_calibration_without_a_checkpoint_is_a_one_line_error(tmp_path):
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    r = CliRunner().invoke(app, ["evaluate", "-d", str(ds), "-m", "svd", "--calibration", "clean", "-o",
+                                 str(tmp_path / "o")])
+    assert r.exit_code == 2 and "--calibration clean" in r.output and "--checkpoint" in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_bundled_model_is_named_bundled_and_its_two_calibrations_differ(tmp_path):
+    """``--checkpoint bundled`` runs the package's weights; ``--calibration clean`` maps the same raw scores to
+    other confidences (clean masks hit more often at a raw score), so the report's mean confidence moves while the
+    tips stay the same."""
+    pytest.importorskip("torch")
+    ds = make_dataset(tmp_path / "ds", bad=False)
+    docs = {}
+    for kind in ("flawed", "clean"):
+        out = tmp_path / kind
+        r = CliRunner().invoke(app, ["evaluate", "-d", f"sim={ds}", "--checkpoint", "bundled", "--calibration", kind,
+                                     "-o", str(out), "--no-progress", "--worst", "0"])
+        assert r.exit_code == 0, r.output
+        docs[kind] = json.loads((out / "report.json").read_text())["results"]["sim"]["bundled"]
+        assert "## Confidence" in (out / "report.md").read_text() and (out / "reliability.png").is_file()
+    flawed, clean = (docs[k]["confidence_check"] for k in ("flawed", "clean"))
+    assert flawed["n_tips"] == clean["n_tips"] == 10 and flawed["hit_rate"] == clean["hit_rate"]
+    assert [f["pred"] for f in docs["flawed"]["frames"]] == [f["pred"] for f in docs["clean"]["frames"]]
+    assert clean["mean_confidence"] != flawed["mean_confidence"]

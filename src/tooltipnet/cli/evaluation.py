@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import device_option, mask_encoding_option, palette_option
+from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option
 
 
 def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity, limit,
@@ -33,12 +33,14 @@ def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, 
     return truths
 
 
-def _methods(method, checkpoint, predictions, dataset_names, device="cpu"):
+def _methods(method, checkpoint, predictions, dataset_names, device="cpu", calibration=None):
     from tooltipnet.errors import InputError
     from tooltipnet.eval.report import builtin_methods, parse_named, tooltipnet_method
 
     methods: dict = {}
     known = builtin_methods()
+    if calibration is not None and not checkpoint:
+        raise InputError(f"--calibration {calibration}: it calibrates a --checkpoint's confidence; give one")
     for m in method:
         if m not in known:
             raise InputError(f"--method {m!r}: unknown; choose one of {', '.join(known)} (or --checkpoint PATH)")
@@ -46,7 +48,7 @@ def _methods(method, checkpoint, predictions, dataset_names, device="cpu"):
     for name, path in parse_named(checkpoint, "--checkpoint").items():
         if name in methods:
             raise InputError(f"--checkpoint: the method name {name!r} is already taken")
-        methods[name] = tooltipnet_method(path, device)
+        methods[name] = tooltipnet_method(path, device, calibration)
     for spec in predictions:
         target, sep, path = spec.rpartition("=")
         if not sep:
@@ -79,7 +81,7 @@ def register(app: typer.Typer) -> None:
                                          "two true tips lie inside the image (the paper's protocol)."),
         method: List[str] = typer.Option([], "--method", "-m", help="Method to run: svd."),
         checkpoint: List[str] = typer.Option([], "--checkpoint", help="[NAME=]PATH of a ToolTipNet checkpoint "
-                                             "to run."),
+                                             "to run ('bundled': the package's own model)."),
         predictions: List[str] = typer.Option([], "--predictions", help="Predicted tips (any keypoint format): "
                                               "FILE, METHOD=FILE, or METHOD@DATASET=FILE for one dataset."),
         threshold: float = typer.Option(10.0, help="Accuracy threshold on the per-frame RMSE, px."),
@@ -94,8 +96,10 @@ def register(app: typer.Typer) -> None:
         limit: Optional[int] = typer.Option(None, min=1, help="Evaluate only the first N frames of each dataset."),
         progress: bool = typer.Option(True, help="Show a progress bar."),
         device: str = device_option("the network of each --checkpoint"),
+        calibration: Optional[str] = calibration_option(),
     ) -> None:
-        """Evaluate tip detectors against ground truth: Table-1 Markdown, JSON, PCK plot, worst-frame overlays."""
+        """Evaluate tip detectors against ground truth: Table-1 Markdown, JSON, PCK plot, worst-frame overlays, and
+        how far each method's confidence holds (ECE, AUROC, a reliability plot)."""
         from tooltipnet.eval.report import evaluate as run_evaluation
         from tooltipnet.io.masks import optional_palette
 
@@ -106,7 +110,7 @@ def register(app: typer.Typer) -> None:
             if t.excluded_tips_outside:
                 typer.echo(f"{name}: left out {t.excluded_tips_outside} frame(s) with a true tip outside the image",
                            err=True)
-        methods = _methods(method, checkpoint, predictions, set(truths), device)
+        methods = _methods(method, checkpoint, predictions, set(truths), device, calibration)
         report, truths = run_evaluation(methods, truths, threshold_px=threshold, strict=strict, progress=progress,
                                         instrument=instrument)
         paths = report.write(out, truths, worst, misses)

@@ -14,7 +14,9 @@ ranks answers but is not a probability. Calibration maps it onto one, fitted on 
   and turns an answer below a chosen frame confidence into "no tip" (``low_confidence``), and
   :func:`selective_curve` gives accuracy against coverage for every such choice;
 * :func:`consistency_confidence` gives any detector a raw confidence: how little its tips move when the mask is
-  perturbed by mild real-mask flaws (:mod:`tooltipnet.sim.flaws`). The SVD baseline has no confidence of its own.
+  perturbed by mild real-mask flaws (:mod:`tooltipnet.sim.flaws`). The SVD baseline has no confidence of its own;
+* :func:`check_confidence` says how far a detector's confidence holds on labelled frames (ECE, Brier,
+  AUROC), for ``tooltipnet evaluate``'s report.
 
 Shapes: ``N`` frames, 2 tips; raw confidences ``(N, 2)`` or flat ``(M,)``; hits boolean of the same shape.
 """
@@ -563,3 +565,52 @@ def auroc(score: np.ndarray, hit: np.ndarray) -> float:
         return float("nan")
     ranks = rankdata(score)
     return float((ranks[hit].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# A detector's confidence checked on labelled frames (``tooltipnet evaluate``)
+
+
+@dataclass
+class ConfidenceCheck:
+    """Whether a detector's per-tip confidence says the chance of a hit on one set of frames: over the ``n_tips``
+    answered tips that carry a confidence, their ``mean_confidence`` against the share of them that hit
+    (``hit_rate``; equal for a calibrated detector), ECE and Brier score, and how well the confidence ranks hits
+    above misses per tip and per frame (AUROC; a frame is as sure as its less sure tip). ``tip_confidence`` and
+    ``tip_hit`` (``(n_tips,)``) are what the figures draw."""
+
+    n_tips: int
+    mean_confidence: float
+    hit_rate: float
+    ece: float
+    brier: float
+    tip_auroc: float
+    frame_auroc: float
+    tip_confidence: np.ndarray
+    tip_hit: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"n_tips": self.n_tips, "mean_confidence": self.mean_confidence, "hit_rate": self.hit_rate,
+                "ece": self.ece, "brier": self.brier, "tip_auroc": self.tip_auroc, "frame_auroc": self.frame_auroc}
+
+
+def check_confidence(confidence: np.ndarray, pred: np.ndarray, true: np.ndarray,
+                     threshold_px: float = DEFAULT_THRESHOLD_PX) -> ConfidenceCheck | None:
+    """:class:`ConfidenceCheck` of per-tip ``confidence`` ``(N, 2)`` for predicted and true tips ``(N, 2, 2)``;
+    a hit is a tip within ``threshold_px`` of its true tip (best pairing). Frames without an answer, and tips
+    without a confidence, are left out (coverage is the report's own column); None where no tip is left."""
+    confidence = np.asarray(confidence, float).reshape(-1, 2)
+    pred = np.asarray(pred, float).reshape(-1, 2, 2)
+    true = np.asarray(true, float).reshape(-1, 2, 2)
+    answered = np.isfinite(pred).all(axis=(1, 2))
+    tip_ok = answered[:, None] & np.isfinite(confidence)
+    if not tip_ok.any():
+        return None
+    hits = tip_hits(pred, true, threshold_px)
+    conf, hit = confidence[tip_ok], hits[tip_ok]
+    frame_ok = tip_ok.all(axis=1)
+    frame_auc = (auroc(frame_raw_confidence(confidence[frame_ok]), frame_hits(pred, true, threshold_px)[frame_ok])
+                 if frame_ok.any() else float("nan"))
+    return ConfidenceCheck(int(conf.size), float(conf.mean()), float(hit.mean()),
+                           expected_calibration_error(conf, hit), brier_score(conf, hit), auroc(conf, hit),
+                           frame_auc, conf, hit)

@@ -32,6 +32,7 @@ from typing import Callable, Mapping, Sequence, Union
 import numpy as np
 
 from tooltipnet.errors import InputError, TooltipnetError
+from tooltipnet.eval.calibration import ConfidenceCheck, check_confidence
 from tooltipnet.eval.depth import DEPTH_LABELS, depth_class, frame_depth, tip_depths
 from tooltipnet.eval.metrics import (
     DEFAULT_THRESHOLD_PX,
@@ -63,15 +64,16 @@ def builtin_methods() -> dict[str, Method]:
     return {"svd": detect_tips_svd}
 
 
-def tooltipnet_method(checkpoint: str | Path, device: str = "cpu") -> Method:
+def tooltipnet_method(checkpoint: str | Path, device: str = "cpu", calibration: str | Path | None = None) -> Method:
     """ToolTipNet from a checkpoint, as a method (imported lazily: torch is heavy and optional here), its network
-    on ``device`` (``TipDetector.to``)."""
+    on ``device`` (``TipDetector.to``), its confidence calibrated by ``calibration`` (``TipDetector.from_checkpoint``:
+    None for the default one beside the weights, ``"clean"``, or a calibration ``.json``)."""
     path = Path(checkpoint)
     try:
         from tooltipnet.models.detector import TipDetector
     except ImportError as exc:
         raise InputError(f"--checkpoint {path}: the ToolTipNet detector cannot be loaded ({exc})") from None
-    return TipDetector.from_checkpoint(path, device=device)
+    return TipDetector.from_checkpoint(path, device=device, calibration=calibration)
 
 
 # ---------------------------------------------------------------------------------------------------- results
@@ -97,6 +99,8 @@ class Cell:
     #: Per frame (N,), the signed depth of its less plainly shown true tip in the mask (:mod:`.depth`); None where
     #: the evaluation did not measure it.
     tip_depth: np.ndarray | None = None
+    #: Per frame (N, 2), the confidence the method gave each predicted tip (NaN where it gave none).
+    confidence: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.frames)
@@ -104,6 +108,8 @@ class Cell:
             self.all_visible = np.asarray(self.all_visible, dtype=bool).reshape(n)
         if self.tip_depth is not None:
             self.tip_depth = np.asarray(self.tip_depth, dtype=np.float64).reshape(n)
+        if self.confidence is not None:
+            self.confidence = np.asarray(self.confidence, dtype=np.float64).reshape(n, 2)
         self.true = np.asarray(self.true, dtype=np.float64).reshape(n, 2, 2)
         self.pred = np.asarray(self.pred, dtype=np.float64).reshape(n, 2, 2)
         self.rmse = frame_rmse(self.pred, self.true) if n else np.zeros(0)
@@ -135,6 +141,12 @@ class Cell:
         classes = np.array([depth_class(d) for d in self.tip_depth])
         return [(label, summarize(self.rmse[classes == label], self.threshold_px))
                 for label in DEPTH_LABELS if (classes == label).any()]
+
+    def confidence_check(self) -> ConfidenceCheck | None:
+        """How far the method's confidence can be trusted on these frames; None where it gave none."""
+        if self.confidence is None:
+            return None
+        return check_confidence(self.confidence, self.pred, self.true, self.threshold_px)
 
     def pck(self, identity: bool = False) -> np.ndarray:
         return pck(self.rmse_identity if identity else self.rmse, PCK_THRESHOLDS_PX)
@@ -264,6 +276,20 @@ class Report:
                 cells = [f"{got[k].n_frames} / {_f(got[k].rmse_mean, 2)} / {_f(got[k].accuracy, 3)}" if k in got
                          else "0" for k in labels]
                 out.append(f"| {d} | {m} | " + " | ".join(cells) + " |")
+        checks = [(d, m, k) for d in self.datasets for m in self.methods
+                  if (c := self.cell(d, m)) is not None and (k := c.confidence_check()) is not None]
+        if checks:
+            out += ["", "## Confidence", "",
+                    f"Whether each method's confidence is the chance that a tip lies within {t:g} px of the truth on "
+                    f"these frames: over the answered tips that carry one, the mean confidence against the share "
+                    f"that hit (equal for a calibrated method), ECE (0 = calibrated) and Brier score, and AUROC "
+                    f"(how well it ranks hits above misses, 0.5 = chance) per tip and per frame (a frame is as sure "
+                    f"as its less sure tip).", "",
+                    "| Dataset | Method | Tips | Mean confidence | Share within | ECE ↓ | Brier ↓ | Tip AUROC ↑ "
+                    "| Frame AUROC ↑ |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+            for d, m, k in checks:
+                out.append(f"| {d} | {m} | {k.n_tips} | {_f(k.mean_confidence, 3)} | {_f(k.hit_rate, 3)} | "
+                           f"{_f(k.ece, 3)} | {_f(k.brier, 3)} | {_f(k.tip_auroc, 3)} | {_f(k.frame_auroc, 3)} |")
         out += ["", "## Skipped and problem frames", ""]
         any_issue = False
         for d in self.datasets:
@@ -305,6 +331,7 @@ class Report:
             si = c.summary_identity
             by_vis = c.summary_by_visibility()
             by_depth = c.summary_by_depth()
+            check = c.confidence_check()
             results.setdefault(d, {})[m] = {
                 "summary": _num(c.summary.to_dict()),
                 "summary_identity": None if si is None else _num(si.to_dict()),
@@ -314,6 +341,7 @@ class Report:
                 "pck": _num(c.pck()),
                 "pck_identity": None if c.rmse_identity is None else _num(c.pck(identity=True)),
                 "ms_per_frame": _num(c.ms_per_frame),
+                "confidence_check": None if check is None else _num(check.to_dict()),
                 "no_answer": c.no_answer_counts(),
                 "issues": [{"file": i.file, "frame": i.frame, "message": i.message} for i in c.issues],
                 "frames": [
@@ -321,7 +349,8 @@ class Report:
                      "rmse_identity": None if c.rmse_identity is None else _num(c.rmse_identity[i]),
                      "status": c.status[i], "pred": _num(c.pred[i]), "true": _num(c.true[i]),
                      "tips_visible": None if c.all_visible is None else bool(c.all_visible[i]),
-                     "tip_depth": None if c.tip_depth is None else _num(c.tip_depth[i])}
+                     "tip_depth": None if c.tip_depth is None else _num(c.tip_depth[i]),
+                     "confidence": None if c.confidence is None else _num(c.confidence[i])}
                     for i, f in enumerate(c.frames)
                 ],
             }
@@ -341,10 +370,11 @@ class Report:
 
     def write(self, out_dir: str | Path, truths: Mapping[str, GroundTruth] | None = None,
               worst: int = 8, misses: int = 0) -> dict[str, Path]:
-        """Write ``report.md``, ``report.json``, ``pck.png`` and, given the ground truth (for the masks),
-        ``worst_<dataset>_<method>.png`` per cell and (``misses > 0``) ``misses_<dataset>_<method>.png``: that many
-        misses drawn at random (seed 0) from those whose tips the annotation calls visible, where it says (the
-        worst frames are the strangest; a random sample shows the usual failure). Returns the paths by label."""
+        """Write ``report.md``, ``report.json``, ``pck.png``, ``reliability.png`` where a method gave confidences,
+        and, given the ground truth (for the masks), ``worst_<dataset>_<method>.png`` per cell and (``misses > 0``)
+        ``misses_<dataset>_<method>.png``: that many misses drawn at random (seed 0) from those whose tips the
+        annotation calls visible, where it says (the worst frames are the strangest; a random sample shows the
+        usual failure). Returns the paths by label."""
         from tooltipnet.eval.figures import contact_sheet, overlay_tile, plot_pck
         from tooltipnet.io.atomic import write_text_atomic
 
@@ -355,6 +385,14 @@ class Report:
                   for d in self.datasets}
         paths["PCK"] = out / "pck.png"
         plot_pck(curves, PCK_THRESHOLDS_PX, paths["PCK"], self.threshold_px)
+        reliability = {f"{m} on {d}": (k.tip_confidence, k.tip_hit) for (d, m), c in self.cells.items()
+                       if (k := c.confidence_check()) is not None}
+        if reliability:
+            from tooltipnet.eval.calibration import plot_reliability
+
+            paths["reliability"] = plot_reliability(
+                out / "reliability.png", reliability,
+                title=f"Tip confidence against the share within {self.threshold_px:g} px")
         for (d, m), c in self.cells.items():
             truth = (truths or {}).get(d)
             if truth is None:
@@ -462,7 +500,7 @@ def evaluate(
                 if kps is not None:
                     active[m] = (kind, kps)
         rows: dict[str, dict] = {m: {"frames": [], "true": [], "pred": [], "status": [], "issues": [], "ms": [],
-                                     "visible": [], "depth": []} for m in active}
+                                     "visible": [], "depth": [], "confidence": []} for m in active}
         for m, (kind, kps) in active.items():
             if kind == "file":
                 rows[m]["issues"] += list(kps.issues)
@@ -511,7 +549,7 @@ def evaluate(
                                                       f"{m} failed: {type(exc).__name__}: {exc}"))
                         prediction = TipPrediction.no_answer(FAILED)
                     r["ms"].append((time.perf_counter() - t0) * 1000.0)
-                    tips, status = prediction.tips, prediction.status
+                    tips, status, confidence = prediction.tips, prediction.status, prediction.confidence
                 else:
                     row = obj.find(frame.name)
                     if row is None:
@@ -520,23 +558,26 @@ def evaluate(
                             if strict:
                                 raise InputError(str(issue))
                             r["issues"].append(issue)
-                        tips, status = np.full((2, 2), np.nan), MISSING
+                        tips, status, confidence = np.full((2, 2), np.nan), MISSING, np.full(2, np.nan)
                     else:
                         tips, status = obj.tips[row], obj.status[row] or ("ok" if np.isfinite(obj.tips[row]).all()
                                                                           else "no_answer")
+                        confidence = obj.confidence[row]
                 r["frames"].append(frame.name)
                 r["visible"].append(frame.visible)
                 r["depth"].append(depth)
                 r["true"].append(frame.tips)
                 r["pred"].append(tips)
                 r["status"].append(status)
+                r["confidence"].append(confidence)
         bar.close()
         skipped[d] = issues
         for m, r in rows.items():
             cells[(d, m)] = Cell(d, m, r["frames"], np.array(r["true"]).reshape(-1, 2, 2),
                                  np.array(r["pred"]).reshape(-1, 2, 2), r["status"], threshold_px, truth.identity,
                                  r["issues"], float(np.mean(r["ms"])) if r["ms"] else None,
-                                 _all_visible(r["visible"]), np.array(r["depth"]))
+                                 _all_visible(r["visible"]), np.array(r["depth"]),
+                                 np.array(r["confidence"], dtype=np.float64).reshape(-1, 2))
     report = Report(list(truths), list(methods), cells, skipped, {d: t.source for d, t in truths.items()},
                     threshold_px, snapped)
     return report, truths

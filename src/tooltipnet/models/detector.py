@@ -37,6 +37,8 @@ from tooltipnet.prediction import NO_GRIPPER, OK, SHAFT_ONLY, TipPrediction
 
 #: Where the bundled CPU-preset weights live inside the package.
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets" / "model"
+#: The name by which a checkpoint option (``--checkpoint``, ``train.init_from``) takes the bundled weights.
+BUNDLED = "bundled"
 PRECISIONS = ("32", "bf16")  # TipDetector.precision
 #: What runs the network: PyTorch, or onnxruntime on the exported float32 / int8 pipeline beside the weights.
 RUNTIMES = {"torch": None, "onnx": ONNX_NAME, "onnx-int8": INT8_ONNX_NAME}
@@ -241,7 +243,9 @@ class TipDetector:
         ``.json`` path a calibration of your own (:func:`tooltipnet.eval.calibration.resolve_calibration`).
         ``runtime`` ``"onnx"`` or ``"onnx-int8"`` runs the ONNX pipeline exported beside the weights
         (``model.onnx`` / ``model.int8.onnx``; the bundled model ships the int8 one) in onnxruntime, on the CPU.
-        ``device``: where the torch runtime runs the network (:meth:`to`)."""
+        ``device``: where the torch runtime runs the network (:meth:`to`). ``path`` ``"bundled"``
+        (:data:`BUNDLED`) names the package's own weights."""
+        path = ASSET_DIR if str(path) == BUNDLED else path
         chosen = check_runtime_device(runtime, device)  # before the weights load
         detector = cls._load(Path(path), threads, fuse).to(chosen)
         calib = resolve_calibration(path, calibration) if calibrated else None

@@ -1,5 +1,7 @@
 """Evaluate tip detectors on ground truth and write the report: the paper's Table 1 (methods x datasets, RMSE and
-accuracy, with coverage beside accuracy) in Markdown and JSON, a PCK plot, and contact sheets of the worst frames.
+accuracy, with coverage beside accuracy) in Markdown and JSON, a PCK plot, contact sheets of the worst frames, and
+for each method that gives a confidence how far it holds on these frames (:func:`.calibration.check_confidence`, a
+reliability plot).
 
 A *method* is anything ``Callable[[np.ndarray], TipPrediction]`` (a label map (H, W) in, two tips out): the SVD
 baseline (``"svd"``), a ToolTipNet checkpoint (:func:`tooltipnet_method`), or your own function. Predictions

@@ -44,6 +44,11 @@ PRECISIONS = ("32", "bf16")  # TipDetector.precision
 RUNTIMES = {"torch": None, "onnx": ONNX_NAME, "onnx-int8": INT8_ONNX_NAME}
 
 
+def checkpoint_path(source: str | Path) -> Path:
+    """Where a checkpoint option points: :data:`BUNDLED` is the package's own weights (:data:`ASSET_DIR`)."""
+    return ASSET_DIR if str(source) == BUNDLED else Path(source)
+
+
 def check_precision(precision: str, name: str = "precision") -> str:
     """``precision`` if it is one of :data:`PRECISIONS`, else a one-line :class:`InputError` naming ``name`` (the
     attribute, or the command-line flag that set it)."""
@@ -245,7 +250,7 @@ class TipDetector:
         (``model.onnx`` / ``model.int8.onnx``; the bundled model ships the int8 one) in onnxruntime, on the CPU.
         ``device``: where the torch runtime runs the network (:meth:`to`). ``path`` ``"bundled"``
         (:data:`BUNDLED`) names the package's own weights."""
-        path = ASSET_DIR if str(path) == BUNDLED else path
+        path = checkpoint_path(path)
         chosen = check_runtime_device(runtime, device)  # before the weights load
         detector = cls._load(Path(path), threads, fuse).to(chosen)
         calib = resolve_calibration(path, calibration) if calibrated else None

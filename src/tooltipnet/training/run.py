@@ -101,10 +101,10 @@ def init_from_model(net, source: str) -> str:
     """Copy a trained tooltipnet model's weights into ``net`` (same shape, but for the one heatmap of a shared
     head, which starts as the mean of a per-tip model's two); ``"bundled"`` (``BUNDLED``) names the package's own.
     Returns where they came from; :class:`InputError` when they do not fit."""
-    from tooltipnet.models.detector import ASSET_DIR, BUNDLED, TipDetector
+    from tooltipnet.models.detector import TipDetector, checkpoint_path
     from tooltipnet.models.network import NUM_TIPS
 
-    path = ASSET_DIR if source == BUNDLED else Path(source)
+    path = checkpoint_path(source)
     trained = TipDetector.from_checkpoint(path, threads=None, fuse=False).original_net
     theirs, ours = trained.state_dict(), net.state_dict()
     for key in ("head.1.weight", "head.1.bias"):

@@ -118,6 +118,8 @@ class Cell:
         self.rmse_identity = frame_rmse(self.pred, self.true, "identity") if (self.identity and n) else (
             np.zeros(0) if self.identity else None)
         self.swapped = best_pairing(self.pred, self.true) if n else np.zeros(0, bool)
+        self._confidence_check = (None if self.confidence is None else
+                                  check_confidence(self.confidence, self.pred, self.true, self.threshold_px))
 
     @property
     def summary(self) -> Summary:
@@ -145,10 +147,9 @@ class Cell:
                 for label in DEPTH_LABELS if (classes == label).any()]
 
     def confidence_check(self) -> ConfidenceCheck | None:
-        """How far the method's confidence can be trusted on these frames; None where it gave none."""
-        if self.confidence is None:
-            return None
-        return check_confidence(self.confidence, self.pred, self.true, self.threshold_px)
+        """How far the method's confidence can be trusted on these frames; None where it gave none (measured once,
+        with the RMSE, since the Markdown, the JSON and the reliability plot all read it)."""
+        return self._confidence_check
 
     def pck(self, identity: bool = False) -> np.ndarray:
         return pck(self.rmse_identity if identity else self.rmse, PCK_THRESHOLDS_PX)

@@ -551,7 +551,7 @@ def test_the_splitter_s_measures_in_a_bounding_box_equal_their_whole_frame_defin
         whole = cv2.distanceTransform(np.pad((labels > 0).astype(np.uint8), 1), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         assert instrument_width_px(labels) == pytest.approx(max(1.0, 2.0 * float(whole.max()) - 1.0), abs=1e-5)
 
-        pieces, piece_map = _pieces(labels)
+        pieces, piece_map, box = _pieces(labels)
         h, w = piece_map.shape
         padded = np.pad(piece_map, 1)
         expected: dict[tuple[int, int], set[tuple[int, int]]] = {}
@@ -561,7 +561,7 @@ def test_the_splitter_s_measures_in_a_bounding_box_equal_their_whole_frame_defin
                 for r, c in zip(*np.nonzero((piece_map > 0) & (other > 0) & (other != piece_map))):
                     key = (int(piece_map[r, c]) - 1, int(other[r, c]) - 1)
                     expected.setdefault(key, set()).add((int(r), int(c)))
-        got = {k: {tuple(map(int, px)) for px in v} for k, v in _contacts(piece_map).items()}
+        got = {k: {tuple(map(int, px)) for px in v} for k, v in _contacts(piece_map, box).items()}
         assert got == expected
 
         for p in pieces[:4]:

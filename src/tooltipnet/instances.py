@@ -200,20 +200,22 @@ def _axis(points: np.ndarray) -> _Axis:
     return _Axis(centre, direction, float(np.percentile(n, 95)) + 0.5, float(t.min()), float(t.max()), elongation)
 
 
-def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray]:
-    """Connected components (8-connected) of each part: the pieces, and a map (H, W) int32 of piece index + 1."""
+def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray, tuple[int, int, int, int]]:
+    """Connected components (8-connected) of each part: the pieces, a map (H, W) int32 of piece index + 1, and
+    the box ``(x0, y0, w, h)`` that holds them all (every piece cut from them later lies inside it too)."""
     from scipy import ndimage
 
     piece_map = np.zeros(labels.shape, np.int32)
     pieces: list[_Piece] = []
     # Within the box that holds the instruments: the same components, numbered in the same order (by their first
     # pixel in rows), over a fraction of the frame.
-    x0, y0, w, h = cv2.boundingRect((labels > 0).view(np.uint8))
+    box = cv2.boundingRect((labels > 0).view(np.uint8))
+    x0, y0, w, h = box
     if w == 0:
-        return pieces, piece_map
-    box = labels[y0:y0 + h, x0:x0 + w]
+        return pieces, piece_map, box
+    in_box = labels[y0:y0 + h, x0:x0 + w]
     for part in (Part.SHAFT, Part.WRIST, Part.GRIPPER):
-        count, comp = cv2.connectedComponents((box == part).view(np.uint8), connectivity=8)
+        count, comp = cv2.connectedComponents((in_box == part).view(np.uint8), connectivity=8)
         # Each component searched within its box, not the whole image: a noisy mask has hundreds of components.
         # (find_objects, since connectedComponentsWithStats took 3x as long as connectedComponents here.)
         for k, (rows_box, cols_box) in enumerate(ndimage.find_objects(comp), start=1):
@@ -222,13 +224,13 @@ def _pieces(labels: np.ndarray) -> tuple[list[_Piece], np.ndarray]:
             piece = _Piece(len(pieces), int(part), rows, cols)
             pieces.append(piece)
             piece_map[rows, cols] = piece.index + 1
-    return pieces, piece_map
+    return pieces, piece_map, box
 
 
-def _contacts(piece_map: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
-    """Pixels where two pieces meet (8-neighbours): ``{(a, b): (n, 2) array of (row, col) on a's side}``."""
-    # Pieces meet only inside the box that holds them all, a fraction of a frame's pixels.
-    x0, y0, w, h = cv2.boundingRect((piece_map > 0).view(np.uint8))
+def _contacts(piece_map: np.ndarray, box: tuple[int, int, int, int]) -> dict[tuple[int, int], np.ndarray]:
+    """Pixels where two pieces meet (8-neighbours): ``{(a, b): (n, 2) array of (row, col) on a's side}``, looked
+    for inside ``box``, the box that holds every piece (:func:`_pieces`), a fraction of a frame's pixels."""
+    x0, y0, w, h = box
     piece_map = piece_map[y0:y0 + h, x0:x0 + w]
     sides_a, sides_b, where_a, where_b = [], [], [], []
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
@@ -823,8 +825,8 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
         fg = labels > 0
         if not fg.any():
             return InstanceSplit([], FRAME_EMPTY, noise_px)
-    pieces, piece_map = _pieces(labels)
-    contacts = _contacts(piece_map)
+    pieces, piece_map, pieces_box = _pieces(labels)
+    contacts = _contacts(piece_map, pieces_box)
     min_piece = config.min_piece_area * w * w
 
     neighbour_index = _neighbours(contacts)
@@ -905,7 +907,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             groups[strip.index] = [strip]
             cut_of_strip[strip.index] = root
     if cut_of_strip:
-        contacts = _contacts(piece_map)
+        contacts = _contacts(piece_map, pieces_box)
         neighbour_index = _neighbours(contacts)
         for i, host in list(fragment_of.items()):
             if pieces[host].owner != _CUT_UP:
@@ -989,7 +991,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             p.owner = whole
         notes[whole].append("shaft seen in two pieces beside its wrist")
     if split_any:
-        contacts = _contacts(piece_map)
+        contacts = _contacts(piece_map, pieces_box)
         neighbour_index = _neighbours(contacts)
     n_shaft_groups = len(group_ids)
     resplit = False
@@ -1045,7 +1047,7 @@ def split_instruments(labels: np.ndarray, config: SplitConfig | None = None) -> 
             notes[g] = [n for n in notes[g] if "cannot be cut into straight shafts" not in n]
     if resplit:
         big = [p for p in pieces if p.index not in fragment_of and p.owner != _CUT_UP]
-        contacts = _contacts(piece_map)
+        contacts = _contacts(piece_map, pieces_box)
         neighbour_index = _neighbours(contacts)
 
     # Wrists with no shaft, and grippers with neither, start groups of their own (joined by adjacency below).

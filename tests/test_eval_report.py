@@ -464,3 +464,20 @@ def test_the_bundled_model_is_named_bundled_and_its_two_calibrations_differ(tmp_
     assert flawed["n_tips"] == clean["n_tips"] == 10 and flawed["hit_rate"] == clean["hit_rate"]
     assert [f["pred"] for f in docs["flawed"]["frames"]] == [f["pred"] for f in docs["clean"]["frames"]]
     assert clean["mean_confidence"] != flawed["mean_confidence"]
+
+
+def test_the_json_figures_read_to_three_places_say_what_the_markdown_says():
+    """A share whose fourth place is a 5 once came out of report.json one digit off the Markdown (rounded to four
+    places, then to three by a script): 696 hits of 995 frames is 0.699 in both."""
+    from tooltipnet.eval.report import Cell, Report
+
+    n, hits = 995, 696
+    true = np.zeros((n, 2, 2)) + 100.0
+    pred = true.copy()
+    pred[hits:] += 50.0  # the rest miss by 50 px
+    cell = Cell("set", "m", [f"{i:06d}.png" for i in range(n)], true, pred, ["ok"] * n, 10.0, False)
+    report = Report(["set"], ["m"], {("set", "m"): cell}, {}, {})
+    assert f"{hits / n:.3f}" == "0.699"
+    assert "| 0.699 |" in "\n".join(report.table())
+    accuracy = json.loads(json.dumps(report.to_dict()))["results"]["set"]["m"]["summary"]["accuracy"]
+    assert f"{accuracy:.3f}" == "0.699"

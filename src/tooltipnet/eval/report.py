@@ -167,11 +167,17 @@ class Cell:
         return counts
 
 
+#: Decimal places of every float in ``report.json``.
+JSON_DECIMALS = 6
+
+
 def _num(x):
     if x is None:
         return None
     if isinstance(x, (float, np.floating)):
-        return None if not math.isfinite(float(x)) else round(float(x), 4)
+        # Six places, not four: scripts print these figures to three, and a share such as 696/995 = 0.69950 stored
+        # as 0.6995 then printed as 0.700 where the Markdown, from the unrounded share, says 0.699.
+        return None if not math.isfinite(float(x)) else round(float(x), JSON_DECIMALS)
     if isinstance(x, np.ndarray):
         return [_num(v) for v in x.tolist()] if x.ndim else _num(x.item())
     if isinstance(x, (list, tuple)):

@@ -175,8 +175,8 @@ def _num(x):
     if x is None:
         return None
     if isinstance(x, (float, np.floating)):
-        # Six places, not four: scripts print these figures to three, and a share such as 696/995 = 0.69950 stored
-        # as 0.6995 then printed as 0.700 where the Markdown, from the unrounded share, says 0.699.
+        # Six places, not four: scripts print these figures to three, and a share such as 696/995 = 0.699497, kept
+        # as 0.6995, was then printed as 0.700 where the Markdown, from the unrounded share, says 0.699.
         return None if not math.isfinite(float(x)) else round(float(x), JSON_DECIMALS)
     if isinstance(x, np.ndarray):
         return [_num(v) for v in x.tolist()] if x.ndim else _num(x.item())

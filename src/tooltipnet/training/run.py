@@ -48,7 +48,9 @@ def _last_checkpoint_callback():
 
         def _save(self, trainer) -> None:
             tmp = self.path.with_name(self.path.name + ".tmp")
-            trainer.save_checkpoint(str(tmp))
+            # The whole state (optimizer, loops, callbacks), which --resume needs; said outright, since Lightning
+            # logs a line at every save that leaves it unsaid.
+            trainer.save_checkpoint(str(tmp), weights_only=False)
             if trainer.is_global_zero:
                 os.replace(tmp, self.path)
 

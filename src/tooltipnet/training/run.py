@@ -90,7 +90,18 @@ def _contention_callback():
     return CpuContention
 
 
+class _NoCloudLoggerTip(logging.Filter):
+    """Drops the tip Lightning prints at every start to install its cloud logger (litlogger): a run here logs to CSV
+    and TensorBoard, often on a machine that reaches no network, and the tip said nothing about the run."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "litlogger" not in record.getMessage()
+
+
 def _setup_logging(out: Path) -> None:
+    lightning_info = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    if not any(isinstance(f, _NoCloudLoggerTip) for f in lightning_info.filters):
+        lightning_info.addFilter(_NoCloudLoggerTip())
     handler = logging.FileHandler(out / "train.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)

@@ -180,6 +180,8 @@ def test_train_kill_and_resume(tmp_path):
     assert r.returncode == 0, out[-800:]
     assert "weights_only" not in out  # Lightning logged it at every save of last.ckpt (18 times in a 75-minute run)
     assert "litlogger" not in out  # nor its tip, at every start, to install a cloud logger
+    assert "LeafSpec" not in out  # nor torch's FutureWarning about Lightning's own pytree helper
+    assert "100% of the batches" not in out  # nor that a whole validation set is used, as it always is here
     final = torch.load(last, map_location="cpu", weights_only=True)
     assert final["epoch"] == 3  # the 4th epoch (0-based) finished: the run went on from where it was killed
     per_epoch = killed_at["global_step"] / (killed_at["epoch"] + 1)  # last.ckpt was written at an epoch's end

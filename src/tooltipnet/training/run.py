@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -98,10 +99,18 @@ class _NoCloudLoggerTip(logging.Filter):
         return "litlogger" not in record.getMessage()
 
 
-def _setup_logging(out: Path) -> None:
+def _quiet_lightning() -> None:
+    """Keeps out of a run's log what its user can do nothing about: Lightning's cloud-logger tip, and the
+    FutureWarning that torch >= 2.14 raises each time Lightning's own pytree helper builds a ``LeafSpec`` (a
+    change for Lightning to make; the filter names its module, so it goes quiet once Lightning moves on)."""
     lightning_info = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     if not any(isinstance(f, _NoCloudLoggerTip) for f in lightning_info.filters):
         lightning_info.addFilter(_NoCloudLoggerTip())
+    warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+                            category=FutureWarning, module=r"lightning\.pytorch\.utilities\._pytree")
+
+
+def _setup_logging(out: Path) -> None:
     handler = logging.FileHandler(out / "train.log")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
@@ -187,6 +196,7 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
     if num_nodes is not None:
         config.train.num_nodes = num_nodes
     out.mkdir(parents=True, exist_ok=True)
+    _quiet_lightning()
     if main_process():
         (out / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
         _setup_logging(out)
@@ -233,7 +243,8 @@ def train(config_path: str | None, data: Sequence[str], out: str | Path, overrid
         max_epochs=t.epochs,
         max_steps=t.max_steps,
         check_val_every_n_epoch=t.val_every,
-        limit_val_batches=t.limit_val_batches,
+        # None when whole: an explicit 1.0 makes Lightning log that it will use 100 % of the batches.
+        limit_val_batches=None if t.limit_val_batches == 1.0 else t.limit_val_batches,
         gradient_clip_val=t.grad_clip or None,
         log_every_n_steps=t.log_every,
         num_sanity_val_steps=0,

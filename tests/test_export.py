@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -75,7 +76,12 @@ def test_predict_maps_back_to_the_pixels_of_any_input_size(trained, masks):
 def test_onnx_pipeline_agrees_with_pytorch(trained, masks):
     base, _, ckpt = trained
     detector = TipDetector.from_checkpoint(ckpt)
-    path = export_onnx(detector, base / "onnx" / "model.onnx")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        path = export_onnx(detector, base / "onnx" / "model.onnx")
+    # The tracer's warning that a shape test becomes a constant is true and harmless (H and W are fixed in the file).
+    # A user should not be told that the export might be wrong.
+    assert not [w for w in caught if issubclass(w.category, torch.jit.TracerWarning)]
     onnx_model = OnnxTipModel(path)
     parts = torch.stack([detector.parts_tensor(m) for m in masks])
     ours = detector.run(parts)

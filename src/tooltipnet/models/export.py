@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -121,7 +122,12 @@ def export_onnx(detector: TipDetector, path: str | Path) -> Path:
     # The TorchScript exporter (dynamo=False), deprecated since torch 2.9 but working in the pinned 2.14.1. The
     # torch.export one exports this pipeline too (outputs within 2e-5 px of PyTorch's, checked in session 19), but
     # only at opset 18, and it names nodes node_conv2d_N where float_convolutions reads module paths.
-    with atomic_path(path) as tmp, torch.inference_mode():
+    # The tracer warns that the neck's test of each branch's shape against the fused size becomes a constant. So it
+    # should: only the batch axis is dynamic, and onnxruntime refuses any other height or width, so the constant
+    # holds for every input the file accepts. Left in, the warning told every user the export might be wrong.
+    with atomic_path(path) as tmp, torch.inference_mode(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Converting a tensor to a Python boolean",
+                                category=torch.jit.TracerWarning)
         torch.onnx.export(model, (dummy,), str(tmp), input_names=["parts"],
                           output_names=["tips", "confidence", "coarse"],
                           dynamic_axes={"parts": {0: "batch"}, "tips": {0: "batch"}, "confidence": {0: "batch"},

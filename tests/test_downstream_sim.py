@@ -373,3 +373,36 @@ def test_cli_triangulate_split_follows_each_instrument_through_a_video(tmp_path)
         # each id stays on one instrument: its grasp point keeps to one true one's depth, frame after frame
         nearest = np.argmin(np.abs(centres[:, None, 2] - true_centre[None, :, 2]), axis=1)
         assert len(set(nearest)) == 1
+
+
+def test_the_long_downstream_commands_take_no_progress_and_track_takes_out(tmp_path):
+    """simulate-stereo, triangulate, simulate-sequence and track show a progress bar unless --no-progress says
+    otherwise, as every other command that works through many frames does; track names its folder --out, as the
+    others do, and keeps --out-dir, its earlier name."""
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    runner = CliRunner()
+    BAR = "%|"  # in every tqdm bar, and in nothing else these commands print
+
+    def run(*args):
+        r = runner.invoke(app, [str(a) for a in args])
+        assert r.exit_code == 0, r.output
+        return r.output
+
+    st = tmp_path / "st"
+    assert BAR in run("simulate-stereo", st, "--pairs", "2", "--size", "200x160", "--focal", "250")
+    assert BAR not in run("simulate-stereo", tmp_path / "st2", "--pairs", "2", "--size", "200x160", "--focal",
+                               "250", "--no-progress")
+    tri = ["triangulate", st / "StereoCalibrationDVRK.ini", "--left", st / "left", "--right", st / "right",
+           "--method", "svd", "-o", tmp_path / "tips.csv"]
+    assert BAR in run(*tri)
+    assert BAR not in run(*tri, "--no-progress")
+    seq = tmp_path / "seq"
+    assert BAR not in run("simulate-sequence", seq, "--frames", "4", "--size", "200x160", "--focal", "250",
+                           "--no-progress")
+    track = ["track", seq / "masks", "--method", "svd", "--overlay", "none"]
+    assert BAR in run(*track, "--out", tmp_path / "t1")
+    assert BAR not in run(*track, "--out-dir", tmp_path / "t2", "--no-progress")
+    assert (tmp_path / "t1" / "trajectory.csv").is_file() and (tmp_path / "t2" / "trajectory.csv").is_file()

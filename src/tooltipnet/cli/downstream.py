@@ -110,6 +110,7 @@ def triangulate_cmd(
                                "frame to frame by their left masks (as track --split follows them). A palette that "
                                "names each instrument's parts pairs them by name instead, with no flag."),
     device: str = device_option("ToolTipNet's network on --left/--right masks"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
     reprojection error of each tip; one instrument, or several (--split, or a palette that names them)."""
@@ -162,7 +163,8 @@ def triangulate_cmd(
         detector = load_detector(method, checkpoint, device=device, runtime=runtime,
                                  calibration=confidence_calibration)
         frames = []
-        for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair", disable=len(left_files) < 2):
+        for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair",
+                           disable=not progress or len(left_files) < 2):
             (lm, lmap), (rm, rmap) = (read_mask_instances(f, mask_encoding, chosen) for f in (lf, rf))
             if lm.shape != rm.shape:
                 raise InputError(f"{lf} is {lm.shape[1]}x{lm.shape[0]} but {rf} is {rm.shape[1]}x{rm.shape[0]}")
@@ -214,7 +216,8 @@ def triangulate_cmd(
 def track_cmd(
     sources: list[Path] = typer.Argument(..., help="Folder of masks (read in frame-number order), a video of colour "
                                                    "masks, or mask files listed in frame order."),
-    out_dir: Path = typer.Option(Path("track"), "--out-dir", "-o", help="Where the CSV, plot and overlay go."),
+    out_dir: Path = typer.Option(Path("track"), "--out", "--out-dir", "-o",
+                                  help="Where the CSV, plot and overlay go (--out-dir: its earlier name)."),
     method: str = typer.Option("model", help="Detector: model (ToolTipNet), svd (baseline) or module:function."),
     checkpoint: Optional[Path] = typer.Option(None, help="ToolTipNet checkpoint for --method model "
                                                          "(default: the bundled weights)."),
@@ -225,7 +228,7 @@ def track_cmd(
     gate: bool = typer.Option(False, "--gate/--no-gate", help="Keep detections far off the prediction out of the "
                                                              "filter (default: feed every detection)."),
     fps: Optional[float] = typer.Option(None, help="Frame rate for speeds in px/s (default: the video's)."),
-    overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out-dir; "
+    overlay: str = typer.Option("overlay.mp4", help="Overlay video (.mp4/.avi) or folder name inside --out; "
                                                    "'none' for no overlay."),
     runtime: str = runtime_option(),
     confidence_calibration: Optional[str] = calibration_option(),
@@ -250,6 +253,7 @@ def track_cmd(
                                               "(default: no limit; each filled tip's confidence says how far it "
                                               "can be trusted)."),
     device: str = device_option(),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -307,7 +311,7 @@ def track_cmd(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
         trajectories, first = track_masks(frames_read, detector, smoothing,
-                                          measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=True,
+                                          measurement_std, accel_std, DEFAULT_GATE if gate else None, progress=progress,
                                           total=total, instance_maps=instance_maps, split=split,
                                           fill_hidden=fill_hidden,
                                           fill_options={"max_anchor_distance": fill_within} if fill_within else None)
@@ -335,7 +339,7 @@ def track_cmd(
     console.print(f"wrote {out_dir / 'trajectory.csv'} and {out_dir / 'trajectories.png'}")
     if overlay.lower() != "none":
         path = write_overlay(out_dir / overlay, iter_mask_frames(frames, mask_encoding, chosen), trajectories,
-                             fps or 15.0, progress=True, total=total)
+                             fps or 15.0, progress=progress, total=total)
         console.print(f"wrote {path}")
 
 
@@ -410,6 +414,7 @@ def simulate_sequence_cmd(
                                  "frame (a harsher test than a video segmenter gives)."),
     touches: int = typer.Option(0, "--touches", help="Stop and hold this many times (0.6-1.2 s each), as a tip "
                                 "pressed on tissue does, for tooltipnet touches; their frames go to sequence.json."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
     try `tooltipnet track` (and, with --touches, `tooltipnet touches`) on."""
@@ -437,7 +442,7 @@ def simulate_sequence_cmd(
                                                                              write_pair_sequence)
     rng = np.random.default_rng(seed)
     seq = render(rng, SequenceConfig(n_frames=frames, fps=fps, touches=touches), camera=default_camera(w, h, focal),
-                 progress=True)
+                 progress=progress)
     if realistic:
         from tooltipnet.sim.flaws import flaw_sequence
 
@@ -477,6 +482,7 @@ def simulate_stereo_cmd(
     instruments: int = typer.Option(1, "--instruments", help="1, or 2: two instruments in each pair, written as "
                                     "SAM 2 object ids (three per instrument) with palette.yaml naming them psm1 and "
                                     "psm3, for triangulate --palette OUT/palette.yaml (or --split)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Render stereo pairs of the instrument with a known calibration and known 3D tips, to try
     `tooltipnet triangulate` on (and, with --touches, `tooltipnet touches`)."""
@@ -506,9 +512,9 @@ def simulate_stereo_cmd(
 
         plan = plan_sequence(rng, SequenceConfig(n_frames=pairs, touches=touches), rig.left)
     if instruments == 2:
-        return _simulate_stereo_instruments(out, pairs, rig, rng)
+        return _simulate_stereo_instruments(out, pairs, rig, rng, progress)
     tips2d, tips3d = [], []
-    for k in tqdm(range(pairs), desc="render", unit="pair"):
+    for k in tqdm(range(pairs), desc="render", unit="pair", disable=not progress):
         if plan is None:
             sample = sample_stereo(rng, rig)
             views, left_tips, right_tips, tips_mm = ((sample.left_labels, sample.right_labels), sample.left_tips,
@@ -542,7 +548,7 @@ def simulate_stereo_cmd(
 STEREO_PAIR_PALETTE = {"psm1": {"gripper": 1, "wrist": 2, "shaft": 3}, "psm3": {"gripper": 4, "wrist": 5, "shaft": 6}}
 
 
-def _simulate_stereo_instruments(out: Path, pairs: int, rig, rng) -> None:
+def _simulate_stereo_instruments(out: Path, pairs: int, rig, rng, progress: bool = True) -> None:
     """simulate-stereo --instruments 2: object-id masks, palette.yaml and tips_3d.csv with an instrument column."""
     import numpy as np
     import yaml
@@ -555,7 +561,7 @@ def _simulate_stereo_instruments(out: Path, pairs: int, rig, rng) -> None:
     from tooltipnet.sim.stereo import sample_stereo_instruments
 
     tips3d = []
-    for k in tqdm(range(pairs), desc="render", unit="pair"):
+    for k in tqdm(range(pairs), desc="render", unit="pair", disable=not progress):
         sample = sample_stereo_instruments(rng, rig)
         for side, render in (("left", sample.left), ("right", sample.right)):
             ids = np.zeros(render.labels.shape, np.uint8)

@@ -16,7 +16,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def train(
         data: List[Path] = typer.Option(..., "--data", help="Dataset folder (simulated or real); repeat to mix."),
-        out: Path = typer.Option(..., "--out", help="Run folder: config, checkpoints, logs."),
+        out: Path = typer.Option(..., "--out", "-o", help="Run folder: config, checkpoints, logs."),
         config: Optional[Path] = typer.Option(None, "--config", help="YAML config, e.g. configs/cpu.yaml."),
         set_: List[str] = typer.Option([], "--set", help="Override a config key: --set train.lr=1e-4 (repeatable)."),
         resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
@@ -35,7 +35,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def predict(
         masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks (any encoding read_mask knows)."),
-        out: Path = typer.Option(..., "--out", help="Folder for predictions.csv, predictions.json, overlays/."),
+        out: Path = typer.Option(..., "--out", "-o", help="Folder for predictions.csv, predictions.json, overlays/."),
         checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Exported folder, .safetensors or "
                                                   ".ckpt; default: the bundled model."),
         overlay: bool = typer.Option(False, "--overlay", help="Also draw each mask with its predicted tips."),
@@ -67,7 +67,7 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def export(
         checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint (.ckpt) or exported folder."),
-        out: Path = typer.Option(..., "--out", help="Folder for model.safetensors + model.json (+ model.onnx)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Folder for model.safetensors + model.json (+ model.onnx)."),
         onnx: bool = typer.Option(False, "--onnx", help="Also write the whole pipeline as ONNX (model.onnx)."),
         int8: bool = typer.Option(False, "--int8", help="With --onnx: also an int8 pipeline (model.int8.onnx; "
                                   "about 2x faster on CPUs with VNNI/AMX; predict --runtime onnx-int8)."),

@@ -13,7 +13,7 @@ from tooltipnet.cli import calibration_option, device_option, mask_encoding_opti
 
 
 def flaws_sheet(
-    out: Path = typer.Option(..., "--out", help="PNG to write."),
+    out: Path = typer.Option(..., "--out", "-o", help="PNG to write."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A clean dataset folder to take masks from "
                                            "(default: render fresh samples)."),
     n: int = typer.Option(16, "--n", help="Number of masks on the sheet."),
@@ -198,7 +198,7 @@ def calibrate(
     split: str = typer.Option("test", "--split", help="test, train or all."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint to calibrate "
                                               "(default: the SVD baseline with its consistency confidence)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Calibration JSON (default: beside the checkpoint, "
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Calibration JSON (default: beside the checkpoint, "
                                        "or ./svd.calibration.json: never inside the data). Fitted on clean "
                                        "masks, write it beside the checkpoint as <stem>.calibration-clean.json: "
                                        "--calibration clean reads it there."),
@@ -299,7 +299,7 @@ def _check_written_encoding(value: str, flag: str) -> None:
 
 
 def merge_parts(
-    out: Path = typer.Option(..., "--out", help="Folder for the merged masks (one PNG per frame)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for the merged masks (one PNG per frame)."),
     shaft: Optional[Path] = typer.Option(None, "--shaft", help="Folder (or file) of binary shaft masks."),
     wrist: Optional[Path] = typer.Option(None, "--wrist", help="Folder (or file) of binary wrist masks."),
     gripper: Optional[Path] = typer.Option(None, "--gripper", help="Folder (or file) of binary gripper masks."),
@@ -330,7 +330,7 @@ def merge_parts(
 
 def convert_masks(
     masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks."),
-    out: Path = typer.Option(..., "--out", help="Folder for the converted masks (one PNG per mask, same name)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for the converted masks (one PNG per mask, same name)."),
     mask_encoding: str = mask_encoding_option(),
     palette: Optional[str] = palette_option(),
     to: str = _written_encoding_option("--to"),
@@ -375,7 +375,7 @@ def convert_masks(
 def coco_masks(
     annotations: Path = typer.Argument(..., help="COCO JSON with segmentations: a dataset (images, categories, "
                                        "annotations) or a network's results list (then give --images)."),
-    out: Path = typer.Option(..., "--out", help="Folder for the masks: one PNG per image, at its file_name."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for the masks: one PNG per image, at its file_name."),
     images: Optional[Path] = typer.Option(None, "--images", help="The COCO dataset whose images and categories a "
                                           "results list refers to."),
     category: List[str] = typer.Option([], "--category", help="PART=NAME: the category (name or id) that is this "

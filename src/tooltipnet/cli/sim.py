@@ -9,7 +9,7 @@ import typer
 
 
 def simulate(
-    out: Path = typer.Option(..., "--out", help="Folder to write the dataset into (created)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the dataset into (created)."),
     num: int = typer.Option(9915, "--num", help="Number of masks (the paper: 9,915)."),
     seed: int = typer.Option(0, "--seed", help="Seed; sample i draws from (seed, i)."),
     workers: int = typer.Option(2, "--workers", help="Processes; the bytes do not depend on it."),
@@ -39,7 +39,7 @@ def simulate(
 
 def show(
     folder: Path = typer.Argument(..., help="A dataset folder written by `tooltipnet simulate`."),
-    out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: FOLDER/contact_sheet.png)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default: FOLDER/contact_sheet.png)."),
     n: int = typer.Option(16, "--n", help="Number of samples on the sheet."),
 ) -> None:
     """Draw a contact sheet of a simulated dataset: part colours, tips marked (circle visible, cross hidden)."""

@@ -74,7 +74,7 @@ class TrainConfig:
     log_every: int = 20
     max_steps: int = -1  # tests: stop after this many steps (-1: by epochs)
     time_budget_min: float = 0.0  # > 0: the cosine schedule runs on wall time and training stops at the budget
-    limit_val_batches: float = 1.0
+    limit_val_batches: float = 1.0  # share of the validation batches scored each epoch, in (0, 1]
     accelerator: str = "cpu"
     devices: int = 1
     num_nodes: int = 1

@@ -101,7 +101,7 @@ class _NoCloudLoggerTip(logging.Filter):
 
 def _quiet_lightning() -> None:
     """Keeps out of a run's log what its user can do nothing about: Lightning's cloud-logger tip, and the
-    FutureWarning that torch >= 2.14 raises each time Lightning's own pytree helper builds a ``LeafSpec`` (a
+    FutureWarning that torch 2.14 raises each time Lightning's own pytree helper builds a ``LeafSpec`` (a
     change for Lightning to make; the filter names its module, so it goes quiet once Lightning moves on)."""
     lightning_info = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     if not any(isinstance(f, _NoCloudLoggerTip) for f in lightning_info.filters):

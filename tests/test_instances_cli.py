@@ -130,6 +130,11 @@ def test_instruments_scores_every_true_instrument_against_surgpose_truth(tmp_pat
     assert scores["maps"]["masks_without_truth"] == ["000002.png"]
     data = json.loads((tmp_path / "maps.json").read_text())
     assert all(r["rmse"] < 10 for r in data["instruments"])
+    # A bar over the masks unless --no-progress; the line per instrument prints either way.
+    for extra, bar in (([], True), (["--no-progress"], False)):
+        result = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "masks"), *extra])
+        assert result.exit_code == 0 and ("%|" in result.output) == bar, result.output
+        assert result.output.count(": instrument ") >= 3, result.output
 
 
 def test_instruments_bad_input_is_one_line(tmp_path):

@@ -75,11 +75,14 @@ def instruments(
     runtime: str = runtime_option(),
     confidence_calibration: Optional[str] = calibration_option(),
     device: str = device_option(),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (the lines per "
+                                  "instrument print above it)."),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
 
     import numpy as np
+    from tqdm import tqdm
 
     from tooltipnet.errors import InputError
     from tooltipnet.eval.instruments import InstrumentEvaluation
@@ -127,15 +130,15 @@ def instruments(
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     swapped = SwappedPartsCheck()
-    for path in masks:
+    for path in tqdm(masks, desc="detect", unit="mask", disable=not progress or len(masks) < 2):
         labels, palette_map = read_mask_instances(path, mask_encoding, palette)
         swapped.add(path.name, labels)
         instance_map = read_instance_map(maps[path]) if path in maps else palette_map
         split, results = detect_instances(labels, detector, instance_map=instance_map)
         if path in maps and split.dropped_px:
-            typer.echo(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
+            tqdm.write(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
         if not results:
-            typer.echo(f"{path}: no instrument ({split.case})")
+            tqdm.write(f"{path}: no instrument ({split.case})")
         if overlay is not None:
             with atomic_path(overlay / f"{path.stem}.png") as tmp:
                 cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
@@ -154,7 +157,7 @@ def instruments(
             conf = " ".join(f"{c:.2f}" for c in r.prediction.confidence) if r.prediction.answered else ""
             note = f"  [{r.note}]" if r.note else ""
             called = f" ({named[r.instance_id - 1]})" if named else ""
-            typer.echo(f"{path}: instrument {r.instance_id}{called} case={r.case} status={r.status} {tips} "
+            tqdm.write(f"{path}: instrument {r.instance_id}{called} case={r.case} status={r.status} {tips} "
                        f"{conf}{note}")
             records.append({"mask": str(path),
                             "instances": str(maps[path]) if path in maps else "palette" if named else "splitter",

@@ -394,14 +394,14 @@ def test_the_long_downstream_commands_take_no_progress_and_track_takes_out(tmp_p
     st = tmp_path / "st"
     assert BAR in run("simulate-stereo", st, "--pairs", "2", "--size", "200x160", "--focal", "250")
     assert BAR not in run("simulate-stereo", tmp_path / "st2", "--pairs", "2", "--size", "200x160", "--focal",
-                               "250", "--no-progress")
+                          "250", "--no-progress")
     tri = ["triangulate", st / "StereoCalibrationDVRK.ini", "--left", st / "left", "--right", st / "right",
            "--method", "svd", "-o", tmp_path / "tips.csv"]
     assert BAR in run(*tri)
     assert BAR not in run(*tri, "--no-progress")
     seq = tmp_path / "seq"
     assert BAR not in run("simulate-sequence", seq, "--frames", "4", "--size", "200x160", "--focal", "250",
-                           "--no-progress")
+                          "--no-progress")
     track = ["track", seq / "masks", "--method", "svd", "--overlay", "none"]
     assert BAR in run(*track, "--out", tmp_path / "t1")
     assert BAR not in run(*track, "--out-dir", tmp_path / "t2", "--no-progress")

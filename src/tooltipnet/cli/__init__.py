@@ -28,6 +28,11 @@ def device_option(what: str = "ToolTipNet's network"):
     return typer.Option("cpu", "--device", help=f"Where {what} runs: cpu, cuda, cuda:N or mps.")
 
 
+def progress_option(note: str = ""):
+    """The ``--progress/--no-progress`` option of every command that works through many masks (a tqdm bar)."""
+    return typer.Option(True, "--progress/--no-progress", help=f"Show a progress bar{f' ({note})' if note else ''}.")
+
+
 def runtime_option():
     """The ``--runtime`` option of every command that runs ToolTipNet (:data:`tooltipnet.models.detector.RUNTIMES`)."""
     return typer.Option("torch", "--runtime", help="torch, onnx or onnx-int8 (onnxruntime on the model.onnx / "

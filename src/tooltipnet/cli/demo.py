@@ -6,6 +6,8 @@ from typing import Optional
 
 import typer
 
+from tooltipnet.cli import progress_option
+
 
 def register(app: typer.Typer) -> None:
     """Add ``tooltipnet demo``."""
@@ -14,7 +16,7 @@ def register(app: typer.Typer) -> None:
     def demo(
         out: Path = typer.Option(Path("out/demo"), "--out", "-o", help="Folder for the report and overlays."),
         checkpoint: Optional[Path] = typer.Option(None, help="Use these weights instead of the bundled model."),
-        progress: bool = typer.Option(True, help="Show a progress bar."),
+        progress: bool = progress_option(),
     ) -> None:
         """Detect the tips in the bundled sample masks, print a table against their ground truth, write overlays."""
         from rich.console import Console

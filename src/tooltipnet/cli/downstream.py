@@ -9,7 +9,9 @@ from typing import Optional
 
 import typer
 
-from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, runtime_option
+from tooltipnet.cli import (
+    calibration_option, device_option, mask_encoding_option, palette_option, progress_option, runtime_option,
+)
 
 
 def register_cmd(
@@ -110,7 +112,7 @@ def triangulate_cmd(
                                "frame to frame by their left masks (as track --split follows them). A palette that "
                                "names each instrument's parts pairs them by name instead, with no flag."),
     device: str = device_option("ToolTipNet's network on --left/--right masks"),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
     reprojection error of each tip; one instrument, or several (--split, or a palette that names them)."""
@@ -253,7 +255,7 @@ def track_cmd(
                                               "(default: no limit; each filled tip's confidence says how far it "
                                               "can be trusted)."),
     device: str = device_option(),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Track the two jaw tips through a sequence: per-frame detections with confidence, jaw identity kept from
     frame to frame, Kalman smoothing, NaN gaps where no tip is seen; writes trajectory.csv, trajectories.png and an
@@ -414,7 +416,7 @@ def simulate_sequence_cmd(
                                  "frame (a harsher test than a video segmenter gives)."),
     touches: int = typer.Option(0, "--touches", help="Stop and hold this many times (0.6-1.2 s each), as a tip "
                                 "pressed on tissue does, for tooltipnet touches; their frames go to sequence.json."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Render a smooth simulated sequence (joints and pose moving as sums of sinusoids) with ground-truth tips, to
     try `tooltipnet track` (and, with --touches, `tooltipnet touches`) on."""
@@ -482,7 +484,7 @@ def simulate_stereo_cmd(
     instruments: int = typer.Option(1, "--instruments", help="1, or 2: two instruments in each pair, written as "
                                     "SAM 2 object ids (three per instrument) with palette.yaml naming them psm1 and "
                                     "psm3, for triangulate --palette OUT/palette.yaml (or --split)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Render stereo pairs of the instrument with a known calibration and known 3D tips, to try
     `tooltipnet triangulate` on (and, with --touches, `tooltipnet touches`)."""

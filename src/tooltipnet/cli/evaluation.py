@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option
+from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, progress_option
 
 
 def _ground_truth(dataset, masks, truth, split, strict, mask_encoding, palette, instrument, identity, limit,
@@ -94,7 +94,7 @@ def register(app: typer.Typer) -> None:
         instrument: str = typer.Option("PSM1", help="SurgPose arm whose tips are read: PSM1 or PSM3."),
         identity: bool = typer.Option(True, help="Whether the true tips of --truth are ordered by jaw."),
         limit: Optional[int] = typer.Option(None, min=1, help="Evaluate only the first N frames of each dataset."),
-        progress: bool = typer.Option(True, help="Show a progress bar."),
+        progress: bool = progress_option(),
         device: str = device_option("the network of each --checkpoint"),
         calibration: Optional[str] = calibration_option(),
     ) -> None:
@@ -131,7 +131,7 @@ def register(app: typer.Typer) -> None:
         mask_encoding: str = mask_encoding_option(),
         palette: Optional[str] = palette_option(),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first unreadable mask."),
-        progress: bool = typer.Option(True, help="Show a progress bar."),
+        progress: bool = progress_option(),
     ) -> None:
         """Find the jaw tips with the SVD baseline of Yang et al. 2025 (no answer without gripper or wrist)."""
         import numpy as np

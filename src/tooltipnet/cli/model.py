@@ -7,7 +7,9 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, runtime_option
+from tooltipnet.cli import (
+    calibration_option, device_option, mask_encoding_option, palette_option, progress_option, runtime_option,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -45,7 +47,7 @@ def register(app: typer.Typer) -> None:
         strict: bool = typer.Option(False, "--strict", help="Stop at a mask without a gripper instead of "
                                     "writing a no-answer row."),
         threads: int = typer.Option(2, "--threads", min=1, help="CPU threads."),
-        progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+        progress: bool = progress_option(),
         min_confidence: Optional[float] = typer.Option(None, "--min-confidence", min=0.0, max=1.0,
                                                        help="Answer 'no tip' where the calibrated chance of both "
                                                        "tips within 10 px is lower (e.g. 0.5)."),

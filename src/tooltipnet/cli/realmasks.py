@@ -9,7 +9,9 @@ from typing import List, Optional
 
 import typer
 
-from tooltipnet.cli import calibration_option, device_option, mask_encoding_option, palette_option, runtime_option
+from tooltipnet.cli import (
+    calibration_option, device_option, mask_encoding_option, palette_option, progress_option, runtime_option,
+)
 
 
 def flaws_sheet(
@@ -75,8 +77,7 @@ def instruments(
     runtime: str = runtime_option(),
     confidence_calibration: Optional[str] = calibration_option(),
     device: str = device_option(),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar (the lines per "
-                                  "instrument print above it)."),
+    progress: bool = progress_option("the lines per instrument print above it"),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
@@ -211,7 +212,7 @@ def calibrate(
                                    "(its jaws' elongation and balance) or consistency (stability under mild "
                                    "flaws, slower). A checkpoint brings its own."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Use the first N frames only."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
     mask_encoding: str = mask_encoding_option("--masks"),
     palette: Optional[str] = palette_option("--masks"),
     device: str = device_option("the network of --checkpoint"),
@@ -308,7 +309,7 @@ def merge_parts(
     gripper: Optional[Path] = typer.Option(None, "--gripper", help="Folder (or file) of binary gripper masks."),
     encoding: str = _written_encoding_option("--encoding"),
     sheet: Optional[Path] = _sheet_option("merged"),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Merge one binary mask per part (SAM 2 prompted once for the shaft, the wrist and the gripper) into one
     part-label mask per frame, which every other command reads. Frames meet by file name; a pixel two parts claim
@@ -338,7 +339,7 @@ def convert_masks(
     palette: Optional[str] = palette_option(),
     to: str = _written_encoding_option("--to"),
     sheet: Optional[Path] = _sheet_option("converted"),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Rewrite masks in another encoding, e.g. SAM 2 object ids (--palette 'gripper=1;wrist=2;shaft=3') as the
     project's indexed labels, so that training folders and every tool read them without options. A palette that
@@ -392,7 +393,7 @@ def coco_masks(
     encoding: str = _written_encoding_option("--encoding"),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace masks already in --out."),
     sheet: Optional[Path] = _sheet_option("written"),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Write part-label masks from COCO segmentations (polygons or RLE) of the shaft, wrist and gripper, as a
     segmentation network (Detectron2, MMDetection) or a labelling tool (CVAT) exports them. A pixel two parts

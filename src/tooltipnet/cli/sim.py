@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from tooltipnet.cli import progress_option
+
 
 def simulate(
     out: Path = typer.Option(..., "--out", "-o", help="Folder to write the dataset into (created)."),
@@ -22,7 +24,7 @@ def simulate(
                                                 "(tooltipnet.sim.scene.SceneConfig fields; the rest keep defaults)."),
     instruments: int = typer.Option(1, "--instruments", help="Instruments per frame: 1, or 2 (poses kept 2 mm "
                                     "apart; also writes instances/ maps and one annotation per instrument)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    progress: bool = progress_option(),
 ) -> None:
     """Simulate part-level masks of the instrument with their true jaw tips (resumes an interrupted run)."""
     from tooltipnet.sim.dataset import DatasetSpec, generate_dataset, split_sizes

@@ -208,6 +208,45 @@ def test_predict_warns_in_one_line_when_masks_hold_several_instruments(tmp_path)
     assert alone.exit_code == 0 and "several instruments" not in alone.output
 
 
+def test_predict_and_instruments_skip_the_masks_they_cannot_read_and_answer_the_rest(tmp_path):
+    from tooltipnet.demo import SAMPLES_DIR
+
+    (tmp_path / "m").mkdir()
+    good = sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[:2]
+    for mask in good:
+        (tmp_path / "m" / mask.name).write_bytes(mask.read_bytes())
+    (tmp_path / "m" / "broken.png").write_bytes(good[0].read_bytes()[:300])  # cut off mid-file
+    whole = np.zeros((64, 80), np.uint8)
+    whole[20:40, 10:70] = 255  # one binary mask of the whole instrument: no parts to read
+    cv2.imwrite(str(tmp_path / "m" / "binary.png"), whole)
+    result = runner.invoke(app, ["predict", str(tmp_path / "m"), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "2 of 4 masks answered (2 skipped: could not be read)" in result.output
+    skipped = [line for line in result.output.splitlines() if line.startswith("skipped ")]
+    assert len(skipped) == 2 and "broken.png: not a readable image" in skipped[1]
+    assert "binary.png" in skipped[0] and "merge-parts" in skipped[0]
+    rows = (tmp_path / "o" / "predictions.csv").read_text().strip().splitlines()[1:]
+    assert sorted({row.split(",")[0] for row in rows}) == [str(tmp_path / "m" / m.name) for m in good]
+    strict = runner.invoke(app, ["predict", str(tmp_path / "m"), "--out", str(tmp_path / "o2"), "--no-progress",
+                                 "--strict"])
+    assert strict.exit_code == 2 and not (tmp_path / "o2" / "predictions.csv").exists()
+    errors = [line for line in strict.output.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "binary.png" in errors[0]
+    none = runner.invoke(app, ["predict", str(tmp_path / "m" / "broken.png"), str(tmp_path / "m" / "binary.png"),
+                               "--out", str(tmp_path / "o3"), "--no-progress"])
+    assert none.exit_code == 2 and "error: none of the 2 masks could be read" in none.output
+    found = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "m"), "--no-progress", "--json",
+                                str(tmp_path / "i.json")])
+    assert found.exit_code == 0, found.output
+    assert "2 masks could not be read and were skipped" in found.output
+    data = json.loads((tmp_path / "i.json").read_text())
+    assert data["skipped_unreadable"] == ["binary.png", "broken.png"]
+    assert sorted({Path(r["mask"]).name for r in data["instruments"]}) == [m.name for m in good]
+    strict = runner.invoke(app, ["instruments", "--method", "svd", str(tmp_path / "m"), "--no-progress", "--strict"])
+    errors = [line for line in strict.output.splitlines() if line.startswith("error: ")]
+    assert strict.exit_code == 2 and len(errors) == 1 and "binary.png" in errors[0]
+
+
 def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
     import warnings
 

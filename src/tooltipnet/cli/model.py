@@ -44,8 +44,8 @@ def register(app: typer.Typer) -> None:
         batch_size: int = typer.Option(16, "--batch-size", min=1, help="Masks per forward pass."),
         mask_encoding: str = mask_encoding_option(),
         palette: Optional[str] = palette_option(),
-        strict: bool = typer.Option(False, "--strict", help="Stop at a mask without a gripper instead of "
-                                    "writing a no-answer row."),
+        strict: bool = typer.Option(False, "--strict", help="Stop at the first mask that cannot be read "
+                                    "or holds no gripper, instead of skipping it or writing a no-answer row."),
         threads: int = typer.Option(2, "--threads", min=1, help="CPU threads."),
         progress: bool = progress_option(),
         min_confidence: Optional[float] = typer.Option(None, "--min-confidence", min=0.0, max=1.0,

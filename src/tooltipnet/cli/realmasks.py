@@ -77,10 +77,13 @@ def instruments(
     runtime: str = runtime_option(),
     confidence_calibration: Optional[str] = calibration_option(),
     device: str = device_option(),
+    strict: bool = typer.Option(False, "--strict", help="Stop at the first mask that cannot be read instead of "
+                                "skipping it."),
     progress: bool = progress_option("the lines per instrument print above it"),
 ) -> None:
     """Split each mask into instruments and find each one's tips; one line per instrument with its case."""
     import json
+    import sys
 
     import numpy as np
     from tqdm import tqdm
@@ -131,10 +134,18 @@ def instruments(
     name = "svd" if method == "svd" else f"tooltipnet:{checkpoint.name if checkpoint is not None else 'bundled'}"
     records = []
     swapped = SwappedPartsCheck()
+    skipped = []  # as predict, baseline and evaluate skip them
     for path in tqdm(masks, desc="detect", unit="mask", disable=not progress or len(masks) < 2):
-        labels, palette_map = read_mask_instances(path, mask_encoding, palette)
+        try:
+            labels, palette_map = read_mask_instances(path, mask_encoding, palette)
+            instance_map = read_instance_map(maps[path]) if path in maps else palette_map
+        except InputError as exc:
+            if strict or len(masks) == 1:
+                raise
+            skipped.append(path.name)
+            tqdm.write(f"skipped {exc}", file=sys.stderr)
+            continue
         swapped.add(path.name, labels)
-        instance_map = read_instance_map(maps[path]) if path in maps else palette_map
         split, results = detect_instances(labels, detector, instance_map=instance_map)
         if path in maps and split.dropped_px:
             tqdm.write(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
@@ -175,12 +186,14 @@ def instruments(
     swap = swapped.warning()
     if swap:
         typer.echo(f"warning: {swap}", err=True)
-    result = {"detector": name, "instruments": records}
+    if skipped and len(skipped) == len(masks):
+        raise InputError(f"none of the {len(masks)} masks could be read (each is named above)")
+    result = {"detector": name, "instruments": records, **({"skipped_unreadable": skipped} if skipped else {})}
     if evaluation is not None:
         scores = evaluation.to_dict()
         result["evaluation"] = {**scores, "masks_without_truth": unscored,
                                 "truth_issues": [str(i) for i in truth_issues]}
-        typer.echo(f"{scores['true_instruments']} true instruments in {len(masks) - len(unscored)} masks: accuracy "
+        typer.echo(f"{scores['true_instruments']} true instruments in {len(masks) - len(unscored) - len(skipped)} masks: accuracy "
                    f"{scores['accuracy']:.3f} (< {scores['threshold_px']:g} px), coverage {scores['coverage']:.3f}, "
                    f"RMSE mean {scores['rmse_mean']:.2f} / median {scores['rmse_median']:.2f} px; "
                    f"{scores['extra_answers']} answers matched to no true instrument; "
@@ -188,6 +201,10 @@ def instruments(
         if unscored:
             typer.echo(f"{len(unscored)} masks have no ground truth in {truth.name} (not scored): "
                        + ", ".join(unscored[:5]) + (" ..." if len(unscored) > 5 else ""))
+    if skipped:
+        were = "1 mask could not be read and was" if len(skipped) == 1 else f"{len(skipped)} masks could not be " \
+            "read and were"
+        typer.echo(f"{were} skipped" + (" (not scored)" if truth else ""), err=True)
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1) + "\n")
         typer.echo(f"wrote {json_out}")

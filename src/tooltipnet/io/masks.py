@@ -401,8 +401,12 @@ def decode_mask(
     if fits:
         return _apply_palette(image, fits[0], 0.0, source)
     values, counts = np.unique(image, return_counts=True)
+    # SAM 2 prompted once for the whole instrument writes such masks; the parts cannot be recovered from them.
+    binary = (" (one object against the background, as a binary mask holds: the tips need the shaft, wrist and "
+              "gripper apart; 'tooltipnet merge-parts' joins one binary mask per part)"
+              if values.size == 2 and values[0] == 0 and values[1] not in (1, 2, 3) else "")
     raise InputError(
-        f"{source}: cannot tell the mask encoding from its values {_describe(values, counts)} "
+        f"{source}: cannot tell the mask encoding from its values {_describe(values, counts)}{binary} "
         f"(expected 0-3 for indexed labels or 0/10/20/30 for EndoVis parts); {_HOW_TO_DECLARE}"
     )
 

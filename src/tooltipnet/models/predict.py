@@ -68,7 +68,8 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     where the torch runtime runs the network (``cpu``, ``cuda``, ``cuda:N``, ``mps``). ``palette``: which mask
     value or colour is which part (:func:`tooltipnet.io.masks.parse_palette`). ``calibration``: ``clean``, or a
     calibration file, instead of the calibration fitted on flawed masks (:meth:`TipDetector.from_checkpoint`).
-    Returns a one-line summary."""
+    A mask that cannot be read is skipped with a line on stderr (``strict``: the run stops at it, as at a mask
+    without a gripper); where none can be read, the error is the run's. Returns a one-line summary."""
     from tooltipnet.hardware import ContentionWatch, slow_bf16_warning
     from tooltipnet.models.detector import check_precision, check_runtime_device
 
@@ -105,6 +106,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     from tooltipnet.io.atomic import atomic_path
 
     predictions: list[TipPrediction] = []
+    answered_files: list[Path] = []
     sizes: list[tuple[int, int]] = []
     notes = _Notes()
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
@@ -112,6 +114,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     try:
         for f, labels, pred in _predicted(files, batch_size, mask_format, strict, detector, notes):
             predictions.append(pred)
+            answered_files.append(f)
             sizes.append((labels.shape[1], labels.shape[0]))
             if overlay:
                 with atomic_path(out / "overlays" / f"{f.stem}.png") as tmp:
@@ -122,8 +125,11 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
                 bar.write(f"warning: {busy}", file=sys.stderr)
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
-    warnings, several = notes.warnings, notes.several
-    frames = [str(f) for f in files]
+    warnings, several, skipped = notes.warnings, notes.several, notes.skipped
+    if not predictions:
+        raise InputError(skipped[0] if len(skipped) == 1 else
+                         f"none of the {len(skipped)} masks could be read; the first: {skipped[0]}")
+    frames = [str(f) for f in answered_files]
     kps = keypoints_from_predictions(frames, predictions, sizes=sizes)
     write_keypoints(out / "predictions.csv", kps)
     write_keypoints(out / "predictions.json", kps)
@@ -134,20 +140,25 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     swap = notes.swapped.warning()
     if swap:
         warnings.insert(0, swap)
+    for problem in skipped:
+        print(f"skipped {problem}", file=sys.stderr)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     answered = sum(p.answered for p in predictions)
-    return (f"{answered} of {len(predictions)} masks answered; wrote {out / 'predictions.csv'} and "
+    unread = f" ({len(skipped)} skipped: could not be read)" if skipped else ""
+    return (f"{answered} of {len(files)} masks answered{unread}; wrote {out / 'predictions.csv'} and "
             f"{out / 'predictions.json'}" + (f" and {len(predictions)} overlays in {out / 'overlays'}" if overlay
                                              else ""))
 
 
 @dataclass
 class _Notes:
-    """What a prediction run has to say once it is done: a warning per mask without an answer, the masks that seem
+    """What a prediction run has to say once it is done: a warning per mask without an answer, the masks it could
+    not read (one line each, as ``tooltipnet baseline`` and ``evaluate`` skip them), the masks that seem
     to hold several instruments (one line for all), and the swapped-parts check."""
 
     warnings: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
     several: list[str] = field(default_factory=list)
     swapped: SwappedPartsCheck = field(default_factory=SwappedPartsCheck)
 
@@ -160,10 +171,15 @@ def _predicted(files, batch_size: int, mask_format: tuple, strict: bool, detecto
     from tooltipnet.models.detector import check_labels, no_answer_status
 
     for start in range(0, len(files), batch_size):
-        chunk = files[start:start + batch_size]
-        masks = []
-        for f in chunk:
-            labels = check_labels(read_mask(f, *mask_format), str(f))
+        read, masks = [], []
+        for f in files[start:start + batch_size]:
+            try:
+                labels = check_labels(read_mask(f, *mask_format), str(f))
+            except InputError as exc:
+                if strict:
+                    raise
+                notes.skipped.append(str(exc))
+                continue
             if looks_like_several_instruments(labels):
                 notes.several.append(f.name)
             notes.swapped.add(f.name, labels)
@@ -172,5 +188,7 @@ def _predicted(files, batch_size: int, mask_format: tuple, strict: bool, detecto
                 if strict:
                     raise InputError(f"{f}: no gripper in the mask ({status}); nothing to find tips on")
                 notes.warnings.append(f"{f}: no answer ({status})")
+            read.append(f)
             masks.append(labels)
-        yield from zip(chunk, masks, detector.predict_batch(masks, batch_size, wheres=[str(f) for f in chunk]))
+        if masks:
+            yield from zip(read, masks, detector.predict_batch(masks, batch_size, wheres=[str(f) for f in read]))

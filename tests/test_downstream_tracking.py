@@ -197,6 +197,40 @@ def test_cli_track_end_to_end(tmp_path):
     cap.release()
 
 
+def test_a_mask_file_that_cannot_be_read_is_a_gap_in_the_track_not_its_end(tmp_path):
+    _write_sequence(tmp_path / "masks", n=12)
+    files = sorted((tmp_path / "masks").iterdir())
+    for broken in (files[0], files[5]):  # the first frame too: its blank takes the size of the next readable one
+        broken.write_bytes(broken.read_bytes()[:200])
+    seen = []
+    frames = list(iter_mask_frames(tmp_path / "masks", on_unreadable=lambda n, path, exc: seen.append((n, path))))
+    assert [n for n, _ in seen] == [0, 5] and [n for n, _ in frames] == list(range(12))
+    assert not frames[0][1].any() and not frames[5][1].any() and frames[0][1].shape == frames[1][1].shape
+    with pytest.raises(InputError, match="not a readable image"):
+        list(iter_mask_frames(tmp_path / "masks"))
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out", str(out),
+                                 "--overlay", "overlay.avi", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert sum("tracked as a frame without tips" in line for line in r.output.splitlines()) == 2
+    rows = list(csv.DictReader((out / "trajectory.csv").open()))
+    assert len(rows) == 24
+    gaps = {int(row["frame"]) for row in rows if row["status"] == "unreadable"}
+    assert gaps == {0, 5} and all(row["x"] == "" for row in rows if int(row["frame"]) in gaps)
+    assert sum(row["x"] != "" for row in rows) >= 18  # the other frames are tracked as before
+    cap = cv2.VideoCapture(str(out / "overlay.avi"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    cap.release()
+    strict = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out",
+                                      str(tmp_path / "o2"), "--no-progress", "--strict"])
+    assert strict.exit_code == 2 and "not a readable image" in strict.output
+    for f in files:
+        f.write_bytes(b"")
+    none = CliRunner().invoke(app, ["track", str(tmp_path / "masks"), "--method", "svd", "--out",
+                                    str(tmp_path / "o3"), "--no-progress"])
+    assert none.exit_code == 2 and "error:" in none.output
+
+
 def test_cli_track_bad_source_is_one_line_error(tmp_path):
     (tmp_path / "empty").mkdir()
     r = CliRunner().invoke(app, ["track", str(tmp_path / "empty"), "--method", "svd"])

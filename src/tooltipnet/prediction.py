@@ -14,6 +14,7 @@ TIPS_OUTSIDE = "tips_outside"
 LOW_CONFIDENCE = "low_confidence"
 INSEPARABLE = "instruments_inseparable"
 SHAFT_ONLY = "shaft_only"
+UNREADABLE = "unreadable"  # a frame of a sequence whose mask file could not be read (tooltipnet track)
 
 
 @dataclass

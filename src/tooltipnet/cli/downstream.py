@@ -254,6 +254,8 @@ def track_cmd(
                                               "tip farther than this many frames from one showing both jaws "
                                               "(default: no limit; each filled tip's confidence says how far it "
                                               "can be trusted)."),
+    strict: bool = typer.Option(False, "--strict", help="Stop at the first mask file that cannot be read, instead "
+                                "of tracking it as a frame without tips."),
     device: str = device_option(),
     progress: bool = progress_option(),
 ) -> None:
@@ -306,10 +308,17 @@ def track_cmd(
                              calibration=confidence_calibration)
     total = len(folder_files) if folder_files is not None else (len(sources) if len(sources) > 1 else None)
     fps = fps or (video_fps(source) if len(sources) == 1 else None)
-    frames_read = iter_mask_frames(frames, mask_encoding, chosen)
+    unreadable: dict[int, str] = {}  # frame number -> why
+
+    def gap(number, path, exc) -> None:  # one line each, once the frames are tracked
+        unreadable[number] = f"{exc}; tracked as a frame without tips"
+
+    on_unreadable = None if strict else gap
+    frames_read = iter_mask_frames(frames, mask_encoding, chosen, on_unreadable=on_unreadable)
     if named:
         frames_read, instance_maps = unzip_instance_maps(iter_mask_frames(frames, mask_encoding, chosen,
-                                                                          with_instances=True))
+                                                                          with_instances=True,
+                                                                          on_unreadable=on_unreadable))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", UserWarning)
         trajectories, first = track_masks(frames_read, detector, smoothing,
@@ -319,6 +328,13 @@ def track_cmd(
                                           fill_options={"max_anchor_distance": fill_within} if fill_within else None)
     for w in caught:  # one line each, as the other commands print theirs
         typer.echo(f"warning: {str(w.message).splitlines()[0]}", err=True)
+    for line in unreadable.values():
+        typer.echo(f"warning: {line}", err=True)
+    if unreadable:
+        from tooltipnet.prediction import UNREADABLE
+
+        for tr in trajectories:  # its status says why, not the background frame that stood in for it
+            tr.status = [UNREADABLE if int(f) in unreadable else was for f, was in zip(tr.frames, tr.status)]
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,
@@ -340,7 +356,8 @@ def track_cmd(
         _score_tracks(console, out_dir / "track_scores.json", trajectories, true_tracks, truth)
     console.print(f"wrote {out_dir / 'trajectory.csv'} and {out_dir / 'trajectories.png'}")
     if overlay.lower() != "none":
-        path = write_overlay(out_dir / overlay, iter_mask_frames(frames, mask_encoding, chosen), trajectories,
+        path = write_overlay(out_dir / overlay, iter_mask_frames(frames, mask_encoding, chosen,
+                                                                 on_unreadable=lambda *_: None), trajectories,
                              fps or 15.0, progress=progress, total=total)
         console.print(f"wrote {path}")
 

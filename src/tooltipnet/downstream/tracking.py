@@ -158,7 +158,8 @@ def check_file_order(files: Sequence[str | Path]) -> list[int]:
 
 
 def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = "auto", palette=None,
-                     with_instances: bool = False) -> Iterable[tuple]:
+                     with_instances: bool = False,
+                     on_unreadable: Callable[[int, Path, InputError], None] | None = None) -> Iterable[tuple]:
     """Yield ``(frame number, part labels (H, W))`` from a folder of masks, a list of mask files (in frame order,
     checked), or a video of colour-coded masks; ``encoding`` and ``palette`` as :func:`tooltipnet.io.masks.read_mask`
     takes them. ``with_instances``: ``(frame number, labels, instance map or None)``, the map of a palette that
@@ -166,6 +167,10 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
 
     Video frames are decoded with OpenCV, turned RGB and snapped to the colour palette (video codecs blend the
     colours at every edge).
+
+    ``on_unreadable``: a mask file that cannot be read is passed to it with its frame number and error, and comes
+    out as a frame of background the size of the nearest readable one (a gap in a track, not the end of it);
+    without it the error is raised. Where no file can be read, the first error is raised either way.
     """
     from tooltipnet.io.masks import read_mask_detailed, read_mask_instances
 
@@ -173,21 +178,47 @@ def iter_mask_frames(source: str | Path | Sequence[str | Path], encoding: str = 
         labels, instances = read_mask_instances(path, encoding, palette)
         return (labels, instances) if with_instances else (labels,)
 
+    def read_files(numbered: Iterable[tuple[int, Path]]) -> Iterable[tuple]:
+        unread: list[tuple[int, InputError]] = []  # before the first readable frame, whose size they take
+        shape = None
+        for number, path in numbered:
+            try:
+                frame = read(path)
+            except InputError as exc:
+                if on_unreadable is None:
+                    raise
+                on_unreadable(number, path, exc)
+                if shape is None:
+                    unread.append((number, exc))
+                else:
+                    yield number, *_blank(shape)
+                continue
+            if shape is None:
+                shape = frame[0].shape
+                for pending, _ in unread:
+                    yield pending, *_blank(shape)
+            yield number, *frame
+        if shape is None and unread:
+            raise unread[0][1]
+
+    def _blank(shape: tuple) -> tuple:
+        labels = np.zeros(shape, np.uint8)
+        return (labels, np.zeros(shape, np.uint8)) if with_instances else (labels,)
+
     if isinstance(source, (list, tuple)):
         if len(source) == 1 and (Path(source[0]).is_dir() or Path(source[0]).suffix.lower() in VIDEO_SUFFIXES):
             source = source[0]
         else:
             numbers = check_file_order(source)
-            for path, number in zip(source, numbers):
+            for path in source:
                 if not Path(path).is_file():
                     raise InputError(f"{path}: no such mask file")
-                yield number, *read(Path(path))
+            yield from read_files(zip(numbers, map(Path, source)))
             return
     source = Path(source)
     if source.is_dir():
         files = list_mask_frames(source)
-        for i, path in enumerate(files):
-            yield frame_number(path, i), *read(path)
+        yield from read_files((frame_number(path, i), path) for i, path in enumerate(files))
         return
     if source.is_file() and source.suffix.lower() in VIDEO_SUFFIXES:
         import cv2

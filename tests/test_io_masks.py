@@ -417,3 +417,21 @@ def test_a_palette_that_names_instruments_reads_parts_and_whose_they_are(tmp_pat
     with pytest.raises(InputError, match="names 2 instruments .psm1, psm3.; predict answers for one instrument"):
         optional_palette(text, "predict")
     assert optional_palette("one.gripper=1;one.wrist=2;one.shaft=3", "predict").instruments == ("one",)
+
+
+def test_counting_the_values_of_a_mask_agrees_with_sorting_them():
+    """The counted path of the mask reader (OpenCV histogram and LUT for 8 bits, bincount for 16, a search among
+    the distinct colours) gives what np.unique's sort gives, for every dtype it takes."""
+    from tooltipnet.io.masks import _unique
+
+    rng = np.random.default_rng(3)
+    grey = rng.choice([0, 3, 7, 200, 255], size=(97 * 13, 1))  # sizes off the 1024-pixel rows, and on them
+    cases = [grey.astype(np.uint8), rng.integers(0, 4, (2048, 1)).astype(np.uint8), grey.astype(np.uint16) * 250,
+             grey.astype(np.int64) - 1, rng.integers(0, 3, (1000, 3)).astype(np.uint8) * 120]
+    for pixels in cases:
+        values, counts, per_pixel = _unique(pixels)
+        expected, inverse, expected_counts = np.unique(pixels, axis=0, return_inverse=True, return_counts=True)
+        np.testing.assert_array_equal(values, expected)
+        np.testing.assert_array_equal(counts, expected_counts)
+        table = np.arange(len(values), dtype=np.uint8) * 3 + 1
+        np.testing.assert_array_equal(per_pixel(table), table[inverse.ravel()])

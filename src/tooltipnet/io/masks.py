@@ -22,7 +22,7 @@ import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import yaml
@@ -291,15 +291,62 @@ def _describe(values: np.ndarray, counts: np.ndarray, limit: int = 6) -> str:
     return ", ".join(parts) + more
 
 
-def _unique(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distinct values ``(M, C)``, their counts and the index of each pixel into them; pixels are ``(N, C)``."""
+def _counts_of_small_values(flat: np.ndarray) -> np.ndarray | None:
+    """How often each value 0..max occurs, for 8- and 16-bit masks (OpenCV's histogram for 8 bits, 5 times
+    faster than ``np.bincount``, exact below 2^24 pixels); None for other dtypes."""
+    import cv2
+
+    if flat.dtype == np.uint8 and flat.size < 1 << 24:
+        flat = np.ascontiguousarray(flat)
+        rows = flat.reshape(-1, 1024) if flat.size % 1024 == 0 else flat.reshape(1, -1)  # long rows: 2.5x faster
+        return cv2.calcHist([rows], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    if flat.dtype.kind == "u" and flat.dtype.itemsize <= 2:
+        return np.bincount(flat, minlength=1)
+    return None
+
+
+def _distinct(image: np.ndarray) -> np.ndarray:
+    """The distinct values of a grey mask, ascending."""
+    counts = _counts_of_small_values(image.ravel())
+    return np.unique(image) if counts is None else np.flatnonzero(counts)
+
+
+def _unique(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """Distinct values ``(M, C)`` (ascending) of pixels ``(N, C)``, their counts, and ``per_pixel``, which spreads a
+    table of one entry per distinct value over the pixels ``(N,)``. Counted, not sorted: ``np.unique`` with
+    ``return_inverse`` sorts every pixel, which made reading a 640x512 mask cost 13 ms, as much as the int8
+    network that answers it (``docs/benchmarks.md``, "Reading masks")."""
     if pixels.shape[1] == 1:
-        values, inverse, counts = np.unique(pixels[:, 0], return_inverse=True, return_counts=True)
-        return values[:, None], counts, inverse.ravel()
-    packed = (pixels[:, 0].astype(np.int64) << 32) | (pixels[:, 1].astype(np.int64) << 16) | pixels[:, 2]
-    keys, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
-    values = np.stack([(keys >> 32) & 0xFFFF, (keys >> 16) & 0xFFFF, keys & 0xFFFF], axis=1)
-    return values, counts, inverse.ravel()
+        flat = pixels[:, 0]
+        counts = _counts_of_small_values(flat)
+        if counts is not None:
+            values = np.flatnonzero(counts)
+
+            def per_value(table: np.ndarray) -> np.ndarray:
+                full = np.zeros(counts.size, table.dtype)
+                full[values] = table
+                if flat.dtype == np.uint8 and table.dtype == np.uint8:
+                    import cv2
+
+                    return cv2.LUT(np.ascontiguousarray(flat).reshape(-1, 1), full).ravel()
+                return full[flat]
+
+            return values.astype(flat.dtype)[:, None], counts[values], per_value
+        keys = flat
+    else:
+        # One key per colour: 24 bits for 8-bit channels (10 times faster to pack than 64), 48 for 16-bit ones.
+        bits, key_type = (8, np.uint32) if pixels.dtype == np.uint8 else (16, np.int64)
+        keys = ((pixels[:, 0].astype(key_type) << 2 * bits) | (pixels[:, 1].astype(key_type) << bits)
+                | pixels[:, 2].astype(key_type))
+    distinct = np.sort(np.unique(keys))  # a few values: the index of each pixel is a binary search among them
+    inverse = np.searchsorted(distinct, keys)
+    counts = np.bincount(inverse, minlength=distinct.size)
+    if pixels.shape[1] == 1:
+        values = distinct[:, None]
+    else:
+        wide, low = distinct.astype(np.int64), (1 << bits) - 1
+        values = np.stack([(wide >> 2 * bits) & low, (wide >> bits) & low, wide & low], axis=1)
+    return values, counts, lambda table: table[inverse]
 
 
 def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source: str) -> MaskRead:
@@ -311,7 +358,7 @@ def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source
         kind = "colour" if pixels.shape[1] == 3 else "single-channel"
         raise InputError(f"{source}: a {kind} mask does not fit a palette of "
                          f"{'colours' if palette.channels == 3 else 'grey values'}; {_HOW_TO_DECLARE}")
-    values, counts, inverse = _unique(pixels)
+    values, counts, per_pixel = _unique(pixels)
     table, parts = palette.table()
     dist = np.sqrt(((values[:, None, :].astype(np.float64) - table[None]) ** 2).sum(-1))  # (M, P)
     nearest = np.argmin(dist, axis=1)
@@ -324,8 +371,8 @@ def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source
         raise InputError(f"{source}: unexpected {what} for the {palette.name} encoding{tol}: "
                          f"{_describe(shown, counts[unexpected])}; {_HOW_TO_DECLARE}")
     snapped = int(counts[best > 0].sum())
-    labels = parts[nearest][inverse].reshape(h, w)
-    instances = palette.owner_table()[nearest][inverse].reshape(h, w) if palette.instruments else None
+    labels = per_pixel(parts[nearest]).reshape(h, w)
+    instances = per_pixel(palette.owner_table()[nearest]).reshape(h, w) if palette.instruments else None
     return MaskRead(labels.astype(np.uint8), palette.name, snapped, source, instances)
 
 
@@ -396,7 +443,7 @@ def decode_mask(
     # A lossy grey mask is not guessed: JPEG noise on 0..3 labels looks like noise on EndoVis levels.
     if image.ndim == 3:
         return _apply_palette(image, COLOUR, tol_for(COLOUR), source)
-    present = set(np.unique(image).tolist())
+    present = set(_distinct(image).tolist())
     fits = [p for p in (INDEXED, ENDOVIS) if present <= {v for vs in p.entries.values() for v in vs}]
     if fits:
         return _apply_palette(image, fits[0], 0.0, source)

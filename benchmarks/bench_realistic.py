@@ -192,6 +192,8 @@ def _pairs(n_pairs: int, seed: int, detector, realistic: bool, desc: str, indepe
         "n_visible": int(vis.sum()),
         "accuracy_alone_visible": float(alone_hits[vis].mean()) if vis.any() else float("nan"),
         "accuracy_in_pair_visible": float(pair_hits[vis].mean()) if vis.any() else float("nan"),
+        "accuracy_in_pair_given_instances_visible": float(np.array(given_hits)[vis].mean()) if vis.any()
+        else float("nan"),
         "frame_cases": cases, "instrument_statuses": statuses,
         "poses": "independent" if independent else "clear of each other (2 mm)", "second_pose_redrawn": redrawn,
     }
@@ -349,7 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['accuracy_alone_pipeline']:.3f}) in pair {r['accuracy_in_pair']:.3f} (instances "
                       f"given {r['accuracy_in_pair_given_instances']:.3f}); visible, "
                       f"n={r['n_visible']}: alone {r['accuracy_alone_visible']:.3f} (splitter "
-                      f"{r['accuracy_alone_pipeline_visible']:.3f}) in pair {r['accuracy_in_pair_visible']:.3f}; "
+                      f"{r['accuracy_alone_pipeline_visible']:.3f}) in pair {r['accuracy_in_pair_visible']:.3f} "
+                      f"(instances given {r['accuracy_in_pair_given_instances_visible']:.3f}); "
                       f"cases {r['frame_cases']} statuses {r['instrument_statuses']}")
     results["seconds"] = round(time.time() - t0, 1)
     (args.out / "bench_realistic.json").write_text(json.dumps(results, indent=1))

@@ -247,6 +247,30 @@ def test_predict_and_instruments_skip_the_masks_they_cannot_read_and_answer_the_
     assert strict.exit_code == 2 and len(errors) == 1 and "binary.png" in errors[0]
 
 
+def test_predict_interrupted_keeps_the_answers_it_has(tmp_path, monkeypatch):
+    from tooltipnet.demo import SAMPLES_DIR
+    from tooltipnet.io.keypoints import read_keypoints
+    from tooltipnet.models.detector import TipDetector
+
+    masks = sorted((SAMPLES_DIR / "clean" / "masks").glob("*.png"))[:3]
+    answer = TipDetector.predict_batch
+    calls = []
+
+    def interrupted_on_the_second_batch(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as Ctrl-C would, in the middle of the run
+        return answer(self, *args, **kwargs)
+
+    monkeypatch.setattr(TipDetector, "predict_batch", interrupted_on_the_second_batch)
+    result = runner.invoke(app, ["predict", *map(str, masks), "--out", str(tmp_path / "o"), "--no-progress",
+                                 "--batch-size", "1"])
+    assert result.exit_code == 130
+    assert "interrupted after 1 of 3 masks" in result.output
+    kept = read_keypoints(tmp_path / "o" / "predictions.json")
+    assert list(kept.frames) == [str(masks[0])] and np.isfinite(kept.tips).all()
+
+
 def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
     import warnings
 

@@ -111,6 +111,7 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     notes = _Notes()
     bar = tqdm(total=len(files), unit="mask", disable=not progress, leave=False)
     watch = ContentionWatch("predict", threads)
+    interrupted = False
     try:
         for f, labels, pred in _predicted(files, batch_size, mask_format, strict, detector, notes):
             predictions.append(pred)
@@ -123,9 +124,13 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
             busy = watch.check()
             if busy:
                 bar.write(f"warning: {busy}", file=sys.stderr)
+    except KeyboardInterrupt:  # the masks answered so far are written below, then the interrupt goes on
+        interrupted = True
     finally:
         bar.close()  # leave=False: an error below the bar is the only line left on screen
     warnings, several, skipped = notes.warnings, notes.several, notes.skipped
+    if interrupted and not predictions:
+        raise KeyboardInterrupt
     if not predictions:
         raise InputError(skipped[0] if len(skipped) == 1 else
                          f"none of the {len(skipped)} masks could be read; the first: {skipped[0]}")
@@ -140,6 +145,10 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     swap = notes.swapped.warning()
     if swap:
         warnings.insert(0, swap)
+    if interrupted:
+        print(f"interrupted after {len(predictions)} of {len(files)} masks: their answers are in "
+              f"{out / 'predictions.csv'} and {out / 'predictions.json'}", file=sys.stderr)
+        raise KeyboardInterrupt
     for problem in skipped:
         print(f"skipped {problem}", file=sys.stderr)
     for w in warnings:

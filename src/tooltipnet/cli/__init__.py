@@ -75,8 +75,8 @@ class _Group(TyperGroup):
         except TooltipnetError as exc:
             raise fail(str(exc) or type(exc).__name__) from None
         except KeyboardInterrupt:
-            typer.echo("interrupted: finished work is kept; commands that resume (simulate, train --resume) "
-                       "pick up from there", err=True)
+            # Not every command keeps what it did: evaluate, baseline, instruments and track write at the end.
+            typer.echo("interrupted; simulate (run again) and train --resume pick up where they stopped", err=True)
             raise typer.Exit(code=130) from None
         except OSError as exc:
             if exc.errno in (errno.ENOENT, errno.EACCES, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.ENOSPC):

@@ -374,3 +374,28 @@ def test_a_palette_that_names_instruments_tells_them_apart_in_one_sam2_mask(tmp_
     r = runner.invoke(app, ["predict", str(tmp_path / "sam2"), "--out", str(tmp_path / "pred"), "--palette", palette])
     assert r.exit_code == 2 and "predict answers for one instrument per mask: run 'tooltipnet instruments'" in r.output
     assert not (tmp_path / "pred").exists()
+
+
+def test_the_package_names_the_detector_and_the_detector_reads_mask_files(tmp_path):
+    import subprocess
+    import sys
+
+    import tooltipnet
+    from tooltipnet.demo import SAMPLES_DIR
+
+    # The names load on first use: importing the package pulls in neither torch nor the detector.
+    loaded = subprocess.run([sys.executable, "-c", "import sys, tooltipnet; print('torch' in sys.modules)"],
+                            capture_output=True, text=True, check=True)
+    assert loaded.stdout.strip() == "False"
+    masks = sorted((SAMPLES_DIR / "flawed" / "masks").glob("*.png"))[:3]
+    detector = tooltipnet.TipDetector.pretrained()
+    from_files = detector.predict_batch([str(masks[0]), masks[1], tooltipnet.read_mask(masks[2])])
+    from_labels = detector.predict_batch([tooltipnet.read_mask(m) for m in masks])
+    for a, b in zip(from_files, from_labels):
+        np.testing.assert_array_equal(a.tips, b.tips)
+        assert a.status == b.status
+    np.testing.assert_array_equal(detector.predict(masks[0]).tips, from_labels[0].tips)
+    with pytest.raises(tooltipnet.errors.InputError, match="missing.png: no such file"):
+        detector.predict(tmp_path / "missing.png")
+    with pytest.raises(AttributeError):
+        tooltipnet.no_such_name

@@ -18,6 +18,7 @@ photo, values past the labels) is an :class:`~tooltipnet.errors.InputError`.
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 from typing import Callable, Sequence
@@ -362,19 +363,24 @@ class TipDetector:
         or hand it one instrument at a time."""
         return self.predict(labels, check_several=False)
 
-    def predict(self, labels: np.ndarray, where: str = "mask", check_several: bool = True) -> TipPrediction:
-        """One label map ``(H, W)`` -> :class:`TipPrediction` in its own pixels. The answer is for one instrument:
+    def predict(self, labels: np.ndarray | str | os.PathLike, where: str = "mask",
+                check_several: bool = True) -> TipPrediction:
+        """One label map ``(H, W)``, or a mask file (read by :func:`tooltipnet.io.masks.read_mask`, whose encoding it
+        tells by itself) -> :class:`TipPrediction` in its own pixels. The answer is for one instrument:
         where the mask seems to hold several (:func:`tooltipnet.instances.looks_like_several_instruments`, 0.3 ms
         on most masks) a ``UserWarning`` says so, unless ``check_several=False``;
         :func:`tooltipnet.instances.detect_instances` answers for each."""
+        if where == "mask" and isinstance(labels, (str, os.PathLike)):
+            where = str(labels)
         (prediction,), several = self._predict_batch([labels], 16, [where], check_several)
         if several:
             warnings.warn(_several_instruments_message(several, 1), UserWarning, stacklevel=2)
         return prediction
 
-    def predict_batch(self, masks: Sequence[np.ndarray], batch_size: int = 16,
+    def predict_batch(self, masks: Sequence[np.ndarray | str | os.PathLike], batch_size: int = 16,
                       wheres: Sequence[str] | None = None, check_several: bool = False) -> list[TipPrediction]:
-        """Many label maps (any sizes) -> one :class:`TipPrediction` each, run ``batch_size`` at a time.
+        """Many label maps (any sizes) or mask files -> one :class:`TipPrediction` each, run ``batch_size`` at a
+        time.
         ``check_several``: one ``UserWarning`` naming the masks that seem to hold several instruments. Off by
         default here, unlike :meth:`predict`: evaluations and speed benchmarks call this on thousands of masks of
         one instrument, and the check costs about 2 ms on a flawed one (``docs/benchmarks.md``)."""
@@ -389,7 +395,8 @@ class TipDetector:
         public caller warns itself, so that the warning points at the user's line)."""
         from tooltipnet.instances import looks_like_several_instruments
 
-        wheres = list(wheres) if wheres is not None else [f"mask {i}" for i in range(len(masks))]
+        wheres = list(wheres) if wheres is not None else [
+            str(m) if isinstance(m, (str, os.PathLike)) else f"mask {i}" for i, m in enumerate(masks)]
         several: list[str] = []
         results: list[TipPrediction | None] = [None] * len(masks)
         todo: list[tuple[int, tuple[int, int]]] = []
@@ -409,6 +416,10 @@ class TipDetector:
             todo.clear(), tensors.clear()
 
         for i, labels in enumerate(masks):
+            if isinstance(labels, (str, os.PathLike)):
+                from tooltipnet.io.masks import read_mask
+
+                labels = read_mask(labels)
             labels = check_labels(labels, wheres[i])
             if check_several and looks_like_several_instruments(labels):
                 several.append(wheres[i])

@@ -214,6 +214,9 @@ def test_init_from_starts_every_weight_from_a_trained_model(tmp_path):
         init_from_model(_module(other).net, str(tmp_path / "model"))
 
 
+# The test's own Trainer.validate below runs Lightning's pytree helper, whose torch 2.14 FutureWarning training
+# itself filters (training/run.py, _quiet_lightning).
+@pytest.mark.filterwarnings(r"ignore:`isinstance\(treespec, LeafSpec\)` is deprecated:FutureWarning")
 def test_ddp_on_two_cpu_processes_scores_the_whole_validation_set_and_stops_together(tmp_path):
     """``--devices 2`` runs Lightning's DDP (gloo on the CPU, as a user's GPUs would run NCCL). Each rank sees a
     shard of the validation set; the score that picks the best checkpoint must be the whole set's, as one process

@@ -128,6 +128,11 @@ def export_onnx(detector: TipDetector, path: str | Path) -> Path:
     with atomic_path(path) as tmp, torch.inference_mode(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Converting a tensor to a Python boolean",
                                 category=torch.jit.TracerWarning)
+        # The deprecation of the exporter chosen above, and of its logging helper: the choice is made, and said.
+        warnings.filterwarnings("ignore", message="You are using the legacy TorchScript-based ONNX export",
+                                category=DeprecationWarning)
+        warnings.filterwarnings("ignore", message="The feature will be removed", category=DeprecationWarning,
+                                module=r"torch\.onnx\.")
         torch.onnx.export(model, (dummy,), str(tmp), input_names=["parts"],
                           output_names=["tips", "confidence", "coarse"],
                           dynamic_axes={"parts": {0: "batch"}, "tips": {0: "batch"}, "confidence": {0: "batch"},

@@ -193,7 +193,8 @@ def instruments(
         scores = evaluation.to_dict()
         result["evaluation"] = {**scores, "masks_without_truth": unscored,
                                 "truth_issues": [str(i) for i in truth_issues]}
-        typer.echo(f"{scores['true_instruments']} true instruments in {len(masks) - len(unscored) - len(skipped)} masks: accuracy "
+        scored = len(masks) - len(unscored) - len(skipped)
+        typer.echo(f"{scores['true_instruments']} true instruments in {scored} masks: accuracy "
                    f"{scores['accuracy']:.3f} (< {scores['threshold_px']:g} px), coverage {scores['coverage']:.3f}, "
                    f"RMSE mean {scores['rmse_mean']:.2f} / median {scores['rmse_median']:.2f} px; "
                    f"{scores['extra_answers']} answers matched to no true instrument; "

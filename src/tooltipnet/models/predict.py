@@ -145,14 +145,14 @@ def predict_files(inputs: Sequence[str | Path], out: str | Path, checkpoint: str
     swap = notes.swapped.warning()
     if swap:
         warnings.insert(0, swap)
-    if interrupted:
-        print(f"interrupted after {len(predictions)} of {len(files)} masks: their answers are in "
-              f"{out / 'predictions.csv'} and {out / 'predictions.json'}", file=sys.stderr)
-        raise KeyboardInterrupt
     for problem in skipped:
         print(f"skipped {problem}", file=sys.stderr)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
+    if interrupted:
+        print(f"interrupted after {len(predictions)} of {len(files)} masks: their answers are in "
+              f"{out / 'predictions.csv'} and {out / 'predictions.json'}", file=sys.stderr)
+        raise KeyboardInterrupt
     answered = sum(p.answered for p in predictions)
     unread = f" ({len(skipped)} skipped: could not be read)" if skipped else ""
     return (f"{answered} of {len(files)} masks answered{unread}; wrote {out / 'predictions.csv'} and "

@@ -83,7 +83,7 @@ def test_smoothness_is_dimensionless_and_ranks_a_wobbly_reach_below_a_minimum_je
 
 
 def test_the_command_reads_track_and_triangulate_csvs_and_writes_json_csv_and_a_plot(tmp_path):
-    from tooltipnet.cli.downstream import _write_csv
+    from tooltipnet.io.atomic import write_csv_atomic
     from tooltipnet.downstream.tracking import track_detections, trajectory_rows
 
     grasp = _circle(91, 40.0)
@@ -91,7 +91,7 @@ def test_the_command_reads_track_and_triangulate_csvs_and_writes_json_csv_and_a_
     tips[30:33] = np.nan
     trajectory = track_detections(np.arange(91), tips, None, mode="none")
     rows = trajectory_rows([trajectory], fps=30.0)
-    _write_csv(tmp_path / "trajectory.csv", rows[0].keys(), rows)
+    write_csv_atomic(tmp_path / "trajectory.csv", rows[0].keys(), rows)
     r = runner.invoke(app, ["motion", str(tmp_path / "trajectory.csv"), "--fps", "30", "--json",
                             str(tmp_path / "m.json"), "--csv", str(tmp_path / "m.csv"), "--plot",
                             str(tmp_path / "m.png")])
@@ -122,7 +122,7 @@ def test_the_command_reads_track_and_triangulate_csvs_and_writes_json_csv_and_a_
 
 
 def test_the_command_counts_or_drops_the_tips_that_track_put_back(tmp_path):
-    from tooltipnet.cli.downstream import _write_csv
+    from tooltipnet.io.atomic import write_csv_atomic
     from tooltipnet.downstream.tracking import track_detections, trajectory_rows
 
     tips = _tips_about(_circle(91, 40.0), 20.0)
@@ -132,7 +132,7 @@ def test_the_command_counts_or_drops_the_tips_that_track_put_back(tmp_path):
     trajectory = track_detections(np.arange(91), detected, None, mode="none", fill_hidden=True)
     assert trajectory.inferred.any(axis=1).sum() == 10
     rows = trajectory_rows([trajectory], fps=30.0)
-    _write_csv(tmp_path / "trajectory.csv", rows[0].keys(), rows)
+    write_csv_atomic(tmp_path / "trajectory.csv", rows[0].keys(), rows)
     (track,) = read_tip_tracks(tmp_path / "trajectory.csv")
     np.testing.assert_array_equal(np.flatnonzero(track.inferred), np.arange(50, 60))
     for extra, coverage, share in (([], 88 / 91, 10 / 88), (["--drop-inferred"], 78 / 91, 0.0)):

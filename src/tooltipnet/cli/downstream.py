@@ -12,6 +12,7 @@ import typer
 from tooltipnet.cli import (
     calibration_option, device_option, mask_encoding_option, palette_option, progress_option, runtime_option,
 )
+from tooltipnet.io.atomic import write_csv_atomic
 
 
 def register_cmd(
@@ -57,19 +58,6 @@ def register_cmd(
     if out is not None:
         write_text_atomic(out, json.dumps(result.to_dict(), indent=2) + "\n")
         console.print(f"wrote {out}")
-
-
-def _write_csv(path: Path, columns, rows) -> None:
-    import csv
-    import io
-
-    from tooltipnet.io.atomic import write_text_atomic
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(path, buf.getvalue())
 
 
 def _mask_files(path: Path, what: str) -> list[Path]:
@@ -197,7 +185,7 @@ def triangulate_cmd(
                                    track.inferred if fill_hidden else None, instrument=k)
         results += track.tips
     filled = sum(int(track.inferred.any(axis=1).sum()) for track in tracks.values())
-    _write_csv(out, TRIANGULATION_COLUMNS, rows)
+    write_csv_atomic(out, TRIANGULATION_COLUMNS, rows)
     console = Console()
     pts = np.array([r.points for r in results]).reshape(-1, 3)
     err = np.array([r.reprojection_error for r in results]).ravel()
@@ -336,7 +324,7 @@ def track_cmd(
         for tr in trajectories:  # its status says why, not the background frame that stood in for it
             tr.status = [UNREADABLE if int(f) in unreadable else was for f, was in zip(tr.frames, tr.status)]
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write_csv(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
+    write_csv_atomic(out_dir / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(trajectories, fps))
     plot_trajectories(out_dir / "trajectories.png", trajectories, first,
                       title=f"{sources[0].name}{' ...' if len(sources) > 1 else ''}: {smoothing} smoothing, "
                             f"detector {method}")
@@ -550,8 +538,8 @@ def simulate_stereo_cmd(
             tips3d.append({"frame": f"{k:06d}", "tip": t + 1,
                            **{c: f"{v:.4f}" for c, v in zip(("x_mm", "y_mm", "z_mm"), tips_mm[t])}})
     write_stereo_calibration(out / "StereoCalibrationDVRK.ini", rig.calibration())
-    _write_csv(out / "tips.csv", ("frame", *STEREO_TIP_COLUMNS), tips2d)
-    _write_csv(out / "tips_3d.csv", ("frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
+    write_csv_atomic(out / "tips.csv", ("frame", *STEREO_TIP_COLUMNS), tips2d)
+    write_csv_atomic(out / "tips_3d.csv", ("frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
     if plan is not None:
         import json
 
@@ -596,7 +584,7 @@ def _simulate_stereo_instruments(out: Path, pairs: int, rig, rng, progress: bool
                                                                  sample.tips_3d_mm[number, t])}})
     write_stereo_calibration(out / "StereoCalibrationDVRK.ini", rig.calibration())
     write_text_atomic(out / "palette.yaml", yaml.safe_dump(STEREO_PAIR_PALETTE, sort_keys=False))
-    _write_csv(out / "tips_3d.csv", ("instrument", "frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
+    write_csv_atomic(out / "tips_3d.csv", ("instrument", "frame", "tip", "x_mm", "y_mm", "z_mm"), tips3d)
     typer.echo(f"wrote {pairs} pairs of two instruments to {out} (left/, right/: SAM 2 object ids named in "
                f"palette.yaml; StereoCalibrationDVRK.ini, tips_3d.csv)")
 
@@ -650,7 +638,7 @@ def motion_cmd(
         typer.echo(f"wrote {json_out}")
     if csv_out is not None:
         rows = [{k: "" if v is None else v for k, v in m.to_dict().items()} for m in results]
-        _write_csv(csv_out, rows[0].keys(), rows)
+        write_csv_atomic(csv_out, rows[0].keys(), rows)
         typer.echo(f"wrote {csv_out}")
     if plot is not None:
         plot_motion(plot, found, fps)

@@ -33,7 +33,9 @@ def test_instruments_prints_one_line_per_instrument_and_writes_json(tmp_path):
     empty = tmp_path / "empty.png"
     cv2.imwrite(str(empty), np.zeros((64, 64), np.uint8))
     out = tmp_path / "answers.json"
-    result = runner.invoke(app, ["instruments", "--method", "svd", str(mask), str(empty), "--json", str(out)])
+    table = tmp_path / "answers.csv"
+    result = runner.invoke(app, ["instruments", "--method", "svd", str(mask), str(empty), "--json", str(out),
+                                 "--csv", str(table)])
     assert result.exit_code == 0, result.output
     lines = [line for line in result.output.splitlines() if ": instrument " in line]
     assert len(lines) == 2 and "instrument 1" in lines[0] and "instrument 2" in lines[1]
@@ -41,6 +43,14 @@ def test_instruments_prints_one_line_per_instrument_and_writes_json(tmp_path):
     data = json.loads(out.read_text())
     assert data["detector"] == "svd" and [r["instance_id"] for r in data["instruments"]] == [1, 2]
     assert all(r["status"] == "ok" and None not in sum(r["tips"], []) for r in data["instruments"])
+    import csv
+
+    rows = list(csv.DictReader(table.open()))
+    assert [(r["instance_id"], r["tip"]) for r in rows] == [("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"), ("", "")]
+    for r, (instrument, tip) in zip(rows, [(0, 0), (0, 1), (1, 0), (1, 1)]):
+        assert r["mask"] == str(mask) and r["status"] == "ok"
+        assert np.allclose([float(r["x"]), float(r["y"])], data["instruments"][instrument]["tips"][tip], atol=1e-3)
+    assert rows[-1]["mask"] == str(empty) and rows[-1]["case"] == "empty" and rows[-1]["x"] == ""
 
 
 def test_instruments_takes_instance_maps_that_separate_what_the_splitter_cannot(tmp_path):

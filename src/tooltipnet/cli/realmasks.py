@@ -57,12 +57,37 @@ def flaws_sheet(
     typer.echo(f"wrote {out} ({len(masks)} masks, strength {strength})")
 
 
+INSTRUMENT_COLUMNS = ("mask", "instance_id", "instrument", "case", "status", "tip", "x", "y", "confidence")
+
+
+def instrument_rows(records: list[dict], empty: list[dict]) -> list[dict]:
+    """The CSV rows of ``tooltipnet instruments``: two per instrument (one per tip, empty x and y where it has no
+    answer), and one per mask without an instrument, in the order of the masks."""
+    order = {}
+    for item in [*records, *empty]:
+        order.setdefault(item["mask"], len(order))
+    rows = []
+    for r in records:
+        for k, (xy, c) in enumerate(zip(r["tips"], r["confidence"])):
+            x, y = xy
+            rows.append({"mask": r["mask"], "instance_id": r["instance_id"], "instrument": r.get("instrument", ""),
+                         "case": r["case"], "status": r["status"], "tip": k + 1,
+                         "x": "" if x is None else f"{x:.3f}", "y": "" if y is None else f"{y:.3f}",
+                         "confidence": "" if c is None or x is None else f"{c:.4f}"})
+    rows += [{"mask": e["mask"], "instance_id": "", "instrument": "", "case": e["case"], "status": e["case"],
+              "tip": "", "x": "", "y": "", "confidence": ""} for e in empty]
+    return sorted(rows, key=lambda row: order[row["mask"]])  # stable: instruments and tips keep their order
+
+
 def instruments(
     masks: List[Path] = typer.Argument(..., help="Mask files or folders of masks (any encoding tooltipnet reads)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="ToolTipNet checkpoint: a .ckpt or an "
                                               "exported folder (default: the bundled model)."),
     method: str = typer.Option("model", "--method", help="model (ToolTipNet) or svd (the baseline)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the answers as JSON here."),
+    csv_out: Optional[Path] = typer.Option(None, "--csv", help="Also write the answers as CSV here: a row per "
+                                           "instrument and tip (mask, instance_id, instrument, case, status, tip, "
+                                           "x, y, confidence), and one with no instance_id per mask without any."),
     instances: Optional[Path] = typer.Option(None, "--instances", help="Instance maps that say which pixels are "
                                              "whose (e.g. SAM 2 prompted once per instrument): a folder holding "
                                              "one per mask under the mask's name (any suffix), or one file for "
@@ -91,7 +116,7 @@ def instruments(
     from tooltipnet.errors import InputError
     from tooltipnet.eval.instruments import InstrumentEvaluation
     from tooltipnet.instances import detect_instances
-    from tooltipnet.io.atomic import write_text_atomic
+    from tooltipnet.io.atomic import write_csv_atomic, write_text_atomic
     from tooltipnet.io.keypoints import frame_matcher, read_instrument_tips
     from tooltipnet.io.masks import (
         SwappedPartsCheck, collect_mask_files, instance_map_path, optional_palette, read_instance_map,
@@ -135,6 +160,7 @@ def instruments(
     records = []
     swapped = SwappedPartsCheck()
     skipped = []  # as predict, baseline and evaluate skip them
+    empty = []  # masks in which no instrument was found, for the CSV
     for path in tqdm(masks, desc="detect", unit="mask", disable=not progress or len(masks) < 2):
         try:
             labels, palette_map = read_mask_instances(path, mask_encoding, palette)
@@ -151,6 +177,7 @@ def instruments(
             tqdm.write(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
         if not results:
             tqdm.write(f"{path}: no instrument ({split.case})")
+            empty.append({"mask": str(path), "case": split.case})
         if overlay is not None:
             with atomic_path(overlay / f"{path.stem}.png") as tmp:
                 cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
@@ -209,6 +236,9 @@ def instruments(
     if json_out is not None:
         write_text_atomic(json_out, json.dumps(result, indent=1) + "\n")
         typer.echo(f"wrote {json_out}")
+    if csv_out is not None:
+        write_csv_atomic(csv_out, INSTRUMENT_COLUMNS, instrument_rows(records, empty))
+        typer.echo(f"wrote {csv_out}")
 
 
 def calibrate(

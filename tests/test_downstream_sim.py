@@ -99,6 +99,31 @@ def test_cli_triangulate_stereo_masks(tmp_path):
     assert all(row["reprojection_left_px"] == "" for row, zz in zip(rows, z) if not np.isfinite(zz))
 
 
+def test_triangulate_leaves_out_a_pair_it_cannot_read_and_triangulates_the_rest(tmp_path):
+    import csv
+
+    from typer.testing import CliRunner
+
+    from tooltipnet.cli import app
+
+    runner = CliRunner()
+    st = tmp_path / "st"
+    r = runner.invoke(app, ["simulate-stereo", str(st), "--pairs", "3", "--size", "200x160", "--focal", "260",
+                            "--no-progress"])
+    assert r.exit_code == 0, r.output
+    broken = sorted((st / "right").iterdir())[1]
+    broken.write_bytes(broken.read_bytes()[:120])
+    base = ["triangulate", str(st / "StereoCalibrationDVRK.ini"), "--left", str(st / "left"), "--right",
+            str(st / "right"), "--method", "svd", "--no-progress"]
+    r = runner.invoke(app, [*base, "-o", str(tmp_path / "out.csv")])
+    assert r.exit_code == 0, r.output
+    assert f"warning: {broken}: not a readable image" in r.output and "frame 000001 left out" in r.output
+    assert "2 frame(s)" in r.output
+    assert {row["frame"] for row in csv.DictReader((tmp_path / "out.csv").open())} == {"000000", "000002"}
+    strict = runner.invoke(app, [*base, "-o", str(tmp_path / "strict.csv"), "--strict"])
+    assert strict.exit_code == 2 and not (tmp_path / "strict.csv").exists()
+
+
 def test_cli_simulate_stereo_then_triangulate_tips(tmp_path):
     import csv
 

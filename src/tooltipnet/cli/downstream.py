@@ -100,6 +100,8 @@ def triangulate_cmd(
                                "frame to frame by their left masks (as track --split follows them). A palette that "
                                "names each instrument's parts pairs them by name instead, with no flag."),
     device: str = device_option("ToolTipNet's network on --left/--right masks"),
+    strict: bool = typer.Option(False, "--strict", help="Stop at the first pair with a mask that cannot be read, "
+                                "instead of leaving that frame out."),
     progress: bool = progress_option(),
 ) -> None:
     """Triangulate the two jaw tips from left and right views into millimetres in the left camera frame, with the
@@ -152,10 +154,16 @@ def triangulate_cmd(
                              "sorted order, so the counts must match")
         detector = load_detector(method, checkpoint, device=device, runtime=runtime,
                                  calibration=confidence_calibration)
-        frames = []
+        frames, unread = [], []
         for lf, rf in tqdm(list(zip(left_files, right_files)), desc="detect", unit="pair",
                            disable=not progress or len(left_files) < 2):
-            (lm, lmap), (rm, rmap) = (read_mask_instances(f, mask_encoding, chosen) for f in (lf, rf))
+            try:
+                (lm, lmap), (rm, rmap) = (read_mask_instances(f, mask_encoding, chosen) for f in (lf, rf))
+            except InputError as exc:
+                if strict or len(left_files) == 1:
+                    raise
+                unread.append(f"{exc}; frame {lf.stem} left out")  # a gap in the frame numbers, as track has
+                continue
             if lm.shape != rm.shape:
                 raise InputError(f"{lf} is {lm.shape[1]}x{lm.shape[0]} but {rf} is {rm.shape[1]}x{rm.shape[0]}")
             size = (lm.shape[1], lm.shape[0])
@@ -171,6 +179,10 @@ def triangulate_cmd(
             else:  # a detector of several instruments answers a list: the first instrument is triangulated
                 seen.append(([(1, as_predictions(detector(lm))[0].tips)],
                              [(1, as_predictions(detector(rm))[0].tips)]))
+        for line in unread:
+            typer.echo(f"warning: {line}", err=True)
+        if not frames:
+            raise InputError(f"none of the {len(left_files)} pairs could be read (each is named above)")
     rect = rectification(calib) if rectified else None
     unpaired = 0
     if split:

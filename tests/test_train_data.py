@@ -224,6 +224,18 @@ def test_bad_folders(tmp_path):
         load_samples(folder, "test")
 
 
+def test_a_training_mask_the_annotations_list_but_the_folder_lacks_stops_before_training(tmp_path):
+    folder = write_synthetic_dataset(tmp_path / "d", 12, size=(64, 64))
+    gone = sorted((folder / "masks").iterdir())[:4]
+    for f in gone:
+        f.unlink()
+    listed = {s.path.name for s in load_samples(folder, "train")}
+    lost = sorted(f.name for f in gone if f.name in listed)
+    assert lost  # the first masks are in the train split
+    with pytest.raises(InputError, match=rf"{len(lost)} of the {len(listed)} training masks .* are missing \({lost[0]}"):
+        TipDataModule(load_config("configs/tiny.yaml"), [folder]).setup("fit")
+
+
 def test_jaw_map_moves_with_the_labels(tmp_path):
     """With jaws=True the simulator's jaw map goes through the same resize, flip and scale as the labels, so the
     jaw pixels stay the gripper pixels; a folder without jaw maps yields zeros and has_jaws False."""

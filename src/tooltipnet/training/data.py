@@ -416,6 +416,17 @@ def hard_tip_weights(samples: Sequence[Sample], weight: float, min_depth: float)
     return weights
 
 
+def _check_files_exist(folder: Path, samples: Sequence[Sample]) -> None:
+    """Stop before training where a listed mask is missing: a stat per file (about 50 ms for 18,000), where the
+    loader would have stopped at it mid-epoch. A file that is there but corrupt still stops the loader, with its
+    name; ``--resume`` goes on from the last epoch's checkpoint once it is fixed."""
+    missing = [s.path for s in samples if not s.path.is_file()]
+    if missing:
+        shown = ", ".join(p.name for p in missing[:3]) + (", ..." if len(missing) > 3 else "")
+        raise InputError(f"{folder}: {len(missing)} of the {len(samples)} training masks its annotations list are "
+                         f"missing ({shown})")
+
+
 class TipDataModule(L.LightningDataModule):
     """Training and validation loaders for ``folders`` (sim, real, or both, mixed by concatenation)."""
 
@@ -437,6 +448,7 @@ class TipDataModule(L.LightningDataModule):
             samples = load_samples(folder, "train")
             if not samples:
                 raise InputError(f"{folder}: no training masks")
+            _check_files_exist(folder, samples)
             tr, va = split_train_val(samples, cfg.data, cfg.seed)
             if cfg.data.limit_train:
                 tr = tr[: cfg.data.limit_train]

@@ -281,6 +281,31 @@ def test_predict_interrupted_keeps_the_answers_it_has(tmp_path, monkeypatch):
     assert list(kept.frames) == [str(masks[0])] and np.isfinite(kept.tips).all()
 
 
+def test_instruments_interrupted_writes_what_it_has(tmp_path, monkeypatch):
+    import tooltipnet.instances
+
+    masks = []
+    for k in range(3):
+        masks.append(tmp_path / f"pair{k}.png")
+        _two_instrument_png(masks[-1])
+    detect = tooltipnet.instances.detect_instances
+    calls = []
+
+    def interrupted_on_the_second_mask(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return detect(*args, **kwargs)
+
+    monkeypatch.setattr(tooltipnet.instances, "detect_instances", interrupted_on_the_second_mask)
+    result = runner.invoke(app, ["instruments", "--method", "svd", *map(str, masks), "--no-progress", "--json",
+                                 str(tmp_path / "a.json"), "--csv", str(tmp_path / "a.csv")])
+    assert result.exit_code == 130 and "interrupted after 1 of 3 masks: their answers are in" in result.output
+    data = json.loads((tmp_path / "a.json").read_text())
+    assert {r["mask"] for r in data["instruments"]} == {str(masks[0])} and len(data["instruments"]) == 2
+    assert len((tmp_path / "a.csv").read_text().strip().splitlines()) == 1 + 4
+
+
 def test_the_python_api_warns_where_a_mask_holds_several_instruments(tmp_path):
     import warnings
 

@@ -75,7 +75,8 @@ class _Group(TyperGroup):
         except TooltipnetError as exc:
             raise fail(str(exc) or type(exc).__name__) from None
         except KeyboardInterrupt:
-            # Not every command keeps what it did: evaluate, baseline, instruments and track write at the end.
+            # Not every command keeps what it did: evaluate, baseline and track write at the end (predict and
+            # instruments write what they have before the interrupt reaches here).
             typer.echo("interrupted; simulate (run again) and train --resume pick up where they stopped", err=True)
             raise typer.Exit(code=130) from None
         except OSError as exc:

@@ -161,58 +161,65 @@ def instruments(
     swapped = SwappedPartsCheck()
     skipped = []  # as predict, baseline and evaluate skip them
     empty = []  # masks in which no instrument was found, for the CSV
-    for path in tqdm(masks, desc="detect", unit="mask", disable=not progress or len(masks) < 2):
-        try:
-            labels, palette_map = read_mask_instances(path, mask_encoding, palette)
-            instance_map = read_instance_map(maps[path]) if path in maps else palette_map
-        except InputError as exc:
-            if strict or len(masks) == 1:
-                raise
-            skipped.append(path.name)
-            tqdm.write(f"skipped {exc}", file=sys.stderr)
-            continue
-        swapped.add(path.name, labels)
-        split, results = detect_instances(labels, detector, instance_map=instance_map)
-        if path in maps and split.dropped_px:
-            tqdm.write(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
-        if not results:
-            tqdm.write(f"{path}: no instrument ({split.case})")
-            empty.append({"mask": str(path), "case": split.case})
-        if overlay is not None:
-            with atomic_path(overlay / f"{path.stem}.png") as tmp:
-                cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
-        matched: dict[int, object] = {}
-        if evaluation is not None:
-            truth_key = match(path.name)
-            if truth_key in true_tips:
-                for m in evaluation.add_frame(path.name, results, true_tips[truth_key]):
-                    if m.instance_id is not None:
-                        matched[m.instance_id] = m
-            else:
-                unscored.append(path.name)
-        for r in results:
-            tips = "  ".join(f"({x:.1f}, {y:.1f})" for x, y in r.prediction.tips) if r.prediction.answered \
-                else "no tip"
-            conf = " ".join(f"{c:.2f}" for c in r.prediction.confidence) if r.prediction.answered else ""
-            note = f"  [{r.note}]" if r.note else ""
-            called = f" ({named[r.instance_id - 1]})" if named else ""
-            tqdm.write(f"{path}: instrument {r.instance_id}{called} case={r.case} status={r.status} {tips} "
-                       f"{conf}{note}")
-            records.append({"mask": str(path),
-                            "instances": str(maps[path]) if path in maps else "palette" if named else "splitter",
-                            "frame_case": split.case, "instance_id": r.instance_id,
-                            **({"instrument": named[r.instance_id - 1]} if named else {}),
-                            "case": r.case, "status": r.status,
-                            "tips": np.where(np.isfinite(r.prediction.tips), r.prediction.tips, None).tolist(),
-                            "confidence": [None if not np.isfinite(c) else float(c) for c in r.prediction.confidence],
-                            "entry": [None if not np.isfinite(v) else float(v) for v in r.instance.entry],
-                            "note": r.note})
-            if r.instance_id in matched:
-                m = matched[r.instance_id]
-                records[-1].update(true_index=m.true_index, rmse=None if not np.isfinite(m.rmse) else m.rmse)
+    interrupted = False  # Ctrl-C: what was answered is still written below
+    try:
+        for path in tqdm(masks, desc="detect", unit="mask", disable=not progress or len(masks) < 2):
+            try:
+                labels, palette_map = read_mask_instances(path, mask_encoding, palette)
+                instance_map = read_instance_map(maps[path]) if path in maps else palette_map
+            except InputError as exc:
+                if strict or len(masks) == 1:
+                    raise
+                skipped.append(path.name)
+                tqdm.write(f"skipped {exc}", file=sys.stderr)
+                continue
+            swapped.add(path.name, labels)
+            split, results = detect_instances(labels, detector, instance_map=instance_map)
+            if path in maps and split.dropped_px:
+                tqdm.write(f"{path}: {split.dropped_px} labelled pixels lie in no instrument of {maps[path].name}")
+            if not results:
+                tqdm.write(f"{path}: no instrument ({split.case})")
+                empty.append({"mask": str(path), "case": split.case})
+            if overlay is not None:
+                with atomic_path(overlay / f"{path.stem}.png") as tmp:
+                    cv2.imwrite(str(tmp), np.ascontiguousarray(draw_instances_overlay(labels, results)[:, :, ::-1]))
+            matched: dict[int, object] = {}
+            if evaluation is not None:
+                truth_key = match(path.name)
+                if truth_key in true_tips:
+                    for m in evaluation.add_frame(path.name, results, true_tips[truth_key]):
+                        if m.instance_id is not None:
+                            matched[m.instance_id] = m
+                else:
+                    unscored.append(path.name)
+            for r in results:
+                tips = "  ".join(f"({x:.1f}, {y:.1f})" for x, y in r.prediction.tips) if r.prediction.answered \
+                    else "no tip"
+                conf = " ".join(f"{c:.2f}" for c in r.prediction.confidence) if r.prediction.answered else ""
+                note = f"  [{r.note}]" if r.note else ""
+                called = f" ({named[r.instance_id - 1]})" if named else ""
+                tqdm.write(f"{path}: instrument {r.instance_id}{called} case={r.case} status={r.status} {tips} "
+                           f"{conf}{note}")
+                records.append({"mask": str(path),
+                                "instances": str(maps[path]) if path in maps else "palette" if named else "splitter",
+                                "frame_case": split.case, "instance_id": r.instance_id,
+                                **({"instrument": named[r.instance_id - 1]} if named else {}),
+                                "case": r.case, "status": r.status,
+                                "tips": np.where(np.isfinite(r.prediction.tips), r.prediction.tips, None).tolist(),
+                                "confidence": [None if not np.isfinite(c) else float(c)
+                                               for c in r.prediction.confidence],
+                                "entry": [None if not np.isfinite(v) else float(v) for v in r.instance.entry],
+                                "note": r.note})
+                if r.instance_id in matched:
+                    m = matched[r.instance_id]
+                    records[-1].update(true_index=m.true_index, rmse=None if not np.isfinite(m.rmse) else m.rmse)
+    except KeyboardInterrupt:
+        interrupted = True
     swap = swapped.warning()
     if swap:
         typer.echo(f"warning: {swap}", err=True)
+    if interrupted and not records and not empty:
+        raise KeyboardInterrupt
     if skipped and len(skipped) == len(masks):
         raise InputError(f"none of the {len(masks)} masks could be read (each is named above)")
     result = {"detector": name, "instruments": records, **({"skipped_unreadable": skipped} if skipped else {})}
@@ -239,6 +246,12 @@ def instruments(
     if csv_out is not None:
         write_csv_atomic(csv_out, INSTRUMENT_COLUMNS, instrument_rows(records, empty))
         typer.echo(f"wrote {csv_out}")
+    if interrupted:
+        done = len({r["mask"] for r in records} | {e["mask"] for e in empty}) + len(skipped)
+        typer.echo(f"interrupted after {done} of {len(masks)} masks" + (
+            ": their answers are in " + " and ".join(str(f) for f in (json_out, csv_out) if f is not None)
+            if json_out is not None or csv_out is not None else ""), err=True)
+        raise KeyboardInterrupt
 
 
 def calibrate(

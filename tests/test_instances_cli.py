@@ -3,6 +3,7 @@ in test_flaws, test_instances and test_calibration)."""
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -43,8 +44,6 @@ def test_instruments_prints_one_line_per_instrument_and_writes_json(tmp_path):
     data = json.loads(out.read_text())
     assert data["detector"] == "svd" and [r["instance_id"] for r in data["instruments"]] == [1, 2]
     assert all(r["status"] == "ok" and None not in sum(r["tips"], []) for r in data["instruments"])
-    import csv
-
     rows = list(csv.DictReader(table.open()))
     assert [(r["instance_id"], r["tip"]) for r in rows] == [("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"), ("", "")]
     for r, (instrument, tip) in zip(rows, [(0, 0), (0, 1), (1, 0), (1, 1)]):

@@ -305,12 +305,6 @@ def _counts_of_small_values(flat: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def _distinct(image: np.ndarray) -> np.ndarray:
-    """The distinct values of a grey mask, ascending."""
-    counts = _counts_of_small_values(image.ravel())
-    return np.unique(image) if counts is None else np.flatnonzero(counts)
-
-
 def _unique(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[np.ndarray], np.ndarray]]:
     """Distinct values ``(M, C)`` (ascending) of pixels ``(N, C)``, their counts, and ``per_pixel``, which spreads a
     table of one entry per distinct value over the pixels ``(N,)``. Counted, not sorted: ``np.unique`` with
@@ -349,16 +343,18 @@ def _unique(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[np.nd
     return values, counts, lambda table: table[inverse]
 
 
-def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source: str) -> MaskRead:
+def _apply_palette(image: np.ndarray, palette: Palette, tolerance: float, source: str,
+                   distinct: tuple | None = None) -> MaskRead:
     """Map every pixel of ``image`` (H, W) or (H, W, C) to a part; values off the palette snap within
-    ``tolerance`` or raise an InputError naming them."""
+    ``tolerance`` or raise an InputError naming them. ``distinct``: :func:`_unique` of the image's pixels, where
+    the caller has counted them already."""
     h, w = image.shape[:2]
     pixels = image.reshape(h * w, -1)
     if pixels.shape[1] != palette.channels:
         kind = "colour" if pixels.shape[1] == 3 else "single-channel"
         raise InputError(f"{source}: a {kind} mask does not fit a palette of "
                          f"{'colours' if palette.channels == 3 else 'grey values'}; {_HOW_TO_DECLARE}")
-    values, counts, per_pixel = _unique(pixels)
+    values, counts, per_pixel = distinct if distinct is not None else _unique(pixels)
     table, parts = palette.table()
     dist = np.sqrt(((values[:, None, :].astype(np.float64) - table[None]) ** 2).sum(-1))  # (M, P)
     nearest = np.argmin(dist, axis=1)
@@ -443,11 +439,12 @@ def decode_mask(
     # A lossy grey mask is not guessed: JPEG noise on 0..3 labels looks like noise on EndoVis levels.
     if image.ndim == 3:
         return _apply_palette(image, COLOUR, tol_for(COLOUR), source)
-    present = set(_distinct(image).tolist())
+    distinct = _unique(image.reshape(-1, 1))  # counted once: to choose the encoding, then to apply it
+    values, counts = distinct[0][:, 0], distinct[1]
+    present = set(values.tolist())
     fits = [p for p in (INDEXED, ENDOVIS) if present <= {v for vs in p.entries.values() for v in vs}]
     if fits:
-        return _apply_palette(image, fits[0], 0.0, source)
-    values, counts = np.unique(image, return_counts=True)
+        return _apply_palette(image, fits[0], 0.0, source, distinct)
     # SAM 2 prompted once for the whole instrument writes such masks; the parts cannot be recovered from them.
     binary = (" (one object against the background, as a binary mask holds: the tips need the shaft, wrist and "
               "gripper apart; 'tooltipnet merge-parts' joins one binary mask per part)"

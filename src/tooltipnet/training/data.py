@@ -417,7 +417,7 @@ def hard_tip_weights(samples: Sequence[Sample], weight: float, min_depth: float)
 
 
 def _check_files_exist(folder: Path, samples: Sequence[Sample]) -> None:
-    """Stop before training where a listed mask is missing: a stat per file (about 50 ms for 18,000), where the
+    """Stop before training where a listed mask is missing: a stat per file (about 95 ms for the 16,000 of the stage-2 mixture), where the
     loader would have stopped at it mid-epoch. A file that is there but corrupt still stops the loader, with its
     name; ``--resume`` goes on from the last epoch's checkpoint once it is fixed."""
     missing = [s.path for s in samples if not s.path.is_file()]
